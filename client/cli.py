@@ -1,0 +1,224 @@
+"""`svvla-edge`: run episodes with per-step verification against a planner service.
+
+With no `--connect` and nobody listening on the default endpoint, it starts a planner server on
+loopback in its own process (the embedded default) and says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from svvla.client.errors import PlannerUnavailable
+from svvla.client.local_planner import LocalPlanner
+from svvla.client.planner_client import PlannerClient
+from svvla.client.runtime import EdgeConfig, EdgeRuntime, EpisodeStats, summarize
+from svvla.protocol.session import add_session_args, session_config_from_args
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+log = logging.getLogger("svvla.edge")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="svvla-edge", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--sim", choices=["mujoco"], default="mujoco", help="environment backend")
+    p.add_argument("--task", default="pick_place", help="task family")
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i")
+    p.add_argument("--tau", type=float, default=0.2, help="deviation threshold in (0, 1)")
+    p.add_argument("--chunk", type=int, default=64, help="actions of each plan that may be used")
+    p.add_argument("--policy", choices=["sv", "open-loop"], default="sv")
+    p.add_argument("--execute-horizon", type=int, default=None, help="open-loop: actions executed per chunk")
+    p.add_argument(
+        "--verifier",
+        type=Path,
+        default=None,
+        help="verifier checkpoint (default: the shipped one if present, else untrained)",
+    )
+    p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--plan-timeout", type=float, default=5.0, help="seconds to wait for one chunk")
+    p.add_argument("--server-id", default=None, help="use this planner server only")
+    p.add_argument("--report", type=Path, default=None, help="write a JSON report here")
+    p.add_argument("--video", type=Path, default=None, help="write an agentview video of all episodes here")
+    p.add_argument("--events", action="store_true", help="print every runtime event as a JSON line")
+    p.add_argument("--robot-id", default=None, help="publish events on svvla/edge/<robot-id>/events")
+    p.add_argument("--log-level", default="WARNING")
+    add_session_args(p)
+    return p
+
+
+def _connect(args: argparse.Namespace) -> tuple[PlannerClient, LocalPlanner | None]:
+    """A client to the requested planner, or to a local one started here."""
+    if args.connect or args.config:
+        client = PlannerClient(
+            session=session_config_from_args(args), server_id=args.server_id, timeout=args.plan_timeout
+        )
+        try:
+            client.wait_for_server(timeout=15.0)
+        except PlannerUnavailable as exc:
+            client.close()
+            raise SystemExit(f"svvla-edge: {exc} at {', '.join(args.connect) or args.config}") from None
+        return client, None
+    probe = PlannerClient(connect=[DEFAULT_ENDPOINT], server_id=args.server_id, timeout=args.plan_timeout)
+    try:
+        sid = probe.wait_for_server(timeout=1.5)
+        print(f"using planner {sid!r} found at {DEFAULT_ENDPOINT}", flush=True)
+        return probe, None
+    except PlannerUnavailable:
+        probe.close()
+    local = LocalPlanner().start()
+    print(
+        f"no planner reachable at {DEFAULT_ENDPOINT}: started a local planner on {local.endpoint} "
+        f"(pid {local.process.pid if local.process else '?'})",
+        flush=True,
+    )
+    client = PlannerClient(connect=[local.endpoint], server_id=local.server_id, timeout=args.plan_timeout)
+    try:
+        client.wait_for_server(timeout=120.0)
+    except PlannerUnavailable as exc:
+        client.close()
+        local.stop()
+        raise SystemExit(f"svvla-edge: the local planner did not come up: {exc}") from None
+    return client, local
+
+
+def _load_verifier(path: Path | None, context_dim: int):
+    from svvla.client.verifier import TorchVerifier, VerifierConfig
+    from svvla.server.defaults import default_verifier_checkpoint
+
+    path = path or default_verifier_checkpoint()
+    if path is not None:
+        verifier = TorchVerifier.load(path)
+        verifier.check_context(context_dim)
+        return verifier, f"trained checkpoint {path}"
+    return (
+        TorchVerifier.fresh(VerifierConfig(context_dim=context_dim)),
+        "UNTRAINED: freshly initialised verifier; no checkpoint given or shipped",
+    )
+
+
+def _episode_line(i: int, s: EpisodeStats) -> str:
+    return (
+        f"episode {i:3d} seed {s.seed:5d}  {'SUCCESS' if s.success else 'fail   '}  steps {s.steps:4d}  "
+        f"planner {s.planner_calls:3d}  verifier {s.verifier_calls:4d}  replans {s.replans:3d}  "
+        f"holds {s.hold_steps:3d}  planner {s.planner_ms:8.1f} ms  transport {s.transport_ms:6.1f} ms  "
+        f"verifier {s.verifier_ms:7.1f} ms  ({s.wall_s:.1f} s)"
+    )
+
+
+def _print_summary(summary: dict[str, Any], planner_what: str, verifier_what: str, policy: str) -> None:
+    print("\n=== svvla edge summary ===")
+    print(f"planner : {planner_what}")
+    print(f"verifier: {verifier_what if policy == 'sv' else 'not used (open-loop)'}")
+    print(f"success : {summary['success_rate'] * 100:.1f}% of {summary['episodes']} episodes")
+    print(
+        f"per episode: planner calls {summary['mean_planner_calls']}, verifier calls "
+        f"{summary['mean_verifier_calls']}, replans {summary['mean_replans']}, hold steps "
+        f"{summary['mean_hold_steps']}, steps {summary['mean_steps']}"
+    )
+    print(
+        f"inference per episode: planner {summary['mean_planner_ms']:.1f} ms, transport "
+        f"{summary['mean_transport_ms']:.1f} ms, verifier {summary['mean_verifier_ms']:.1f} ms"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        edge_config = EdgeConfig(
+            policy=args.policy,
+            tau=args.tau,
+            chunk=args.chunk,
+            execute_horizon=args.execute_horizon,
+            plan_timeout=args.plan_timeout,
+        )
+    except ValueError as exc:
+        print(f"svvla-edge: {exc}", file=sys.stderr)
+        return 2
+    if args.episodes < 1:
+        print("svvla-edge: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    video = None
+    if args.video is not None:
+        try:
+            import imageio.v2 as imageio
+        except ImportError:
+            print("svvla-edge: --video needs imageio and imageio-ffmpeg (pip install 'svvla[video]')", file=sys.stderr)
+            return 2
+        video = imageio.get_writer(str(args.video), fps=20, macro_block_size=1)
+
+    import torch
+    from svvla.sim.env import TabletopEnv
+
+    torch.set_num_threads(1)  # the edge shares its cores with the simulator
+    client, local = _connect(args)
+    env = None
+    try:
+        info = client.info()
+        planner_what = f"{info.model} server {info.server_id}: " + (
+            f"trained checkpoint {info.checkpoint}" if info.trained else "UNTRAINED (freshly initialised)"
+        )
+        verifier, verifier_what = _load_verifier(args.verifier, info.context_dim)
+        env = TabletopEnv(task=args.task, image_size=args.image_size, max_steps=args.max_steps)
+        sinks = []
+        if args.events:
+            sinks.append(lambda e: print(json.dumps(e), flush=True))
+        if args.robot_id:
+            from svvla.protocol import keys
+
+            publisher = client._session.declare_publisher(keys.edge_events_key(args.robot_id))
+            sinks.append(lambda e: publisher.put(json.dumps(e)))
+        runtime = EdgeRuntime(env, client, verifier if args.policy == "sv" else None, edge_config, info, tuple(sinks))
+        print(
+            f"running {args.episodes} episode(s) of {args.task!r}, policy {args.policy}"
+            + (f", tau {args.tau}" if args.policy == "sv" else f", horizon {edge_config.horizon}")
+            + f", chunk {args.chunk}",
+            flush=True,
+        )
+        episodes: list[EpisodeStats] = []
+        on_frame = (lambda obs: video.append_data(obs["images"]["agentview"])) if video is not None else None
+        for i in range(args.episodes):
+            stats = runtime.run_episode(args.seed + i, on_frame=on_frame)
+            episodes.append(stats)
+            print(_episode_line(i, stats), flush=True)
+        summary = summarize(episodes)
+        _print_summary(summary, planner_what, verifier_what, args.policy)
+        if args.report is not None:
+            report = {
+                "config": {
+                    **{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+                    "planner": info.model_dump(mode="json"),
+                    "verifier": verifier_what,
+                    "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                },
+                "episodes": [e.to_json() for e in episodes],
+                "summary": summary,
+            }
+            args.report.parent.mkdir(parents=True, exist_ok=True)
+            args.report.write_text(json.dumps(report, indent=2))
+            print(f"report written to {args.report}")
+    finally:
+        if video is not None:
+            video.close()
+            print(f"video written to {args.video}")
+        if env is not None:
+            env.close()
+        client.close()
+        if local is not None:
+            local.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

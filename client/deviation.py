@@ -1,0 +1,18 @@
+"""The deviation rule of paper Sec. 3.2: E_t = ||a'_t - a_t||_1 / (2 * action_dim) in normalised space."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def normalize_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Environment units -> [-1, 1] with the planner's q01/q99 bounds (inverse of OFT's unnormalise)."""
+    span = np.maximum(high - low, 1e-8)
+    return np.clip(2.0 * (np.asarray(action, np.float64) - low) / span - 1.0, -1.0, 1.0)
+
+
+def deviation(reference: np.ndarray, planned: np.ndarray, low: np.ndarray, high: np.ndarray) -> float:
+    """E_t in [0, 1]: `reference` is the verifier's normalised action, `planned` is in env units."""
+    ref = np.clip(np.asarray(reference, np.float64), -1.0, 1.0)
+    plan = normalize_action(planned, low, high)
+    return float(np.abs(ref - plan).sum() / (2.0 * ref.shape[-1]))

@@ -1,0 +1,229 @@
+"""`EdgeRuntime`: Algorithm 1 of the paper against any gymnasium-style environment.
+
+Per step: with no chunk, or the chunk used up, plan and execute its first action. Otherwise
+(policy `sv`) ask the verifier for a'_t from the current image and F0, compute E_t, and either
+execute the planned a_t (E_t <= tau) or drop the rest of the chunk, replan from the current
+observation and execute the new chunk's first action. Policy `open-loop` executes
+`execute_horizon` actions of each chunk (BASE in the paper). When the planner fails, the robot
+holds still (zero motion, gripper as it was) and the runtime retries next step; it never executes
+an action past the end of the chunk it holds.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from svvla.client.deviation import deviation
+from svvla.client.errors import PlannerException
+from svvla.client.plan_source import PlanSource
+from svvla.client.verifier import Verifier
+from svvla.protocol import ServerInfo
+
+log = logging.getLogger(__name__)
+
+Policy = Literal["sv", "open-loop"]
+
+
+@dataclass(frozen=True)
+class EdgeConfig:
+    """How the edge executes chunks."""
+
+    policy: Policy = "sv"
+    tau: float = 0.2
+    chunk: int = 64  # at most this many actions of each plan are used
+    execute_horizon: int | None = None  # open-loop: actions executed per chunk (default: chunk)
+    plan_timeout: float = 5.0
+    max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
+    gripper_index: int = 6
+
+    def __post_init__(self) -> None:
+        if self.policy not in ("sv", "open-loop"):
+            raise ValueError(f"policy must be 'sv' or 'open-loop', not {self.policy!r}")
+        if not 0.0 < self.tau < 1.0:
+            raise ValueError("tau must lie in (0, 1)")
+        if self.chunk < 1:
+            raise ValueError("chunk must be >= 1")
+        if self.execute_horizon is not None and not 1 <= self.execute_horizon <= self.chunk:
+            raise ValueError("execute_horizon must lie in [1, chunk]")
+
+    @property
+    def horizon(self) -> int:
+        return self.execute_horizon or self.chunk
+
+
+@dataclass
+class EpisodeStats:
+    """What one episode cost and achieved; one JSON object per episode in reports."""
+
+    seed: int
+    task: str
+    instruction: str
+    success: bool = False
+    steps: int = 0
+    planner_calls: int = 0
+    verifier_calls: int = 0
+    replans: int = 0
+    hold_steps: int = 0
+    faults: int = 0
+    planner_ms: float = 0.0
+    transport_ms: float = 0.0
+    verifier_ms: float = 0.0
+    wall_s: float = 0.0
+    aborted: str | None = None
+    deviations: list[float] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["deviations"] = [round(x, 5) for x in self.deviations]
+        return d
+
+
+EventSink = Callable[[dict[str, Any]], None]
+
+
+class EdgeRuntime:
+    """Run episodes of `env` with chunks from `planner`, checked step by step by `verifier`."""
+
+    def __init__(
+        self,
+        env: Any,
+        planner: PlanSource,
+        verifier: Verifier | None,
+        config: EdgeConfig,
+        info: ServerInfo | None = None,
+        sinks: tuple[EventSink, ...] = (),
+    ) -> None:
+        if config.policy == "sv" and verifier is None:
+            raise ValueError("policy 'sv' needs a verifier")
+        self.env = env
+        self.planner = planner
+        self.verifier = verifier
+        self.config = config
+        self.info = info or planner.info()
+        if config.chunk > self.info.chunk_size:
+            raise ValueError(f"chunk {config.chunk} exceeds the planner's chunk size {self.info.chunk_size}")
+        self._low = np.asarray(self.info.action_low, np.float64)
+        self._high = np.asarray(self.info.action_high, np.float64)
+        self.sinks = sinks
+        self.events: list[dict[str, Any]] = []
+
+    def emit(self, kind: str, step: int, **fields: Any) -> None:
+        event = {"kind": kind, "step": step, **fields}
+        self.events.append(event)
+        for sink in self.sinks:
+            sink(event)
+
+    def run_episode(self, seed: int, on_frame: Callable[[Mapping[str, Any]], None] | None = None) -> EpisodeStats:
+        cfg = self.config
+        self.events = []
+        obs, info = self.env.reset(seed=seed)
+        stats = EpisodeStats(seed=seed, task=str(info.get("task", "")), instruction=str(obs.get("instruction", "")))
+        chunk: np.ndarray | None = None
+        context: np.ndarray | None = None
+        idx = 0
+        last_action = np.zeros(self.info.action_dim, np.float32)
+        last_action[cfg.gripper_index] = -1.0
+        consecutive_faults = 0
+        start = time.perf_counter()
+        t = 0
+        while True:
+            if on_frame is not None:
+                on_frame(obs)
+            need_plan: str | None = None
+            if chunk is None:
+                need_plan = "start" if stats.planner_calls == 0 else "retry"
+            elif idx >= (cfg.horizon if cfg.policy == "open-loop" else cfg.chunk):
+                need_plan = "exhausted"
+            elif cfg.policy == "sv":
+                assert self.verifier is not None and context is not None
+                v0 = time.perf_counter()
+                ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
+                stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
+                stats.verifier_calls += 1
+                e_t = deviation(ref, chunk[idx], self._low, self._high)
+                stats.deviations.append(e_t)
+                if e_t > cfg.tau:
+                    stats.replans += 1
+                    self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=cfg.tau)
+                    need_plan = "deviation"
+                else:
+                    self.emit("step_accepted", t, index=idx, deviation=e_t)
+
+            if need_plan is not None:
+                chunk, context, idx = None, None, 0
+                try:
+                    plan = self.planner.plan(obs, timeout=cfg.plan_timeout)
+                except PlannerException as exc:
+                    stats.faults += 1
+                    consecutive_faults += 1
+                    self.emit("planner_fault", t, error=type(exc).__name__, message=str(exc))
+                else:
+                    consecutive_faults = 0
+                    stats.planner_calls += 1
+                    st = plan.server_timing
+                    stats.planner_ms += st.inference_ms + st.queue_ms
+                    stats.transport_ms += plan.transport_ms
+                    chunk, context = plan.actions[: cfg.chunk], plan.context
+                    self.emit(
+                        "chunk_received",
+                        t,
+                        reason=need_plan,
+                        request_id=plan.request_id,
+                        server_id=plan.server_id,
+                        rtt_ms=round(plan.rtt_ms, 3),
+                    )
+
+            if chunk is None:  # no valid plan: hold still, keep the gripper as it was
+                action = np.zeros_like(last_action)
+                action[cfg.gripper_index] = last_action[cfg.gripper_index]
+                stats.hold_steps += 1
+                self.emit("hold", t)
+                if consecutive_faults >= cfg.max_consecutive_faults:
+                    stats.aborted = f"{consecutive_faults} planner faults in a row"
+                    break
+            else:
+                action = chunk[idx]
+                idx += 1
+            last_action = np.asarray(action, np.float32)
+            obs, _, terminated, truncated, info = self.env.step(action)
+            t += 1
+            if terminated or truncated:
+                stats.success = bool(info.get("success", terminated))
+                break
+        stats.steps = t
+        stats.wall_s = time.perf_counter() - start
+        self.emit("episode_end", t, success=stats.success, aborted=stats.aborted)
+        return stats
+
+
+def summarize(episodes: list[EpisodeStats]) -> dict[str, Any]:
+    """Means per episode, and the success rate."""
+    n = max(len(episodes), 1)
+
+    def mean(attr: str) -> float:
+        return round(sum(getattr(e, attr) for e in episodes) / n, 3)
+
+    return {
+        "episodes": len(episodes),
+        "success_rate": round(sum(e.success for e in episodes) / n, 4),
+        **{
+            f"mean_{k}": mean(k)
+            for k in (
+                "steps",
+                "planner_calls",
+                "verifier_calls",
+                "replans",
+                "hold_steps",
+                "faults",
+                "planner_ms",
+                "transport_ms",
+                "verifier_ms",
+                "wall_s",
+            )
+        },
+    }

@@ -1,0 +1,159 @@
+"""The edge verifier: a small ViT encoder phi, FC fusion with F0, and a head predicting a'_t.
+
+E_t = phi(I_t); Z_t = FC([E_t || F0]); a'_t = head(Z_t), in normalised action units [-1, 1].
+Ablations by config: `use_context=False` drops F0, `use_image=False` drops I_t (paper Table 3).
+"""
+
+from __future__ import annotations
+
+import json
+from abc import ABC, abstractmethod
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+WEIGHTS_FILE = "verifier.safetensors"
+CONFIG_FILE = "verifier.json"
+
+
+class VerifierConfig(BaseModel):
+    """Verifier architecture; stored beside its weights."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    image_size: int = Field(default=128, ge=16)
+    camera: str = "agentview"
+    patch: int = Field(default=16, ge=2)
+    dim: int = Field(default=128, ge=16)
+    depth: int = Field(default=3, ge=1)
+    heads: int = Field(default=4, ge=1)
+    mlp_ratio: float = 2.0
+    context_dim: int = Field(default=128, ge=1)
+    fusion_dim: int = Field(default=256, ge=8)
+    action_dim: int = 7
+    use_image: bool = True
+    use_context: bool = True
+
+    @model_validator(mode="after")
+    def _check(self) -> VerifierConfig:
+        if self.image_size % self.patch:
+            raise ValueError("image_size must be a multiple of patch")
+        if not (self.use_image or self.use_context):
+            raise ValueError("the verifier needs the image, the context, or both")
+        return self
+
+
+class TinyViT(nn.Module):
+    """ViT-Tiny-style encoder in plain torch (patch embedding, CLS token, pre-norm blocks)."""
+
+    def __init__(self, cfg: VerifierConfig) -> None:
+        super().__init__()
+        n = (cfg.image_size // cfg.patch) ** 2
+        self.patch = nn.Conv2d(3, cfg.dim, cfg.patch, stride=cfg.patch)
+        self.cls = nn.Parameter(torch.zeros(1, 1, cfg.dim))
+        self.pos = nn.Parameter(torch.randn(1, n + 1, cfg.dim) * 0.02)
+        self.blocks = nn.ModuleList(
+            nn.TransformerEncoderLayer(
+                cfg.dim,
+                cfg.heads,
+                int(cfg.dim * cfg.mlp_ratio),
+                0.0,
+                activation="gelu",
+                batch_first=True,
+                norm_first=True,
+            )
+            for _ in range(cfg.depth)
+        )
+        self.norm = nn.LayerNorm(cfg.dim)
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:  # (B, 3, H, W) in [0, 1]
+        x = self.patch((images - self.mean) / self.std).flatten(2).transpose(1, 2)
+        x = torch.cat([self.cls.expand(x.shape[0], -1, -1), x], dim=1) + self.pos
+        for block in self.blocks:
+            x = block(x)
+        return self.norm(x[:, 0])
+
+
+class VerifierModel(nn.Module):
+    """(I_t, F0) -> a'_t (normalised)."""
+
+    def __init__(self, cfg: VerifierConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = TinyViT(cfg) if cfg.use_image else None
+        fused_in = (cfg.dim if cfg.use_image else 0) + (cfg.context_dim if cfg.use_context else 0)
+        self.context_norm = nn.LayerNorm(cfg.context_dim) if cfg.use_context else None
+        self.fuse = nn.Sequential(nn.Linear(fused_in, cfg.fusion_dim), nn.GELU())
+        self.head = nn.Sequential(
+            nn.Linear(cfg.fusion_dim, cfg.fusion_dim), nn.GELU(), nn.Linear(cfg.fusion_dim, cfg.action_dim)
+        )
+
+    def forward(self, images: torch.Tensor | None, context: torch.Tensor | None) -> torch.Tensor:
+        parts = []
+        if self.encoder is not None:
+            assert images is not None
+            parts.append(self.encoder(images))
+        if self.context_norm is not None:
+            assert context is not None
+            parts.append(self.context_norm(context))
+        return self.head(self.fuse(torch.cat(parts, dim=-1)))
+
+
+class Verifier(ABC):
+    """What the edge runtime needs from a verifier: a reference action for (image, F0)."""
+
+    camera: str = "agentview"
+
+    @abstractmethod
+    def reference_action(self, image: np.ndarray, context: np.ndarray) -> np.ndarray:
+        """a'_t in normalised units, shape (action_dim,)."""
+
+
+class TorchVerifier(Verifier):
+    """`VerifierModel` on the edge CPU: one observation at a time, no autograd."""
+
+    def __init__(self, model: VerifierModel, trained: bool = False, checkpoint: str | None = None) -> None:
+        self.model = model.eval()
+        self.cfg = model.cfg
+        self.camera = model.cfg.camera
+        self.trained = trained
+        self.checkpoint = checkpoint
+
+    @classmethod
+    def fresh(cls, cfg: VerifierConfig | None = None, seed: int = 0) -> TorchVerifier:
+        torch.manual_seed(seed)
+        return cls(VerifierModel(cfg or VerifierConfig()))
+
+    @classmethod
+    def load(cls, path: str | Path) -> TorchVerifier:
+        path = Path(path)
+        meta = json.loads((path / CONFIG_FILE).read_text())
+        model = VerifierModel(VerifierConfig.model_validate(meta["config"]))
+        model.load_state_dict(load_file(path / WEIGHTS_FILE))
+        return cls(model, trained=True, checkpoint=str(path))
+
+    def save(self, path: str | Path, extra: dict | None = None) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        save_file({k: v.contiguous() for k, v in self.model.state_dict().items()}, path / WEIGHTS_FILE)
+        meta = {"config": self.cfg.model_dump(mode="json"), **(extra or {})}
+        (path / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
+
+    def check_context(self, context_dim: int) -> None:
+        """Refuse a planner whose F0 size this verifier was not built for."""
+        if self.cfg.use_context and self.cfg.context_dim != context_dim:
+            raise ValueError(f"verifier expects F0 of size {self.cfg.context_dim}, planner sends {context_dim}")
+
+    @torch.inference_mode()
+    def reference_action(self, image: np.ndarray, context: np.ndarray) -> np.ndarray:
+        img = None
+        if self.cfg.use_image:
+            img = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
+        ctx = torch.tensor(np.asarray(context, np.float32)).reshape(1, -1) if self.cfg.use_context else None
+        return self.model(img, ctx)[0].numpy()

@@ -1,0 +1,95 @@
+"""`svvla-planner-server`: serve a planner model on Zenoh until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from svvla.protocol.session import add_session_args, session_config_from_args
+from svvla.server.service import PlannerService, ServiceConfig
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+log = logging.getLogger("svvla.server")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="svvla-planner-server", description=__doc__)
+    p.add_argument("--model", choices=["oft"], default="oft", help="planner model family")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="checkpoint folder (default: the shipped one if present, else a fresh untrained model)",
+    )
+    p.add_argument("--device", default="cpu", help="torch device: cpu or cuda[:N]")
+    p.add_argument("--server-id", default=None, help="id under which this server is reachable (default: host-pid)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--seed", type=int, default=0, help="init seed of a fresh (untrained) model")
+    p.add_argument("--max-batch", type=int, default=8, help="most requests gathered into one forward pass")
+    p.add_argument("--max-wait-ms", type=float, default=0.0, help="how long to wait to fill a batch")
+    p.add_argument("--max-queue", type=int, default=64, help="queued requests beyond this get 'overloaded'")
+    p.add_argument("--log-level", default="INFO")
+    add_session_args(p)
+    return p
+
+
+def load_planner(model: str, checkpoint: Path | None, device: str, seed: int):
+    """The planner to serve, and a sentence saying what it is (trained or not)."""
+    import torch
+    from svvla.server.defaults import default_planner_checkpoint
+    from svvla.server.oft import OFTPlanner
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit(f"--device {device}: CUDA is not available on this machine")
+    path = checkpoint or default_planner_checkpoint()
+    if path is not None:
+        planner = OFTPlanner.load(path, device=device)
+        return planner, f"trained checkpoint {path}"
+    planner = OFTPlanner.fresh(seed=seed, device=device)
+    return planner, f"UNTRAINED: freshly initialised {model} (seed {seed}); no checkpoint given or shipped"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    server_id = args.server_id or f"{os.uname().nodename.split('.')[0]}-{os.getpid()}"
+    try:
+        session = session_config_from_args(args, listen=() if args.connect else (DEFAULT_LISTEN,))
+        config = ServiceConfig(
+            server_id=server_id,
+            session=session,
+            max_queue=args.max_queue,
+            max_batch=args.max_batch,
+            max_wait_ms=args.max_wait_ms,
+        )
+        planner, what = load_planner(args.model, args.checkpoint, args.device, args.seed)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"svvla-planner-server: {exc}", file=sys.stderr)
+        return 2
+    service = PlannerService(planner, config)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    service.start()
+    endpoints = ", ".join(session.listen) or "(no listen endpoint)"
+    print(f"svvla planner '{args.model}' server_id={server_id} ready on {endpoints}; model: {what}", flush=True)
+    stop.wait()
+    service.stop()
+    print(
+        f"svvla planner server_id={server_id} stopped: served {service.stats.served}, errors {service.stats.errors}",
+        flush=True,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""The `Planner` interface every planner model implements, and what it reports about itself."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from svvla.protocol import Observation
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    """Model-level facts the service turns into `ServerInfo`."""
+
+    model: str
+    chunk_size: int
+    action_dim: int
+    proprio_dim: int
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+    image_shapes: dict[str, tuple[int, int, int]]
+    context_dim: int
+    trained: bool
+    checkpoint: str | None = None
+    device: str = "cpu"
+
+
+@dataclass(frozen=True)
+class PlanBatch:
+    """Chunks (B, K, action_dim) in environment units and contexts F0 (B, context_dim), float32."""
+
+    actions: np.ndarray
+    contexts: np.ndarray
+
+
+class Planner(ABC):
+    """A chunking policy: a batch of observations in, one action chunk and F0 per observation out."""
+
+    @abstractmethod
+    def spec(self) -> PlannerSpec: ...
+
+    @abstractmethod
+    def plan(self, observations: Sequence[Observation]) -> PlanBatch: ...

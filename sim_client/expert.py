@@ -1,0 +1,141 @@
+"""Scripted expert with privileged state: a waypoint state machine emitting OSC_POSE delta actions.
+
+Optional action noise (`noise`) perturbs the executed action while the expert keeps closing the loop
+on the real state, so recorded demonstrations include recoveries from states off the ideal path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from svvla.sim.env import POS_SCALE, ROT_SCALE, TabletopEnv
+from svvla.sim.rotations import quat_error, quat_yaw, yaw_quat
+from svvla.sim.scene import CUBE_HALF, PLATE_HALF_HEIGHT
+
+APPROACH_Z = 0.12
+CARRY_Z = 0.14
+GRASP_Z = CUBE_HALF + 0.003
+MAX_SPEED = 0.5  # fraction of the full action per step
+
+
+@dataclass
+class ExpertConfig:
+    noise: float = 0.0  # std of Gaussian action noise added to position/rotation dims
+    pos_tol: float = 0.008
+    yaw_tol: float = 0.05
+    close_steps: int = 6
+    open_steps: int = 5
+
+
+class ScriptedExpert:
+    """Pick the instructed object and place it on the instructed target."""
+
+    PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+
+    def __init__(
+        self, env: TabletopEnv, config: ExpertConfig | None = None, rng: np.random.Generator | None = None
+    ) -> None:
+        self.env = env
+        self.config = config or ExpertConfig()
+        self.rng = rng or np.random.default_rng(0)
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = "approach"
+        self._timer = 0
+        self._yaw: float | None = None
+
+    def _goal_yaw(self) -> float:
+        """Nearest gripper yaw aligned with a cube face (cubes are 90-degree symmetric)."""
+        ep = self.env.episode
+        assert ep is not None
+        obj_yaw = quat_yaw(self.env.body_quat(ep.object_name))
+        cur = quat_yaw(self.env.eef_quat)
+        k = np.round((cur - obj_yaw) / (np.pi / 2))
+        return float(obj_yaw + k * np.pi / 2)
+
+    def act(self) -> np.ndarray:
+        env, cfg = self.env, self.config
+        ep = env.episode
+        assert ep is not None
+        obj = env.body_pos(ep.object_name)
+        tgt = env.body_pos(ep.target_name)
+        eef = env.eef_pos
+        gripper = -1.0
+        if self.phase in ("approach", "descend"):
+            self._yaw = self._goal_yaw()
+        yaw = self._yaw if self._yaw is not None else quat_yaw(env.eef_quat)
+        place_z = tgt[2] + PLATE_HALF_HEIGHT + GRASP_Z + 0.01
+
+        if self.phase == "approach":
+            goal = np.array([obj[0], obj[1], obj[2] + APPROACH_Z])
+            if self._reached(goal, eef, xy_only=True) and self._yaw_ok(yaw):
+                self.phase = "descend"
+        if self.phase == "descend":
+            goal = np.array([obj[0], obj[1], GRASP_Z])
+            if np.linalg.norm(eef[:2] - obj[:2]) > 0.02:  # drifted off (noise, pushed object): back up
+                self.phase = "approach"
+                goal = np.array([obj[0], obj[1], obj[2] + APPROACH_Z])
+            elif self._reached(goal, eef):
+                self.phase, self._timer = "close", 0
+        if self.phase == "close":
+            goal, gripper = np.array([obj[0], obj[1], GRASP_Z]), 1.0
+            self._timer += 1
+            if self._timer >= cfg.close_steps:
+                self.phase = "lift"
+        if self.phase == "lift":
+            goal, gripper = np.array([eef[0], eef[1], CARRY_Z]), 1.0
+            if not env.grasped(ep.object_name):
+                self.phase = "approach"  # missed or dropped: try again
+                gripper = -1.0
+            elif eef[2] > CARRY_Z - 0.02:
+                self.phase = "carry"
+        if self.phase == "carry":
+            goal, gripper = np.array([tgt[0], tgt[1], CARRY_Z]), 1.0
+            if not env.grasped(ep.object_name):
+                self.phase, gripper = "approach", -1.0
+            elif self._reached(goal, eef, xy_only=True, tol=0.01):
+                self.phase = "lower"
+        if self.phase == "lower":
+            goal, gripper = np.array([tgt[0], tgt[1], place_z]), 1.0
+            if not env.grasped(ep.object_name):
+                self.phase, gripper = "approach", -1.0
+            elif self._reached(goal, eef, tol=0.012):
+                self.phase, self._timer = "release", 0
+        if self.phase == "release":
+            goal, gripper = np.array([tgt[0], tgt[1], place_z]), -1.0
+            self._timer += 1
+            if self._timer >= cfg.open_steps:
+                self.phase = "retreat"
+        if self.phase == "retreat":
+            goal, gripper = np.array([eef[0], eef[1], CARRY_Z]), -1.0
+            if np.linalg.norm(obj[:2] - tgt[:2]) > 0.05 and eef[2] > APPROACH_Z:
+                self.phase = "approach"  # it fell off: start over
+
+        action = np.zeros(7)
+        action[:3] = np.clip((goal - eef) / POS_SCALE, -MAX_SPEED, MAX_SPEED)
+        action[3:6] = np.clip(quat_error(yaw_quat(yaw), env.eef_quat) / ROT_SCALE, -MAX_SPEED, MAX_SPEED)
+        action[6] = gripper
+        if cfg.noise > 0:
+            action[:3] += self.rng.normal(0.0, cfg.noise, 3)
+            action[3:6] += self.rng.normal(0.0, cfg.noise * 0.25, 3)  # yaw must still converge
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    def _reached(self, goal: np.ndarray, eef: np.ndarray, xy_only: bool = False, tol: float | None = None) -> bool:
+        tol = tol if tol is not None else self.config.pos_tol
+        err = (goal - eef)[:2] if xy_only else goal - eef
+        return bool(np.linalg.norm(err) < tol)
+
+    def _yaw_ok(self, yaw: float) -> bool:
+        return abs(quat_yaw(yaw_quat(yaw - quat_yaw(self.env.eef_quat)))) < self.config.yaw_tol
+
+
+def run_expert(env: TabletopEnv, seed: int, config: ExpertConfig | None = None) -> tuple[bool, int]:
+    """One expert episode; returns (success, steps)."""
+    env.reset(seed=seed)
+    expert = ScriptedExpert(env, config, np.random.default_rng(seed))
+    while True:
+        _, _, terminated, truncated, info = env.step(expert.act())
+        if terminated or truncated:
+            return bool(info["success"]), env.steps
