@@ -4,9 +4,10 @@ Frame layout (little-endian)::
 
     b"SVLA" | u8 frame version | 3 reserved | u32 header length | msgpack header | pad | array bytes...
 
-Arrays in the header are msgpack ext type 1 holding ``[dtype, shape, offset]``; ``offset`` counts
-from the first 64-byte-aligned position after the header, so decoding wraps the received buffer with ``np.frombuffer`` instead of copying.
-Only whitelisted plain dtypes are accepted; sizes are bounded before any allocation. No pickle.
+Arrays in the header are msgpack ext type 1 holding ``[dtype, shape, offset]``; ``offset``
+counts from the first 64-byte-aligned position after the header, so decoding wraps the received
+buffer with ``np.frombuffer`` instead of copying. Only whitelisted plain dtypes are accepted; sizes
+are bounded before any allocation. No pickle.
 """
 
 from __future__ import annotations

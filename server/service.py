@@ -1,9 +1,10 @@
 """The planner service: `plan`/`info` queryables, a cancel subscriber, a liveliness token, one worker.
 
 Zenoh callbacks only hand each query or sample to an inbox; a receiver thread decodes and
-validates each one and answers bad ones at once with a typed `ErrorReply`, so garbage never waits behind the model. Valid
-requests go into a bounded queue; a single worker thread gathers what is queued (up to `max_batch`,
-waiting at most `max_wait_ms`) into one forward pass. No Zenoh callback ever runs the model.
+validates each one and answers bad ones at once with a typed `ErrorReply`, so garbage never waits
+behind the model. Valid requests go into a bounded queue; a single worker thread gathers what is
+queued (up to `max_batch`, waiting at most `max_wait_ms`) into one forward pass. No Zenoh callback
+ever runs the model.
 """
 
 from __future__ import annotations

@@ -1,0 +1,222 @@
+"""Planner service in-process on real Zenoh loopback: bad input gets typed errors, good input still works."""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+from collections.abc import Iterator
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+import zenoh
+
+from svvla.protocol import (
+    Cancel,
+    ErrorCode,
+    ErrorReply,
+    Observation,
+    Plan,
+    PlanRequest,
+    ServerInfo,
+    decode,
+    encode,
+    keys,
+)
+from svvla.protocol.codec import ARRAY_EXT
+from svvla.protocol.session import SessionConfig
+from svvla.server.oft import OFTConfig, OFTModel, OFTPlanner
+from svvla.server.service import PlannerService, ServiceConfig
+
+TINY = OFTConfig(image_size=32, grid=2, stem_channels=(8,), width=32, depth=2, heads=2, chunk_size=8, num_queries=4)
+
+
+@pytest.fixture
+def service(endpoint: str) -> Iterator[tuple[PlannerService, zenoh.Session]]:
+    planner = OFTPlanner.fresh(TINY, seed=3)
+    svc = PlannerService(planner, ServiceConfig(server_id="svc", session=SessionConfig(listen=(endpoint,))))
+    svc.start()
+    querier = SessionConfig(connect=(endpoint,)).open()
+    yield svc, querier
+    querier.close()
+    svc.stop()
+
+
+def good_observation(rng: np.random.Generator) -> Observation:
+    return Observation(
+        images={cam: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for cam in ("agentview", "wrist")},
+        proprio=rng.standard_normal(8).astype(np.float32), instruction="put the red cube on the white plate")
+
+
+def ask(session: zenoh.Session, payload: bytes, key: str = keys.plan_key("oft", "svc")) -> object:
+    replies = list(session.get(key, payload=payload, timeout=5.0))
+    assert len(replies) == 1, "every request gets exactly one reply"
+    reply = replies[0]
+    return decode(reply.ok.payload.to_bytes() if reply.ok is not None else reply.err.payload.to_bytes())
+
+
+def _frame_with_header(header_obj: dict) -> bytes:
+    body = msgpack.packb(header_obj, use_bin_type=True)
+    return struct.pack("<4sB3xI", b"SVLA", 1, len(body)) + body
+
+
+def bad_requests(rng: np.random.Generator) -> list[tuple[str, bytes, ErrorCode]]:
+    obs = good_observation(rng)
+    float_images = obs.model_copy(update={"images": {k: v.astype(np.float32) for k, v in obs.images.items()}})
+    small = obs.model_copy(update={"images": {k: v[:16] for k, v in obs.images.items()}})
+    proprio64 = obs.model_copy(update={"proprio": np.zeros(9, np.float32)})
+    nan_proprio = obs.model_copy(update={"proprio": np.full(8, np.nan, np.float32)})
+    good = encode(PlanRequest(request_id="g", observation=obs))
+    header = decode_header(good)
+    oversized = dict(header)
+    oversized["observation"] = dict(header["observation"])
+    oversized["observation"]["proprio"] = msgpack.ExtType(ARRAY_EXT, msgpack.packb(["<f4", [1 << 24], 0]))
+    missing = {k: v for k, v in header.items() if k != "observation"}
+    return [
+        ("wrong dtype", encode(PlanRequest(request_id="a", observation=float_images)), ErrorCode.BAD_OBSERVATION),
+        ("wrong shape", encode(PlanRequest(request_id="b", observation=small)), ErrorCode.BAD_OBSERVATION),
+        ("wrong proprio", encode(PlanRequest(request_id="c", observation=proprio64)), ErrorCode.BAD_OBSERVATION),
+        ("nan proprio", encode(PlanRequest(request_id="d", observation=nan_proprio)), ErrorCode.BAD_OBSERVATION),
+        ("oversized array", _frame_with_header(oversized), ErrorCode.BAD_ARRAY),
+        ("missing field", _frame_with_header(missing), ErrorCode.INVALID_MESSAGE),
+        ("wrong version", _frame_with_header({**missing, "protocol_version": 7}), ErrorCode.UNSUPPORTED_VERSION),
+        ("random bytes", rng.bytes(300), ErrorCode.BAD_FRAME),
+        ("truncated msgpack", good[:40], ErrorCode.BAD_FRAME),
+        ("empty", b"", ErrorCode.BAD_FRAME),
+        ("wrong kind", encode(Cancel(request_id="e")), ErrorCode.UNSUPPORTED_KIND),
+    ]
+
+
+def decode_header(frame: bytes) -> dict:
+    """The header with array descriptors kept as ext objects (to rebuild frames by hand)."""
+    (length,) = struct.unpack_from("<I", frame, 8)
+    return msgpack.unpackb(frame[12 : 12 + length], raw=False)
+
+
+def test_bad_input_gets_typed_errors_and_the_server_keeps_serving(service) -> None:
+    svc, session = service
+    rng = np.random.default_rng(0)
+    for name, payload, code in bad_requests(rng):
+        reply = ask(session, payload)
+        assert isinstance(reply, ErrorReply), name
+        assert reply.code == code, f"{name}: {reply.code} {reply.message}"
+        assert reply.message
+    obs = good_observation(rng)
+    plan = ask(session, encode(PlanRequest(request_id="ok-1", observation=obs)))
+    assert isinstance(plan, Plan)
+    expected = svc.planner.plan([obs])
+    np.testing.assert_allclose(plan.actions, expected.actions[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(plan.context, expected.contexts[0], rtol=1e-5, atol=1e-6)
+    assert plan.request_id == "ok-1" and plan.server_id == "svc"
+    assert plan.server_timing.inference_ms > 0
+    assert sum(svc.stats.errors.values()) == len(bad_requests(rng))
+    assert svc.stats.served == 1
+
+
+def test_info_reports_model_shapes_and_bounds(service) -> None:
+    _, session = service
+    info = ask(session, b"", key=keys.info_key("oft", "svc"))
+    assert isinstance(info, ServerInfo)
+    assert (info.chunk_size, info.action_dim, info.context_dim) == (8, 7, 32)
+    assert info.image_shapes == {"agentview": (32, 32, 3), "wrist": (32, 32, 3)}
+    assert info.action_low == [-1.0] * 7 and info.action_high == [1.0] * 7
+    assert info.trained is False
+
+
+class GatedPlanner(OFTPlanner):
+    """The real planner, but each batch waits for the test to open the gate."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.gate = threading.Event()
+        self.entered = threading.Event()
+        self.batches: list[list[str]] = []
+
+    def plan(self, observations):
+        self.entered.set()
+        assert self.gate.wait(10), "test never opened the gate"
+        self.batches.append([o.instruction for o in observations])
+        return super().plan(observations)
+
+
+def test_expired_and_cancelled_requests_are_not_computed(endpoint: str) -> None:
+    torch.manual_seed(0)
+    planner = GatedPlanner(OFTModel(TINY))
+    planner.gate.set()  # let the warm-up pass
+    svc = PlannerService(planner, ServiceConfig(server_id="svc", session=SessionConfig(listen=(endpoint,)),
+                                                max_batch=1))
+    svc.start()
+    planner.gate.clear()
+    planner.entered.clear()
+    planner.batches.clear()
+    session = SessionConfig(connect=(endpoint,)).open()
+    rng = np.random.default_rng(1)
+    key = keys.plan_key("oft", "svc")
+
+    def request(rid: str, instruction: str, timeout_ms: float | None = None):
+        obs = good_observation(rng).model_copy(update={"instruction": instruction})
+        return session.get(key, timeout=10.0, payload=encode(PlanRequest(request_id=rid, observation=obs,
+                                                                         timeout_ms=timeout_ms)))
+
+    try:
+        busy = request("busy", "first")
+        assert planner.entered.wait(5)  # the worker is inside plan(); what follows must queue
+        late = request("late", "expired", timeout_ms=1.0)
+        gone = request("gone", "cancelled")
+        session.put(keys.cancel_key("oft", "svc"), encode(Cancel(request_id="gone")))
+        kept = request("kept", "kept")
+        deadline = time.monotonic() + 5
+        while svc._queue.qsize() < 3 or "gone" not in svc._cancelled:  # noqa: SLF001
+            assert time.monotonic() < deadline, "requests never reached the queue"
+            time.sleep(0.005)
+        planner.gate.set()
+        results = {}
+        for name, handler in (("busy", busy), ("late", late), ("gone", gone), ("kept", kept)):
+            (reply,) = list(handler)
+            results[name] = decode(reply.ok.payload.to_bytes() if reply.ok else reply.err.payload.to_bytes())
+        assert isinstance(results["busy"], Plan) and isinstance(results["kept"], Plan)
+        assert results["late"].code == ErrorCode.DEADLINE_EXCEEDED
+        assert results["gone"].code == ErrorCode.CANCELLED
+        assert planner.batches == [["first"], ["kept"]]  # the dropped ones never reached the model
+    finally:
+        planner.gate.set()
+        session.close()
+        svc.stop()
+
+
+def test_full_queue_answers_overloaded(endpoint: str) -> None:
+    torch.manual_seed(0)
+    planner = GatedPlanner(OFTModel(TINY))
+    planner.gate.set()
+    svc = PlannerService(planner, ServiceConfig(server_id="svc", session=SessionConfig(listen=(endpoint,)),
+                                                max_queue=2, max_batch=1))
+    svc.start()
+    planner.gate.clear()
+    planner.entered.clear()
+    session = SessionConfig(connect=(endpoint,)).open()
+    rng = np.random.default_rng(2)
+    try:
+        handlers = [session.get(keys.plan_key("oft", "svc"), timeout=10.0,
+                                payload=encode(PlanRequest(request_id=f"q{i}", observation=good_observation(rng))))
+                    for i in range(1)]
+        assert planner.entered.wait(5)
+        handlers += [session.get(keys.plan_key("oft", "svc"), timeout=10.0,
+                                 payload=encode(PlanRequest(request_id=f"q{i}", observation=good_observation(rng))))
+                     for i in range(1, 5)]
+        deadline = time.monotonic() + 5
+        while svc.stats.errors.get("overloaded", 0) < 2:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        planner.gate.set()
+        kinds = []
+        for h in handlers:
+            (reply,) = list(h)
+            msg = decode(reply.ok.payload.to_bytes() if reply.ok else reply.err.payload.to_bytes())
+            kinds.append(msg.kind if isinstance(msg, Plan) else msg.code.value)
+        assert kinds.count("plan") == 3 and kinds.count("overloaded") == 2
+    finally:
+        planner.gate.set()
+        session.close()
+        svc.stop()

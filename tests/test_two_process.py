@@ -1,0 +1,114 @@
+"""The real `svvla-planner-server` in its own process and the real client in the test, on loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from svvla.client import PlannerClient, PlannerTimeout, PlannerUnavailable
+from svvla.client.errors import PlannerCancelled, PlannerError
+from svvla.protocol import ErrorCode
+
+from .conftest import start_server
+
+
+def observation(seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    return {
+        "images": {cam: rng.integers(0, 256, (128, 128, 3), dtype=np.uint8) for cam in ("agentview", "wrist")},
+        "proprio": rng.standard_normal(8).astype(np.float32),
+        "instruction": "put the red cube on the white plate",
+    }
+
+
+def test_plan_timeout_unavailable_and_liveliness(server_process) -> None:
+    proc, endpoint, sid = server_process
+    with PlannerClient(connect=[endpoint], timeout=10.0) as client:
+        assert client.wait_for_server(timeout=90.0) == sid
+        info = client.info()
+        assert info.server_id == sid and info.model == "oft"
+        assert info.chunk_size == 64 and info.action_dim == 7 and not info.trained
+
+        plan = client.plan(observation())
+        assert plan.actions.shape == (64, 7) and plan.actions.dtype == np.float32
+        assert np.all(np.isfinite(plan.actions)) and np.all(np.isfinite(plan.context))
+        assert plan.context.shape == (info.context_dim,)
+        assert np.all(plan.actions >= np.array(info.action_low)) and np.all(plan.actions <= np.array(info.action_high))
+        assert plan.server_timing.inference_ms > 0 and plan.rtt_ms > plan.server_timing.inference_ms
+
+        # the same observation gives the same plan: the server really computed it from the input
+        again = client.plan(observation())
+        np.testing.assert_array_equal(again.actions, plan.actions)
+        other = client.plan(observation(seed=5))
+        assert not np.array_equal(other.actions, plan.actions)
+
+        futures = [client.plan_async(observation(i)) for i in range(3)]
+        results = [f.result(timeout=30) for f in futures]
+        assert [r.request_id for r in results] == [f.request_id for f in futures]
+        assert all(r.actions.shape == (64, 7) for r in results)
+
+        bad = observation()
+        bad["images"]["wrist"] = bad["images"]["wrist"][:64]
+        with pytest.raises(PlannerError) as err:
+            client.plan(bad)
+        assert err.value.code == ErrorCode.BAD_OBSERVATION
+
+        os.kill(proc.pid, signal.SIGSTOP)
+        try:
+            start = time.perf_counter()
+            with pytest.raises(PlannerTimeout):
+                client.plan(observation(), timeout=0.5)
+            assert 0.45 < time.perf_counter() - start < 3.0
+            assert sid in client.servers()  # a hung server keeps its token until the lease runs out
+        finally:
+            os.kill(proc.pid, signal.SIGKILL)
+            os.kill(proc.pid, signal.SIGCONT)
+        proc.wait(timeout=10)
+        assert client.wait_for_loss(sid, timeout=10.0), "liveliness token did not go away"
+        assert client.servers() == []
+        start = time.perf_counter()
+        with pytest.raises(PlannerUnavailable):
+            client.plan(observation(), timeout=2.0)
+        assert time.perf_counter() - start < 1.5  # nobody there: fails at once, not at the timeout
+
+
+def test_cancel_ends_the_wait(server_process) -> None:
+    proc, endpoint, sid = server_process
+    with PlannerClient(connect=[endpoint], timeout=10.0) as client:
+        client.wait_for_server(timeout=90.0)
+        client.info()
+        os.kill(proc.pid, signal.SIGSTOP)  # nothing will answer; only cancel can end the wait early
+        try:
+            future = client.plan_async(observation(), timeout=8.0)
+            deadline = time.monotonic() + 5
+            while not client.cancel(future):
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
+            start = time.perf_counter()
+            with pytest.raises(PlannerCancelled):
+                future.result(timeout=5)
+            assert time.perf_counter() - start < 1.0
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+
+
+def test_sigterm_withdraws_the_token_and_exits_cleanly(endpoint: str) -> None:
+    proc = start_server(endpoint, "srv-term")
+    try:
+        with PlannerClient(connect=[endpoint], timeout=10.0) as client:
+            client.wait_for_server(timeout=90.0)
+            client.plan(observation())
+            proc.send_signal(signal.SIGTERM)
+            assert client.wait_for_loss("srv-term", timeout=10.0)
+            out, _ = proc.communicate(timeout=20)
+        assert proc.returncode == 0
+        text = out.decode()
+        assert "ready on " + endpoint in text and "UNTRAINED" in text
+        assert "stopped: served 1" in text
+    finally:
+        if proc.poll() is None:
+            proc.kill()
