@@ -47,6 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--plan-timeout", type=float, default=5.0, help="seconds to wait for one chunk")
     p.add_argument("--server-id", default=None, help="use this planner server only")
+    p.add_argument(
+        "--wait-for-planner",
+        type=float,
+        default=15.0,
+        metavar="SECONDS",
+        help="how long to wait for a planner given by --connect/--config",
+    )
     p.add_argument("--report", type=Path, default=None, help="write a JSON report here")
     p.add_argument("--video", type=Path, default=None, help="write an agentview video of all episodes here")
     p.add_argument("--events", action="store_true", help="print every runtime event as a JSON line")
@@ -63,7 +70,7 @@ def _connect(args: argparse.Namespace) -> tuple[PlannerClient, LocalPlanner | No
             session=session_config_from_args(args), server_id=args.server_id, timeout=args.plan_timeout
         )
         try:
-            client.wait_for_server(timeout=15.0)
+            client.wait_for_server(timeout=args.wait_for_planner)
         except PlannerUnavailable as exc:
             client.close()
             raise SystemExit(f"svvla-edge: {exc} at {', '.join(args.connect) or args.config}") from None

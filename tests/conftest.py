@@ -11,7 +11,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from svvla.client.local_planner import free_tcp_port  # noqa: E402
+from svvla.client.local_planner import free_tcp_port
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -31,9 +31,22 @@ def endpoint() -> str:
 def start_server(endpoint: str, server_id: str, *extra: str) -> subprocess.Popen[bytes]:
     """The real `svvla-planner-server` entry point in its own process."""
     return subprocess.Popen(
-        [sys.executable, "-m", "svvla.server.cli", "--listen", endpoint, "--server-id", server_id,
-         "--threads", "1", "--log-level", "WARNING", *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        [
+            sys.executable,
+            "-m",
+            "svvla.server.cli",
+            "--listen",
+            endpoint,
+            "--server-id",
+            server_id,
+            "--threads",
+            "1",
+            "--log-level",
+            "WARNING",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
     )
 
 

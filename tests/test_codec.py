@@ -10,7 +10,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-
 from svvla.protocol import (
     Cancel,
     ErrorCode,
@@ -35,27 +34,43 @@ vectors = hnp.arrays(np.float32, st.integers(1, 16), elements=floats)
 @st.composite
 def observations(draw: st.DrawFn) -> Observation:
     keys = draw(st.lists(ids, min_size=1, max_size=3, unique=True))
-    return Observation(images={k: draw(images) for k in keys}, proprio=draw(vectors),
-                       instruction=draw(st.text(max_size=50)))
+    return Observation(
+        images={k: draw(images) for k in keys}, proprio=draw(vectors), instruction=draw(st.text(max_size=50))
+    )
 
 
-timings = st.builds(ServerTiming, queue_ms=st.floats(0, 1e4), inference_ms=st.floats(0, 1e4),
-                    batch_size=st.integers(1, 64))
+timings = st.builds(
+    ServerTiming, queue_ms=st.floats(0, 1e4), inference_ms=st.floats(0, 1e4), batch_size=st.integers(1, 64)
+)
 messages = st.one_of(
-    st.builds(PlanRequest, request_id=ids, observation=observations(),
-              timeout_ms=st.none() | st.floats(0.1, 1e5)),
-    st.builds(Plan, request_id=ids, server_id=ids, model=ids,
-              actions=hnp.arrays(np.float32, st.tuples(st.integers(1, 64), st.just(7)), elements=floats),
-              context=vectors, server_timing=timings),
-    st.builds(ServerInfo, model=ids, server_id=ids, chunk_size=st.integers(1, 128), action_dim=st.integers(1, 14),
-              proprio_dim=st.integers(1, 16), action_low=st.lists(floats, max_size=7),
-              action_high=st.lists(floats, max_size=7),
-              image_shapes=st.dictionaries(ids, st.tuples(st.integers(1, 512), st.integers(1, 512), st.just(3)),
-                                           max_size=3),
-              context_dim=st.integers(1, 1024), trained=st.booleans(), checkpoint=st.none() | st.text(max_size=30)),
+    st.builds(PlanRequest, request_id=ids, observation=observations(), timeout_ms=st.none() | st.floats(0.1, 1e5)),
+    st.builds(
+        Plan,
+        request_id=ids,
+        server_id=ids,
+        model=ids,
+        actions=hnp.arrays(np.float32, st.tuples(st.integers(1, 64), st.just(7)), elements=floats),
+        context=vectors,
+        server_timing=timings,
+    ),
+    st.builds(
+        ServerInfo,
+        model=ids,
+        server_id=ids,
+        chunk_size=st.integers(1, 128),
+        action_dim=st.integers(1, 14),
+        proprio_dim=st.integers(1, 16),
+        action_low=st.lists(floats, max_size=7),
+        action_high=st.lists(floats, max_size=7),
+        image_shapes=st.dictionaries(ids, st.tuples(st.integers(1, 512), st.integers(1, 512), st.just(3)), max_size=3),
+        context_dim=st.integers(1, 1024),
+        trained=st.booleans(),
+        checkpoint=st.none() | st.text(max_size=30),
+    ),
     st.builds(Cancel, request_id=ids),
-    st.builds(ErrorReply, code=st.sampled_from(list(ErrorCode)), message=st.text(max_size=100),
-              request_id=st.none() | ids),
+    st.builds(
+        ErrorReply, code=st.sampled_from(list(ErrorCode)), message=st.text(max_size=100), request_id=st.none() | ids
+    ),
 )
 
 
@@ -78,8 +93,11 @@ def test_every_message_round_trips(message) -> None:
 
 
 def _request() -> PlanRequest:
-    obs = Observation(images={"agentview": np.arange(128 * 128 * 3, dtype=np.uint32).astype(np.uint8).reshape(128, 128, 3)},
-                      proprio=np.linspace(0, 1, 8, dtype=np.float32), instruction="pick")
+    obs = Observation(
+        images={"agentview": np.arange(128 * 128 * 3, dtype=np.uint32).astype(np.uint8).reshape(128, 128, 3)},
+        proprio=np.linspace(0, 1, 8, dtype=np.float32),
+        instruction="pick",
+    )
     return PlanRequest(request_id="r1", observation=obs)
 
 
@@ -98,8 +116,14 @@ def test_decode_is_zero_copy_and_read_only() -> None:
 
 def test_big_endian_and_non_contiguous_arrays_are_normalised() -> None:
     actions = np.arange(64 * 7, dtype=">f4").reshape(7, 64).T  # big-endian and transposed
-    plan = Plan(request_id="p", server_id="s", model="m", actions=actions, context=np.ones(4, np.float32),
-                server_timing=ServerTiming(queue_ms=0, inference_ms=1))
+    plan = Plan(
+        request_id="p",
+        server_id="s",
+        model="m",
+        actions=actions,
+        context=np.ones(4, np.float32),
+        server_timing=ServerTiming(queue_ms=0, inference_ms=1),
+    )
     out = decode(encode(plan))
     assert out.actions.dtype == np.dtype("<f4")
     np.testing.assert_array_equal(out.actions, actions.astype(np.float32))
@@ -165,8 +189,16 @@ def test_mutated_frames_fail_typed_or_decode(data: st.DataObject) -> None:
 
 def test_encode_refuses_object_arrays() -> None:
     with pytest.raises(ProtocolError) as info:
-        encode(Plan(request_id="p", server_id="s", model="m", actions=np.array([object()]),
-                    context=np.ones(1, np.float32), server_timing=ServerTiming(queue_ms=0, inference_ms=0)))
+        encode(
+            Plan(
+                request_id="p",
+                server_id="s",
+                model="m",
+                actions=np.array([object()]),
+                context=np.ones(1, np.float32),
+                server_timing=ServerTiming(queue_ms=0, inference_ms=0),
+            )
+        )
     assert info.value.code == ErrorCode.BAD_ARRAY
 
 

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-
 from svvla.protocol import (
     Cancel,
     ErrorCode,
@@ -47,7 +46,9 @@ def service(endpoint: str) -> Iterator[tuple[PlannerService, zenoh.Session]]:
 def good_observation(rng: np.random.Generator) -> Observation:
     return Observation(
         images={cam: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for cam in ("agentview", "wrist")},
-        proprio=rng.standard_normal(8).astype(np.float32), instruction="put the red cube on the white plate")
+        proprio=rng.standard_normal(8).astype(np.float32),
+        instruction="put the red cube on the white plate",
+    )
 
 
 def ask(session: zenoh.Session, payload: bytes, key: str = keys.plan_key("oft", "svc")) -> object:
@@ -145,8 +146,9 @@ def test_expired_and_cancelled_requests_are_not_computed(endpoint: str) -> None:
     torch.manual_seed(0)
     planner = GatedPlanner(OFTModel(TINY))
     planner.gate.set()  # let the warm-up pass
-    svc = PlannerService(planner, ServiceConfig(server_id="svc", session=SessionConfig(listen=(endpoint,)),
-                                                max_batch=1))
+    svc = PlannerService(
+        planner, ServiceConfig(server_id="svc", session=SessionConfig(listen=(endpoint,)), max_batch=1)
+    )
     svc.start()
     planner.gate.clear()
     planner.entered.clear()
@@ -157,8 +159,9 @@ def test_expired_and_cancelled_requests_are_not_computed(endpoint: str) -> None:
 
     def request(rid: str, instruction: str, timeout_ms: float | None = None):
         obs = good_observation(rng).model_copy(update={"instruction": instruction})
-        return session.get(key, timeout=10.0, payload=encode(PlanRequest(request_id=rid, observation=obs,
-                                                                         timeout_ms=timeout_ms)))
+        return session.get(
+            key, timeout=10.0, payload=encode(PlanRequest(request_id=rid, observation=obs, timeout_ms=timeout_ms))
+        )
 
     try:
         busy = request("busy", "first")
@@ -168,7 +171,7 @@ def test_expired_and_cancelled_requests_are_not_computed(endpoint: str) -> None:
         session.put(keys.cancel_key("oft", "svc"), encode(Cancel(request_id="gone")))
         kept = request("kept", "kept")
         deadline = time.monotonic() + 5
-        while svc._queue.qsize() < 3 or "gone" not in svc._cancelled:  # noqa: SLF001
+        while svc._queue.qsize() < 3 or "gone" not in svc._cancelled:
             assert time.monotonic() < deadline, "requests never reached the queue"
             time.sleep(0.005)
         planner.gate.set()
@@ -190,21 +193,32 @@ def test_full_queue_answers_overloaded(endpoint: str) -> None:
     torch.manual_seed(0)
     planner = GatedPlanner(OFTModel(TINY))
     planner.gate.set()
-    svc = PlannerService(planner, ServiceConfig(server_id="svc", session=SessionConfig(listen=(endpoint,)),
-                                                max_queue=2, max_batch=1))
+    svc = PlannerService(
+        planner, ServiceConfig(server_id="svc", session=SessionConfig(listen=(endpoint,)), max_queue=2, max_batch=1)
+    )
     svc.start()
     planner.gate.clear()
     planner.entered.clear()
     session = SessionConfig(connect=(endpoint,)).open()
     rng = np.random.default_rng(2)
     try:
-        handlers = [session.get(keys.plan_key("oft", "svc"), timeout=10.0,
-                                payload=encode(PlanRequest(request_id=f"q{i}", observation=good_observation(rng))))
-                    for i in range(1)]
+        handlers = [
+            session.get(
+                keys.plan_key("oft", "svc"),
+                timeout=10.0,
+                payload=encode(PlanRequest(request_id=f"q{i}", observation=good_observation(rng))),
+            )
+            for i in range(1)
+        ]
         assert planner.entered.wait(5)
-        handlers += [session.get(keys.plan_key("oft", "svc"), timeout=10.0,
-                                 payload=encode(PlanRequest(request_id=f"q{i}", observation=good_observation(rng))))
-                     for i in range(1, 5)]
+        handlers += [
+            session.get(
+                keys.plan_key("oft", "svc"),
+                timeout=10.0,
+                payload=encode(PlanRequest(request_id=f"q{i}", observation=good_observation(rng))),
+            )
+            for i in range(1, 5)
+        ]
         deadline = time.monotonic() + 5
         while svc.stats.errors.get("overloaded", 0) < 2:
             assert time.monotonic() < deadline

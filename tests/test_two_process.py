@@ -8,7 +8,6 @@ import time
 
 import numpy as np
 import pytest
-
 from svvla.client import PlannerClient, PlannerTimeout, PlannerUnavailable
 from svvla.client.errors import PlannerCancelled, PlannerError
 from svvla.protocol import ErrorCode

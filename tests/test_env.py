@@ -1,0 +1,137 @@
+"""MuJoCo tabletop: action convention, cameras, proprio, seeded determinism, the expert."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from svvla.sim.env import POS_SCALE, ROT_SCALE, TabletopEnv
+from svvla.sim.expert import ExpertConfig, run_expert
+from svvla.sim.rotations import quat_error
+
+
+@pytest.fixture(scope="module")
+def env() -> Iterator[TabletopEnv]:
+    e = TabletopEnv()
+    yield e
+    e.close()
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_position_delta_moves_the_end_effector_by_its_scale(env: TabletopEnv, axis: int, sign: float) -> None:
+    env.reset(seed=3)
+    env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))  # settle
+    before = env.eef_pos
+    action = np.zeros(7)
+    action[axis], action[6] = 0.6 * sign, -1.0
+    env.step(action)
+    hold = np.array([0, 0, 0, 0, 0, 0, -1.0])
+    env.step(hold)
+    moved = env.eef_pos - before
+    expected = np.zeros(3)
+    expected[axis] = 0.6 * sign * POS_SCALE
+    np.testing.assert_allclose(moved, expected, atol=0.003)
+
+
+def test_rotation_delta_turns_the_gripper_by_its_scale(env: TabletopEnv) -> None:
+    env.reset(seed=4)
+    q0 = env.eef_quat
+    env.step(np.array([0, 0, 0, 0, 0, 0.8, -1.0]))
+    env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+    turned = quat_error(env.eef_quat, q0)
+    np.testing.assert_allclose(turned, [0, 0, 0.8 * ROT_SCALE], atol=0.02)
+
+
+def test_gripper_closes_on_plus_one_and_opens_on_minus_one(env: TabletopEnv) -> None:
+    env.reset(seed=5)
+    open_width = env.finger_opening()
+    for _ in range(5):
+        env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
+    closed = env.finger_opening()
+    for _ in range(5):
+        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+    assert closed < 0.01 < open_width - 0.05
+    assert env.finger_opening() > open_width - 0.005
+
+
+def test_observation_matches_its_space(env: TabletopEnv) -> None:
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    for cam in ("agentview", "wrist"):
+        img = obs["images"][cam]
+        assert img.shape == (128, 128, 3) and img.dtype == np.uint8
+        assert img.std() > 5  # a rendered scene, not a blank frame
+    assert not np.array_equal(obs["images"]["agentview"], obs["images"]["wrist"])
+    p = obs["proprio"]
+    assert p.shape == (8,) and p.dtype == np.float32
+    np.testing.assert_allclose(p[:3], env.eef_pos, atol=1e-6)
+    assert p[6] == pytest.approx(-p[7], abs=1e-3) and p[6] > 0.04  # fingers open, LIBERO sign convention
+    assert obs["instruction"] == info["instruction"] and obs["instruction"].startswith("put the ")
+
+
+def test_wrist_camera_sees_the_gripper_move_but_agentview_keeps_the_table(env: TabletopEnv) -> None:
+    obs0, _ = env.reset(seed=1)
+    for _ in range(4):
+        obs, *_ = env.step(np.array([0.0, 0.8, 0, 0, 0, 0, -1]))
+    wrist_change = np.abs(obs["images"]["wrist"].astype(int) - obs0["images"]["wrist"]).mean()
+    agent_change = np.abs(obs["images"]["agentview"].astype(int) - obs0["images"]["agentview"]).mean()
+    assert wrist_change > 3 * agent_change > 0
+
+
+def test_reset_is_deterministic_per_seed(env: TabletopEnv) -> None:
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (15, 7))
+
+    def roll(seed: int) -> tuple[str, np.ndarray, np.ndarray]:
+        obs, info = env.reset(seed=seed)
+        for a in actions:
+            obs, *_ = env.step(a)
+        return info["instruction"], obs["images"]["agentview"], obs["proprio"]
+
+    a, b, c = roll(11), roll(11), roll(12)
+    assert a[0] == b[0]
+    np.testing.assert_array_equal(a[1], b[1])
+    np.testing.assert_array_equal(a[2], b[2])
+    assert not np.array_equal(a[1], c[1])
+
+
+def test_instructions_cover_every_object_and_target() -> None:
+    env = TabletopEnv(render_images=False)
+    seen = {env.reset(seed=s)[1]["instruction"] for s in range(60)}
+    env.close()
+    assert len(seen) == 8  # 4 cubes x 2 plates
+
+
+def test_bad_actions_are_refused(env: TabletopEnv) -> None:
+    env.reset(seed=0)
+    with pytest.raises(ValueError):
+        env.step(np.array([np.nan] * 7))
+    with pytest.raises(ValueError):
+        env.step(np.zeros(6))
+
+
+def test_success_needs_the_named_object_on_the_named_target() -> None:
+    env = TabletopEnv(render_images=False)
+    env.reset(seed=2)
+    assert not env.success()
+    ep = env.episode
+    other = next(p.name for p in ep.placements if p.name.endswith("cube") and p.name != ep.object_name)
+    for name, expect in ((other, False), (ep.object_name, True)):
+        env.reset(seed=2)
+        adr = env.model.joint(f"{name}_joint").qposadr[0]
+        env.data.qpos[adr : adr + 3] = env.body_pos(ep.target_name) + np.array([0, 0, 0.03])
+        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        assert env.success() is expect, name
+    env.close()
+
+
+def test_expert_solves_at_least_95_percent_of_seeds() -> None:
+    env = TabletopEnv(render_images=False)
+    results = [run_expert(env, seed) for seed in range(100, 130)]
+    noisy = [run_expert(env, seed, ExpertConfig(noise=0.05)) for seed in range(200, 220)]
+    env.close()
+    assert sum(ok for ok, _ in results) / len(results) >= 0.95
+    assert sum(ok for ok, _ in noisy) / len(noisy) >= 0.9

@@ -1,0 +1,198 @@
+"""Edge runtime logic with scripted planner, verifier and environment (small subclasses of the real interfaces)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+from svvla.client.errors import PlannerTimeout
+from svvla.client.plan_source import PlanSource, ReceivedPlan
+from svvla.client.runtime import EdgeConfig, EdgeRuntime
+from svvla.client.verifier import Verifier
+from svvla.protocol import ServerInfo, ServerTiming
+
+K = 64
+
+
+def info(chunk: int = K) -> ServerInfo:
+    return ServerInfo(
+        model="oft",
+        server_id="fake",
+        chunk_size=chunk,
+        action_dim=7,
+        proprio_dim=8,
+        action_low=[-1.0] * 7,
+        action_high=[1.0] * 7,
+        image_shapes={"agentview": (4, 4, 3)},
+        context_dim=3,
+        trained=False,
+    )
+
+
+def code(call: int, index: int) -> float:
+    """Tag carried in action[0]: which plan call and which index of its chunk."""
+    return 0.001 * (call * 100 + index)
+
+
+class StepEnv(gym.Env):
+    """Writes the step number into the image and records every action it executes."""
+
+    def __init__(self, length: int) -> None:
+        self.length = length
+        self.executed: list[np.ndarray] = []
+        self.action_space = spaces.Box(-1, 1, (7,), np.float32)
+        self.t = 0
+
+    def _obs(self) -> dict[str, Any]:
+        img = np.zeros((4, 4, 3), np.uint8)
+        img[0, 0, 0] = self.t
+        return {"images": {"agentview": img}, "proprio": np.zeros(8, np.float32), "instruction": "go"}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self.t = 0
+        self.executed = []
+        return self._obs(), {"task": "scripted"}
+
+    def step(self, action):
+        self.executed.append(np.array(action))
+        self.t += 1
+        done = self.t >= self.length
+        return self._obs(), 0.0, False, done, {"success": False}
+
+
+class ScriptedPlanner(PlanSource):
+    """Chunks whose actions name their call and index; can fail on chosen calls."""
+
+    def __init__(self, fail_calls: tuple[int, ...] = ()) -> None:
+        self.calls = 0
+        self.attempts = 0
+        self.fail_calls = fail_calls
+        self.seen_steps: list[int] = []
+
+    def info(self) -> ServerInfo:
+        return info()
+
+    def plan(self, obs: Any, *, timeout: float | None = None) -> ReceivedPlan:
+        self.attempts += 1
+        if self.attempts in self.fail_calls:
+            raise PlannerTimeout("scripted timeout")
+        self.calls += 1
+        self.seen_steps.append(int(obs["images"]["agentview"][0, 0, 0]))
+        actions = np.zeros((K, 7), np.float32)
+        actions[:, 0] = [code(self.calls, i) for i in range(K)]
+        actions[:, 6] = 1.0 if self.calls % 2 else -1.0
+        return ReceivedPlan(
+            request_id=f"r{self.calls}",
+            server_id="fake",
+            actions=actions,
+            context=np.full(3, self.calls, np.float32),
+            server_timing=ServerTiming(queue_ms=0.5, inference_ms=2.0),
+            rtt_ms=3.0,
+        )
+
+
+class ScriptedVerifier(Verifier):
+    """Agrees with the plan except at chosen steps, where it disagrees by far more than tau."""
+
+    def __init__(self, deviate_at: set[int]) -> None:
+        self.deviate_at = deviate_at
+        self.steps: list[int] = []
+        self.contexts: list[float] = []
+
+    def reference_action(self, image: np.ndarray, context: np.ndarray) -> np.ndarray:
+        t = int(image[0, 0, 0])
+        self.steps.append(t)
+        self.contexts.append(float(context[0]))
+        ref = np.zeros(7)
+        if t in self.deviate_at:
+            ref[:6] = 0.9  # E = (6 * 0.9 + |gripper diff|) / 14 > 0.38
+        return ref
+
+
+def tags(env: StepEnv) -> list[tuple[int, int]]:
+    return [divmod(round(a[0] * 1000), 100) for a in env.executed]
+
+
+def test_sv_accepts_then_replans_and_executes_the_new_chunk_first_action() -> None:
+    env = StepEnv(length=20)
+    planner = ScriptedPlanner()
+    verifier = ScriptedVerifier(deviate_at={5, 9})
+    # gripper of calls 1,3 is +1 and of 2 is -1: the verifier's reference gripper is 0, so E stays below tau
+    rt = EdgeRuntime(env, planner, verifier, EdgeConfig(policy="sv", tau=0.3))
+    stats = rt.run_episode(seed=0)
+    expected = [(1, i) for i in range(5)] + [(2, i) for i in range(4)] + [(3, i) for i in range(11)]
+    assert tags(env) == expected
+    assert planner.seen_steps == [0, 5, 9]  # replans use the observation at the deviating step
+    assert verifier.steps == list(range(1, 20))  # every step after the first, deviating ones included
+    assert stats.planner_calls == 3 and stats.replans == 2 and stats.verifier_calls == 19
+    assert verifier.contexts == [1.0] * 5 + [2.0] * 4 + [3.0] * 10  # F0 of the chunk being checked
+    kinds = [(e["kind"], e["step"]) for e in rt.events if e["kind"] != "step_accepted"]
+    assert kinds == [
+        ("chunk_received", 0),
+        ("deviation_replan", 5),
+        ("chunk_received", 5),
+        ("deviation_replan", 9),
+        ("chunk_received", 9),
+        ("episode_end", 20),
+    ]
+    accepted = [e for e in rt.events if e["kind"] == "step_accepted"]
+    assert [e["step"] for e in accepted] == [1, 2, 3, 4, 6, 7, 8] + list(range(10, 20))
+    assert all(e["deviation"] <= 0.3 for e in accepted)
+    assert stats.planner_ms == pytest.approx(3 * 2.5) and stats.transport_ms == pytest.approx(3 * 0.5)
+
+
+def test_sv_replans_when_the_chunk_runs_out_without_asking_the_verifier() -> None:
+    env = StepEnv(length=10)
+    planner = ScriptedPlanner()
+    verifier = ScriptedVerifier(deviate_at=set())
+    stats = EdgeRuntime(env, planner, verifier, EdgeConfig(policy="sv", tau=0.3, chunk=4)).run_episode(0)
+    assert tags(env) == [(1, 0), (1, 1), (1, 2), (1, 3), (2, 0), (2, 1), (2, 2), (2, 3), (3, 0), (3, 1)]
+    assert verifier.steps == [1, 2, 3, 5, 6, 7, 9]
+    assert stats.planner_calls == 3 and stats.replans == 0
+
+
+@pytest.mark.parametrize(("horizon", "length", "calls"), [(8, 130, 17), (64, 130, 3), (8, 64, 8), (64, 64, 1)])
+def test_open_loop_calls_the_planner_once_per_horizon(horizon: int, length: int, calls: int) -> None:
+    env = StepEnv(length=length)
+    planner = ScriptedPlanner()
+    stats = EdgeRuntime(env, planner, None, EdgeConfig(policy="open-loop", execute_horizon=horizon)).run_episode(0)
+    assert stats.planner_calls == calls and stats.verifier_calls == 0
+    assert planner.seen_steps == list(range(0, length, horizon))
+    assert tags(env) == [(t // horizon + 1, t % horizon) for t in range(length)]
+
+
+def test_planner_fault_holds_still_keeping_the_gripper_then_resumes() -> None:
+    env = StepEnv(length=12)
+    planner = ScriptedPlanner(fail_calls=(2, 3))  # the replan at step 4 fails twice
+    verifier = ScriptedVerifier(deviate_at={4})
+    stats = EdgeRuntime(env, planner, verifier, EdgeConfig(policy="sv", tau=0.3)).run_episode(0)
+    executed = env.executed
+    assert tags(env)[:4] == [(1, 0), (1, 1), (1, 2), (1, 3)]
+    for hold in executed[4:6]:  # two hold steps: no motion, gripper as the last executed action (+1)
+        np.testing.assert_array_equal(hold, [0, 0, 0, 0, 0, 0, 1.0])
+    assert tags(env)[6:] == [(2, i) for i in range(6)]
+    assert planner.seen_steps == [0, 6]
+    assert stats.hold_steps == 2 and stats.faults == 2 and stats.planner_calls == 2
+
+
+def test_gives_up_after_too_many_faults_without_running_stale_actions() -> None:
+    env = StepEnv(length=50)
+    planner = ScriptedPlanner(fail_calls=tuple(range(2, 100)))
+    stats = EdgeRuntime(
+        env, planner, None, EdgeConfig(policy="open-loop", execute_horizon=8, max_consecutive_faults=5)
+    ).run_episode(0)
+    assert tags(env)[:8] == [(1, i) for i in range(8)]
+    assert all(a[0] == 0 for a in env.executed[8:])  # nothing past the chunk's end was executed
+    assert stats.aborted and stats.hold_steps == 5 and len(env.executed) == 12
+
+
+def test_config_is_validated() -> None:
+    with pytest.raises(ValueError):
+        EdgeConfig(tau=1.5)
+    with pytest.raises(ValueError):
+        EdgeConfig(execute_horizon=100)
+    with pytest.raises(ValueError, match="needs a verifier"):
+        EdgeRuntime(StepEnv(3), ScriptedPlanner(), None, EdgeConfig(policy="sv"))
