@@ -139,7 +139,7 @@ def test_sv_accepts_then_replans_and_executes_the_new_chunk_first_action() -> No
         ("episode_end", 20),
     ]
     accepted = [e for e in rt.events if e["kind"] == "step_accepted"]
-    assert [e["step"] for e in accepted] == [1, 2, 3, 4, 6, 7, 8] + list(range(10, 20))
+    assert [e["step"] for e in accepted] == [1, 2, 3, 4, 6, 7, 8, *list(range(10, 20))]
     assert all(e["deviation"] <= 0.3 for e in accepted)
     assert stats.planner_ms == pytest.approx(3 * 2.5) and stats.transport_ms == pytest.approx(3 * 0.5)
 

@@ -76,7 +76,7 @@ def test_plan_timeout_unavailable_and_liveliness(server_process) -> None:
 
 
 def test_cancel_ends_the_wait(server_process) -> None:
-    proc, endpoint, sid = server_process
+    proc, endpoint, _sid = server_process
     with PlannerClient(connect=[endpoint], timeout=10.0) as client:
         client.wait_for_server(timeout=90.0)
         client.info()
