@@ -29,7 +29,7 @@ class VerifierConfig(BaseModel):
     camera: str = "agentview"
     patch: int = Field(default=16, ge=2)
     dim: int = Field(default=128, ge=16)
-    depth: int = Field(default=3, ge=1)
+    depth: int = Field(default=2, ge=1)
     heads: int = Field(default=4, ge=1)
     mlp_ratio: float = 2.0
     context_dim: int = Field(default=128, ge=1)

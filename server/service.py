@@ -1,10 +1,10 @@
 """The planner service: `plan`/`info` queryables, a cancel subscriber, a liveliness token, one worker.
 
-Zenoh callbacks only hand each query or sample to an inbox; a receiver thread decodes and
-validates each one and answers bad ones at once with a typed `ErrorReply`, so garbage never waits
-behind the model. Valid requests go into a bounded queue; a single worker thread gathers what is
-queued (up to `max_batch`, waiting at most `max_wait_ms`) into one forward pass. No Zenoh callback
-ever runs the model.
+The `plan` callback only decodes and validates (bounded CPU work, no blocking, no Zenoh calls) and
+puts the request in a bounded queue; refusals, info queries and cancels go to a receiver thread,
+which answers bad requests at once with a typed `ErrorReply`, so garbage never waits behind the
+model. A single worker thread gathers what is queued (up to `max_batch`, waiting at most
+`max_wait_ms`) into one forward pass and replies. No Zenoh callback ever runs the model.
 """
 
 from __future__ import annotations
@@ -59,6 +59,14 @@ class _Pending:
     request: PlanRequest
     received: float
     deadline: float | None
+
+
+@dataclass
+class _Refusal:
+    query: zenoh.Query
+    code: ErrorCode
+    message: str
+    request_id: str | None
 
 
 @dataclass
@@ -127,7 +135,7 @@ class PlannerService:
         self._threads: list[threading.Thread] = []
         self._session: zenoh.Session | None = None
         # Zenoh callbacks only append here (never block, never call Zenoh); `_receive` does the rest.
-        self._inbox: queue.SimpleQueue[zenoh.Query | zenoh.Sample | None] = queue.SimpleQueue()
+        self._inbox: queue.SimpleQueue[tuple[float, zenoh.Query | zenoh.Sample | _Refusal] | None] = queue.SimpleQueue()
         self._entities: list = []
 
     @property
@@ -150,10 +158,14 @@ class PlannerService:
         session = self.config.session.open()
         self._session = session
         sid = self.config.server_id
+
+        def hand_off(item: zenoh.Query | zenoh.Sample) -> None:
+            self._inbox.put_nowait((time.perf_counter(), item))
+
         self._entities = [
-            session.declare_queryable(self.plan_key, self._inbox.put_nowait),
-            session.declare_queryable(keys.info_key(self.model, sid), self._inbox.put_nowait),
-            session.declare_subscriber(keys.cancel_key(self.model, sid), self._inbox.put_nowait),
+            session.declare_queryable(self.plan_key, self._admit),
+            session.declare_queryable(keys.info_key(self.model, sid), hand_off),
+            session.declare_subscriber(keys.cancel_key(self.model, sid), hand_off),
         ]
         for target, name in ((self._receive, "rx"), (self._work, "worker")):
             t = threading.Thread(target=target, name=f"svvla-{name}", daemon=True)
@@ -188,26 +200,14 @@ class PlannerService:
 
     # ---- receiver threads ------------------------------------------------------------------------
 
-    def _receive(self) -> None:
-        info_suffix = "/info"
-        while True:
-            item = self._inbox.get()
-            if item is None or self._stop.is_set():
-                if item is not None and isinstance(item, zenoh.Query):
-                    self._reply_error(item, ErrorCode.SHUTTING_DOWN, "server is stopping", None)
-                return
-            if isinstance(item, zenoh.Sample):
-                self._on_cancel(item)
-            elif str(item.key_expr).endswith(info_suffix):
-                with item:
-                    item.reply(keys.info_key(self.model, self.config.server_id), self._info_frame)
-            else:
-                self._on_plan(item)
-
-    def _on_plan(self, query: zenoh.Query) -> None:
+    def _admit(self, query: zenoh.Query) -> None:
+        """Zenoh callback for `plan`: decode, validate, enqueue. Bounded CPU work, never blocks, never
+        calls Zenoh; refusals are handed to the receiver thread to answer."""
         received = time.perf_counter()
         request_id = None
         try:
+            if self._stop.is_set():
+                raise ProtocolError(ErrorCode.SHUTTING_DOWN, "server is stopping")
             payload = query.payload
             if payload is None:
                 raise ProtocolError(ErrorCode.BAD_FRAME, "empty payload")
@@ -216,14 +216,32 @@ class PlannerService:
                 raise ProtocolError(ErrorCode.UNSUPPORTED_KIND, f"plan takes plan_request, not {message.kind}")
             request_id = message.request_id
             check_observation(message.observation, self.info)
+            deadline = received + message.timeout_ms / 1000.0 if message.timeout_ms else None
+            try:
+                self._queue.put_nowait(_Pending(query, message, received, deadline))
+            except queue.Full:
+                raise ProtocolError(ErrorCode.OVERLOADED, f"queue full ({self.config.max_queue} requests)") from None
         except ProtocolError as exc:
-            self._reply_error(query, exc.code, exc.message, request_id)
-            return
-        deadline = received + message.timeout_ms / 1000.0 if message.timeout_ms else None
-        try:
-            self._queue.put_nowait(_Pending(query, message, received, deadline))
-        except queue.Full:
-            self._reply_error(query, ErrorCode.OVERLOADED, f"queue full ({self.config.max_queue} requests)", request_id)
+            self._inbox.put_nowait((received, _Refusal(query, exc.code, exc.message, request_id)))
+        except Exception as exc:  # never let a bug escape into Zenoh's thread unanswered
+            log.exception("admitting a plan request failed")
+            self._inbox.put_nowait((received, _Refusal(query, ErrorCode.INTERNAL, str(exc), request_id)))
+
+    def _receive(self) -> None:
+        """Answer refusals, info queries and cancels handed over by the Zenoh callbacks."""
+        info_suffix = "/info"
+        while True:
+            entry = self._inbox.get()
+            if entry is None:
+                return
+            _, item = entry
+            if isinstance(item, _Refusal):
+                self._reply_error(item.query, item.code, item.message, item.request_id)
+            elif isinstance(item, zenoh.Sample):
+                self._on_cancel(item)
+            elif str(item.key_expr).endswith(info_suffix):
+                with item:
+                    item.reply(keys.info_key(self.model, self.config.server_id), self._info_frame)
 
     def _on_cancel(self, sample: zenoh.Sample) -> None:
         try:

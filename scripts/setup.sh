@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Create .venv (if missing) and install svvla into it with the given extras, e.g. `scripts/setup.sh test`.
+# torch is pinned first: this machine has the 2.13.0 CPU wheel locally; a bare `torch` would pull CUDA.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+extras="${1:-video}"
+if [ ! -x .venv/bin/python ]; then
+  python3 -m venv .venv
+fi
+.venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
+.venv/bin/python -m pip install -q "torch==2.13.0"
+.venv/bin/python -m pip install -q -e ".[${extras}]"
