@@ -36,7 +36,6 @@ def main() -> int:
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
-
     from svvla.client.verifier import TorchVerifier, VerifierConfig
     from svvla.protocol import Observation
     from svvla.server.oft import OFTPlanner

@@ -20,7 +20,6 @@ import threading
 import time
 
 import numpy as np
-
 from svvla.client import PlannerClient
 from svvla.client.local_planner import free_tcp_port
 from svvla.protocol import Observation, Plan, PlanRequest, ServerTiming, encode
@@ -200,7 +199,8 @@ def main() -> int:
         f"p50 {p(slow, 50):7.3f} ms   p99 {p(slow, 99):7.3f} ms  (wake-up cost of a long wait)"
     )
     print(
-        f"planner inference p50 {result['planner_inference_ms_p50']} ms; plan round trip p50 {result['plan_rtt_ms_p50']} ms"
+        f"planner inference p50 {result['planner_inference_ms_p50']} ms; "
+        f"plan round trip p50 {result['plan_rtt_ms_p50']} ms"
     )
     return 0
 
