@@ -163,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         except ImportError:
             print("svvla-edge: --video needs imageio and imageio-ffmpeg (pip install 'svvla[video]')", file=sys.stderr)
             return 2
+        args.video.parent.mkdir(parents=True, exist_ok=True)
         video = imageio.get_writer(str(args.video), fps=20, macro_block_size=1)
 
     import torch

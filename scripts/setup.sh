@@ -8,5 +8,5 @@ if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
-.venv/bin/python -m pip install -q "torch==2.13.0"
-.venv/bin/python -m pip install -q -e ".[${extras}]"
+.venv/bin/python -m pip install -qq "torch==2.13.0"
+.venv/bin/python -m pip install -qq -e ".[${extras}]"
