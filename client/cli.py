@@ -122,7 +122,9 @@ def _episode_line(i: int, s: EpisodeStats) -> str:
     )
 
 
-def _print_summary(summary: dict[str, Any], planner_what: str, verifier_what: str, policy: str) -> None:
+def _print_summary(
+    summary: dict[str, Any], planner_what: str, verifier_what: str, policy: str, untrained: bool
+) -> None:
     print("\n=== svvla edge summary ===")
     print(f"planner : {planner_what}")
     print(f"verifier: {verifier_what if policy == 'sv' else 'not used (open-loop)'}")
@@ -136,6 +138,9 @@ def _print_summary(summary: dict[str, Any], planner_what: str, verifier_what: st
         f"inference per episode: planner {summary['mean_planner_ms']:.1f} ms, transport "
         f"{summary['mean_transport_ms']:.1f} ms, verifier {summary['mean_verifier_ms']:.1f} ms"
     )
+    if untrained:
+        print("NOTE: at least one model is freshly initialised (untrained): the loop, timing and replanning are")
+        print("      real, but the actions are not a trained policy's, so success is not meaningful.")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -185,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.robot_id:
             from svvla.protocol import keys
 
-            publisher = client._session.declare_publisher(keys.edge_events_key(args.robot_id))
+            publisher = client.session.declare_publisher(keys.edge_events_key(args.robot_id))
             sinks.append(lambda e: publisher.put(json.dumps(e)))
         runtime = EdgeRuntime(env, client, verifier if args.policy == "sv" else None, edge_config, info, tuple(sinks))
         print(
@@ -201,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
             episodes.append(stats)
             print(_episode_line(i, stats), flush=True)
         summary = summarize(episodes)
-        _print_summary(summary, planner_what, verifier_what, args.policy)
+        untrained = not info.trained or (args.policy == "sv" and not verifier.trained)
+        _print_summary(summary, planner_what, verifier_what, args.policy, untrained)
         if args.report is not None:
             report = {
                 "config": {

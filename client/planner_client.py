@@ -110,6 +110,11 @@ class PlannerClient(PlanSource):
         self._executor = ThreadPoolExecutor(max_workers=max_async, thread_name_prefix="svvla-plan")
         self._closed = False
 
+    @property
+    def session(self) -> zenoh.Session:
+        """The client's Zenoh session, for publishing telemetry beside the plans."""
+        return self._session
+
     # ---- discovery -----------------------------------------------------------------------------
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
