@@ -15,7 +15,7 @@ from svvla.sim.scene import CUBE_HALF, PLATE_HALF_HEIGHT
 
 APPROACH_Z = 0.12
 CARRY_Z = 0.14
-GRASP_Z = CUBE_HALF + 0.003
+GRASP_Z = CUBE_HALF + 0.008  # finger tips clear the table: pressed on it, friction jams them open
 MAX_SPEED = 0.5  # fraction of the full action per step
 
 

@@ -45,8 +45,16 @@ class PickPlace:
     cubes = ("red", "green", "blue", "yellow")
     plates = ("white", "black")
     max_steps = 300
-    area = ((-0.18, 0.18), (-0.25, 0.25))  # x range, y range on the table
-    min_gap = 0.085
+    area = ((-0.2, 0.2), (-0.28, 0.28))  # x range, y range on the table
+    finger_reach = 0.065  # open fingers reach this far from the grasp centre
+
+    def clearance(self, a_is_plate: bool, b_is_plate: bool) -> float:
+        """Minimum centre distance: plates apart, and room for open fingers around every cube."""
+        if a_is_plate and b_is_plate:
+            return 2 * PLATE_RADIUS + 0.02
+        if a_is_plate or b_is_plate:
+            return PLATE_RADIUS + self.finger_reach
+        return self.finger_reach + CUBE_HALF * 1.5
 
     def objects(self) -> list[ObjectSpec]:
         specs = [ObjectSpec(f"{c}_cube", "cube", COLORS[c]) for c in self.cubes]
@@ -57,18 +65,18 @@ class PickPlace:
         cube = self.cubes[int(rng.integers(len(self.cubes)))]
         plate = self.plates[int(rng.integers(len(self.plates)))]
         placements: list[Placement] = []
-        taken: list[tuple[np.ndarray, float]] = []
+        taken: list[tuple[np.ndarray, bool]] = []
         names = [f"{p}_plate" for p in self.plates] + [f"{c}_cube" for c in self.cubes]
         for name in names:
-            radius = PLATE_RADIUS if name.endswith("plate") else CUBE_HALF * 1.5
+            is_plate = name.endswith("plate")
             for _ in range(1000):
                 xy = np.array([rng.uniform(*self.area[0]), rng.uniform(*self.area[1])])
-                if all(np.linalg.norm(xy - p) > r + radius + 0.02 for p, r in taken):
+                if all(np.linalg.norm(xy - p) > self.clearance(is_plate, other) for p, other in taken):
                     break
             else:  # pragma: no cover - the area is sized so this cannot happen
                 raise RuntimeError("could not place objects without overlap")
-            taken.append((xy, radius))
-            yaw = float(rng.uniform(-np.pi / 4, np.pi / 4)) if name.endswith("cube") else 0.0
+            taken.append((xy, is_plate))
+            yaw = 0.0 if is_plate else float(rng.uniform(-np.pi / 4, np.pi / 4))
             placements.append(Placement(name, (float(xy[0]), float(xy[1])), yaw))
         gripper = (float(rng.uniform(-0.05, 0.05)), float(rng.uniform(-0.05, 0.05)))
         return Episode(
