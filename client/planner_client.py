@@ -295,6 +295,8 @@ class PlannerClient(PlanSource):
     # ---- lifetime ------------------------------------------------------------------------------
 
     def close(self) -> None:
+        """Cancel what is in flight and close the session. A peer that hangs can make Zenoh's close
+        time out; that is logged, not raised, so it cannot mask the error that led here."""
         if self._closed:
             return
         self._closed = True
@@ -303,8 +305,11 @@ class PlannerClient(PlanSource):
         for rid in pending:
             self.cancel(rid)
         self._executor.shutdown(wait=True)
-        self._liveliness.undeclare()
-        self._session.close()
+        try:
+            self._liveliness.undeclare()
+            self._session.close()
+        except zenoh.ZError as exc:
+            log.warning("closing the planner client's Zenoh session: %s", exc)
 
     def __enter__(self) -> PlannerClient:
         return self

@@ -5,12 +5,14 @@ from __future__ import annotations
 import os
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 from svvla.client import PlannerClient, PlannerTimeout, PlannerUnavailable
 from svvla.client.errors import PlannerCancelled, PlannerError
 from svvla.protocol import ErrorCode
+from svvla.protocol.session import SessionConfig
 
 from .conftest import start_server
 
@@ -111,3 +113,20 @@ def test_sigterm_withdraws_the_token_and_exits_cleanly(endpoint: str) -> None:
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_deploy_config_notices_a_hung_planner_within_its_lease(endpoint: str) -> None:
+    config = Path(__file__).resolve().parent.parent / "deploy" / "zenoh-peer.json5"
+    proc = start_server(endpoint, "srv-lease", "--config", str(config))
+    try:
+        with PlannerClient(session=SessionConfig(connect=(endpoint,), config_file=config), timeout=5.0) as client:
+            client.wait_for_server(timeout=90.0)
+            os.kill(proc.pid, signal.SIGSTOP)
+            start = time.monotonic()
+            assert client.wait_for_loss("srv-lease", timeout=8.0)
+            assert 2.0 < time.monotonic() - start < 6.0  # the 3 s lease, not Zenoh's 10 s default
+            proc.kill()
+    finally:
+        proc.kill()
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.wait()
