@@ -208,21 +208,27 @@ class PlannerClient(PlanSource):
                 self._outstanding[sid] = self._outstanding.get(sid, 0) + 1
         start = time.perf_counter()
         try:
-            replies = list(
-                self._session.get(
-                    key,
-                    payload=frame,
-                    timeout=timeout,
-                    cancellation_token=token,
-                    target=zenoh.QueryTarget.BEST_MATCHING,
+            failure: zenoh.ZError | None = None
+            try:
+                replies = list(
+                    self._session.get(
+                        key,
+                        payload=frame,
+                        timeout=timeout,
+                        cancellation_token=token,
+                        target=zenoh.QueryTarget.BEST_MATCHING,
+                    )
                 )
-            )
+            except zenoh.ZError as exc:  # e.g. cancelled before the query went out
+                replies, failure = [], exc
             rtt_ms = (time.perf_counter() - start) * 1000.0
             with self._lock:
                 cancelled = rid in self._cancelled
                 self._cancelled.discard(rid)
             if cancelled:
                 raise PlannerCancelled(f"request {rid} was cancelled")
+            if failure is not None:
+                raise PlannerUnavailable(f"query on {key} failed: {failure}")
             plan = self._read_replies(replies, key, rtt_ms, timeout)
         finally:
             with self._lock:

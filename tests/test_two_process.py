@@ -84,15 +84,16 @@ def test_cancel_ends_the_wait(server_process) -> None:
         client.info()
         os.kill(proc.pid, signal.SIGSTOP)  # nothing will answer; only cancel can end the wait early
         try:
-            future = client.plan_async(observation(), timeout=8.0)
-            deadline = time.monotonic() + 5
-            while not client.cancel(future):
-                assert time.monotonic() < deadline
-                time.sleep(0.01)
-            start = time.perf_counter()
-            with pytest.raises(PlannerCancelled):
-                future.result(timeout=5)
-            assert time.perf_counter() - start < 1.0
+            for _ in range(10):  # cancel lands before, during or after the query goes out: always cancelled
+                future = client.plan_async(observation(), timeout=8.0)
+                deadline = time.monotonic() + 5
+                while not client.cancel(future):
+                    assert time.monotonic() < deadline
+                    time.sleep(0.001)
+                start = time.perf_counter()
+                with pytest.raises(PlannerCancelled):
+                    future.result(timeout=5)
+                assert time.perf_counter() - start < 1.0
         finally:
             os.kill(proc.pid, signal.SIGCONT)
 
@@ -125,8 +126,7 @@ def test_deploy_config_notices_a_hung_planner_within_its_lease(endpoint: str) ->
             start = time.monotonic()
             assert client.wait_for_loss("srv-lease", timeout=8.0)
             assert 2.0 < time.monotonic() - start < 6.0  # the 3 s lease, not Zenoh's 10 s default
-            proc.kill()
+            proc.kill()  # before the client closes: closing towards a hung peer waits for it
     finally:
         proc.kill()
-        os.kill(proc.pid, signal.SIGCONT)
         proc.wait()
