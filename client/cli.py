@@ -113,6 +113,24 @@ def _load_verifier(path: Path | None, context_dim: int):
     )
 
 
+def _check_compatible(env: Any, info: Any, verifier: Any) -> None:
+    """Refuse to start when the planner or verifier cannot consume what the environment renders."""
+    rendered = {cam: space.shape for cam, space in env.observation_space["images"].spaces.items()}
+    for cam, shape in info.image_shapes.items():
+        if rendered.get(cam) != tuple(shape):
+            raise SystemExit(
+                f"svvla-edge: planner {info.server_id} expects {cam} images of {tuple(shape)}, "
+                f"the environment renders {rendered.get(cam)} (see --image-size)"
+            )
+    if verifier is not None:
+        shape = rendered.get(verifier.camera)
+        if shape is None or shape[0] != verifier.cfg.image_size:
+            raise SystemExit(
+                f"svvla-edge: the verifier expects {verifier.camera} images of "
+                f"{verifier.cfg.image_size}x{verifier.cfg.image_size}, the environment renders {shape}"
+            )
+
+
 def _episode_line(i: int, s: EpisodeStats) -> str:
     return (
         f"episode {i:3d} seed {s.seed:5d}  {'SUCCESS' if s.success else 'fail   '}  steps {s.steps:4d}  "
@@ -184,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         verifier, verifier_what = _load_verifier(args.verifier, info.context_dim)
         env = TabletopEnv(task=args.task, image_size=args.image_size, max_steps=args.max_steps)
+        _check_compatible(env, info, verifier if args.policy == "sv" else None)
         sinks = []
         if args.events:
             sinks.append(lambda e: print(json.dumps(e), flush=True))

@@ -135,7 +135,7 @@ class PlannerService:
         self._threads: list[threading.Thread] = []
         self._session: zenoh.Session | None = None
         # Zenoh callbacks only append here (never block, never call Zenoh); `_receive` does the rest.
-        self._inbox: queue.SimpleQueue[tuple[float, zenoh.Query | zenoh.Sample | _Refusal] | None] = queue.SimpleQueue()
+        self._inbox: queue.SimpleQueue[zenoh.Query | zenoh.Sample | _Refusal | None] = queue.SimpleQueue()
         self._entities: list = []
 
     @property
@@ -159,13 +159,10 @@ class PlannerService:
         self._session = session
         sid = self.config.server_id
 
-        def hand_off(item: zenoh.Query | zenoh.Sample) -> None:
-            self._inbox.put_nowait((time.perf_counter(), item))
-
         self._entities = [
             session.declare_queryable(self.plan_key, self._admit),
-            session.declare_queryable(keys.info_key(self.model, sid), hand_off),
-            session.declare_subscriber(keys.cancel_key(self.model, sid), hand_off),
+            session.declare_queryable(keys.info_key(self.model, sid), self._inbox.put_nowait),
+            session.declare_subscriber(keys.cancel_key(self.model, sid), self._inbox.put_nowait),
         ]
         for target, name in ((self._receive, "rx"), (self._work, "worker")):
             t = threading.Thread(target=target, name=f"svvla-{name}", daemon=True)
@@ -187,18 +184,27 @@ class PlannerService:
         self._inbox.put(None)
         for t in self._threads:
             t.join(timeout=5.0)
-        while True:
+        while True:  # what arrived while stopping still hears why it will not be served
             try:
                 pending = self._queue.get_nowait()
             except queue.Empty:
                 break
             self._reply_error(pending.query, ErrorCode.SHUTTING_DOWN, "server is stopping", pending.request.request_id)
+        while True:
+            try:
+                item = self._inbox.get_nowait()
+            except queue.Empty:
+                break
+            if isinstance(item, _Refusal):
+                self._reply_error(item.query, item.code, item.message, item.request_id)
+            elif isinstance(item, zenoh.Query):
+                self._reply_error(item, ErrorCode.SHUTTING_DOWN, "server is stopping", None)
         if self._session is not None:
             self._session.close()
             self._session = None
         log.info("planner server_id=%s stopped", self.config.server_id)
 
-    # ---- receiver threads ------------------------------------------------------------------------
+    # ---- intake: the plan callback and the receiver thread ---------------------------------
 
     def _admit(self, query: zenoh.Query) -> None:
         """Zenoh callback for `plan`: decode, validate, enqueue. Bounded CPU work, never blocks, never
@@ -222,24 +228,22 @@ class PlannerService:
             except queue.Full:
                 raise ProtocolError(ErrorCode.OVERLOADED, f"queue full ({self.config.max_queue} requests)") from None
         except ProtocolError as exc:
-            self._inbox.put_nowait((received, _Refusal(query, exc.code, exc.message, request_id)))
+            self._inbox.put_nowait(_Refusal(query, exc.code, exc.message, request_id))
         except Exception as exc:  # never let a bug escape into Zenoh's thread unanswered
             log.exception("admitting a plan request failed")
-            self._inbox.put_nowait((received, _Refusal(query, ErrorCode.INTERNAL, str(exc), request_id)))
+            self._inbox.put_nowait(_Refusal(query, ErrorCode.INTERNAL, str(exc), request_id))
 
     def _receive(self) -> None:
         """Answer refusals, info queries and cancels handed over by the Zenoh callbacks."""
-        info_suffix = "/info"
         while True:
-            entry = self._inbox.get()
-            if entry is None:
+            item = self._inbox.get()
+            if item is None:
                 return
-            _, item = entry
             if isinstance(item, _Refusal):
                 self._reply_error(item.query, item.code, item.message, item.request_id)
             elif isinstance(item, zenoh.Sample):
                 self._on_cancel(item)
-            elif str(item.key_expr).endswith(info_suffix):
+            else:  # the only queries handed over are `info` queries
                 with item:
                     item.reply(keys.info_key(self.model, self.config.server_id), self._info_frame)
 

@@ -89,3 +89,5 @@ def test_bad_arguments_fail_with_a_message() -> None:
     assert run.returncode == 2 and "tau" in run.stderr
     run = edge("--connect", "tcp/127.0.0.1:9", "--wait-for-planner", "1")
     assert run.returncode != 0 and "no liveliness" in run.stderr
+    run = edge("--image-size", "64", "--episodes", "1")  # the local planner wants 128x128 images
+    assert run.returncode != 0 and "see --image-size" in run.stderr
