@@ -26,6 +26,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="checkpoint folder (default: the shipped one if present, else a fresh untrained model)",
     )
+    p.add_argument(
+        "--model-config",
+        type=Path,
+        default=None,
+        help="JSON of OFTConfig fields for a fresh (untrained) model, e.g. a larger size for a GPU",
+    )
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda[:N]")
     p.add_argument("--server-id", default=None, help="id under which this server is reachable (default: host-pid)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
@@ -38,19 +44,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def load_planner(model: str, checkpoint: Path | None, device: str, seed: int):
+def load_planner(model: str, checkpoint: Path | None, device: str, seed: int, model_config: Path | None = None):
     """The planner to serve, and a sentence saying what it is (trained or not)."""
     import torch
     from svvla.server.defaults import default_planner_checkpoint
-    from svvla.server.oft import OFTPlanner
+    from svvla.server.oft import OFTConfig, OFTPlanner
 
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit(f"--device {device}: CUDA is not available on this machine")
-    path = checkpoint or default_planner_checkpoint()
+    if checkpoint is not None and model_config is not None:
+        raise ValueError("--model-config sizes a fresh model; a checkpoint brings its own config")
+    path = checkpoint or (None if model_config else default_planner_checkpoint())
     if path is not None:
         planner = OFTPlanner.load(path, device=device)
         return planner, f"trained checkpoint {path}"
-    planner = OFTPlanner.fresh(seed=seed, device=device)
+    cfg = OFTConfig.model_validate_json(model_config.read_text()) if model_config else None
+    planner = OFTPlanner.fresh(cfg, seed=seed, device=device)
     return planner, f"UNTRAINED: freshly initialised {model} (seed {seed}); no checkpoint given or shipped"
 
 
@@ -71,8 +80,8 @@ def main(argv: list[str] | None = None) -> int:
             max_batch=args.max_batch,
             max_wait_ms=args.max_wait_ms,
         )
-        planner, what = load_planner(args.model, args.checkpoint, args.device, args.seed)
-    except (ValueError, FileNotFoundError) as exc:
+        planner, what = load_planner(args.model, args.checkpoint, args.device, args.seed, args.model_config)
+    except (ValueError, OSError) as exc:
         print(f"svvla-planner-server: {exc}", file=sys.stderr)
         return 2
     service = PlannerService(planner, config)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 import zenoh
+from svvla.client import InvalidPlan, PlannerClient
 from svvla.protocol import (
     Cancel,
     ErrorCode,
@@ -233,4 +234,28 @@ def test_full_queue_answers_overloaded(endpoint: str) -> None:
     finally:
         planner.gate.set()
         session.close()
+        svc.stop()
+
+
+class BrokenPlanner(OFTPlanner):
+    """Returns NaN actions: the kind of reply an edge must never execute."""
+
+    def plan(self, observations):
+        out = super().plan(observations)
+        out.actions[:, 3, 2] = np.nan
+        return out
+
+
+def test_client_refuses_a_non_finite_plan(endpoint: str) -> None:
+    torch.manual_seed(0)
+    svc = PlannerService(
+        BrokenPlanner(OFTModel(TINY)), ServiceConfig(server_id="nan", session=SessionConfig(listen=(endpoint,)))
+    )
+    svc.start()
+    try:
+        with PlannerClient(connect=[endpoint], timeout=5.0) as client:
+            client.wait_for_server(10)
+            with pytest.raises(InvalidPlan, match="not finite"):
+                client.plan(good_observation(np.random.default_rng(0)))
+    finally:
         svc.stop()

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from svvla.client import PlannerClient, PlannerTimeout, PlannerUnavailable
 from svvla.client.errors import PlannerCancelled, PlannerError
+from svvla.client.local_planner import free_tcp_port
 from svvla.protocol import ErrorCode
 from svvla.protocol.session import SessionConfig
 
@@ -130,3 +131,27 @@ def test_deploy_config_notices_a_hung_planner_within_its_lease(endpoint: str) ->
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_model_config_sizes_a_fresh_planner_and_bad_configs_fail_clearly(endpoint: str, tmp_path: Path) -> None:
+    cfg = tmp_path / "small.json"
+    cfg.write_text(
+        '{"image_size": 64, "grid": 2, "width": 32, "depth": 2, "heads": 2, "chunk_size": 32, "num_queries": 8}'
+    )
+    proc = start_server(endpoint, "srv-small", "--model-config", str(cfg))
+    try:
+        with PlannerClient(connect=[endpoint], timeout=10.0) as client:
+            client.wait_for_server(timeout=90.0)
+            info = client.info()
+            assert info.chunk_size == 32 and info.context_dim == 32
+            assert info.image_shapes == {"agentview": (64, 64, 3), "wrist": (64, 64, 3)}
+            obs = observation()
+            obs["images"] = {k: v[:64, :64] for k, v in obs["images"].items()}
+            assert client.plan(obs).actions.shape == (32, 7)
+    finally:
+        proc.kill()
+        proc.wait()
+    cfg.write_text('{"chunk_size": 30, "num_queries": 8}')  # 30 is not a multiple of 8
+    bad = start_server(f"tcp/127.0.0.1:{free_tcp_port()}", "srv-bad", "--model-config", str(cfg))
+    out, _ = bad.communicate(timeout=60)
+    assert bad.returncode == 2 and b"multiple of num_queries" in out
