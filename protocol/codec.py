@@ -13,6 +13,7 @@ are bounded before any allocation. No pickle.
 from __future__ import annotations
 
 import struct
+import threading
 from typing import Any
 
 import msgpack
@@ -39,8 +40,20 @@ def _pad(n: int) -> int:
     return (-n) % ALIGN
 
 
+_local = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """One reusable Packer per thread (Packers are not thread-safe; building one per call is slow)."""
+    packer = getattr(_local, "packer", None)
+    if packer is None:
+        packer = _local.packer = msgpack.Packer(use_bin_type=True, autoreset=True)
+    return packer
+
+
 def encode(message: BaseModel) -> bytes:
     """Serialise a protocol message to one frame."""
+    pack = _packer().pack
     blobs: list[np.ndarray] = []
     offset = 0  # relative to the blob area, which starts at the first aligned byte after the header
 
@@ -49,14 +62,14 @@ def encode(message: BaseModel) -> bytes:
         if isinstance(obj, np.ndarray):
             arr = _wire_array(obj)
             blobs.append(arr)
-            desc = msgpack.packb([arr.dtype.str, list(arr.shape), offset])
+            desc = pack([arr.dtype.str, list(arr.shape), offset])
             offset += arr.nbytes + _pad(arr.nbytes)
             return msgpack.ExtType(ARRAY_EXT, desc)
         if isinstance(obj, tuple):
             return list(obj)
         raise TypeError(f"cannot encode {type(obj).__name__}")
 
-    header = msgpack.packb(message.model_dump(mode="python"), default=default, use_bin_type=True)
+    header = msgpack.Packer(default=default, use_bin_type=True).pack(message.model_dump(mode="python"))
     head = _PREFIX.size + len(header)
     parts: list[bytes | memoryview] = [_PREFIX.pack(MAGIC, FRAME_VERSION, len(header)), header, b"\0" * _pad(head)]
     for arr in blobs:
