@@ -179,13 +179,13 @@ class EdgeRuntime:
                     )
 
             if chunk is None:  # no valid plan: hold still, keep the gripper as it was
+                if consecutive_faults >= cfg.max_consecutive_faults:
+                    stats.aborted = f"{consecutive_faults} planner faults in a row"
+                    break
                 action = np.zeros_like(last_action)
                 action[cfg.gripper_index] = last_action[cfg.gripper_index]
                 stats.hold_steps += 1
                 self.emit("hold", t)
-                if consecutive_faults >= cfg.max_consecutive_faults:
-                    stats.aborted = f"{consecutive_faults} planner faults in a row"
-                    break
             else:
                 action = chunk[idx]
                 idx += 1

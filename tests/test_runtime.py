@@ -186,7 +186,8 @@ def test_gives_up_after_too_many_faults_without_running_stale_actions() -> None:
     ).run_episode(0)
     assert tags(env)[:8] == [(1, i) for i in range(8)]
     assert all(a[0] == 0 for a in env.executed[8:])  # nothing past the chunk's end was executed
-    assert stats.aborted and stats.hold_steps == 5 and len(env.executed) == 12
+    assert stats.aborted and stats.faults == 5
+    assert stats.hold_steps == 4 and len(env.executed) == 8 + 4  # the fifth fault ends it instead of a hold
 
 
 def test_config_is_validated() -> None:
