@@ -230,6 +230,8 @@ class PlannerClient(PlanSource):
             if failure is not None:
                 raise PlannerUnavailable(f"query on {key} failed: {failure}")
             plan = self._read_replies(replies, key, rtt_ms, timeout)
+            if plan.request_id != rid:
+                raise InvalidPlan(f"reply is for request {plan.request_id!r}, not {rid!r}")
         finally:
             with self._lock:
                 self._tokens.pop(rid, None)
