@@ -15,11 +15,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+import zenoh
 from svvla.client.errors import PlannerUnavailable
 from svvla.client.local_planner import LocalPlanner
 from svvla.client.planner_client import PlannerClient
 from svvla.client.runtime import EdgeConfig, EdgeRuntime, EpisodeStats, summarize
 from svvla.protocol.session import add_session_args, session_config_from_args
+from svvla.sim.tasks import TASKS
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 log = logging.getLogger("svvla.edge")
@@ -30,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="svvla-edge", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--sim", choices=["mujoco"], default="mujoco", help="environment backend")
-    p.add_argument("--task", default="pick_place", help="task family")
+    p.add_argument("--task", default="pick_place", choices=sorted(TASKS), help="task family")
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i")
     p.add_argument("--tau", type=float, default=0.2, help="deviation threshold in (0, 1)")
@@ -131,6 +133,15 @@ def _check_compatible(env: Any, info: Any, verifier: Any) -> None:
             )
 
 
+def _write_report(path: Path, config: dict[str, Any], episodes: list[EpisodeStats]) -> None:
+    """`{config, episodes, summary}` as JSON, replaced atomically so a reader never sees half a file."""
+    report = {"config": config, "episodes": [e.to_json() for e in episodes], "summary": summarize(episodes)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2))
+    tmp.replace(path)
+
+
 def _episode_line(i: int, s: EpisodeStats) -> str:
     return (
         f"episode {i:3d} seed {s.seed:5d}  {'SUCCESS' if s.success else 'fail   '}  steps {s.steps:4d}  "
@@ -193,8 +204,13 @@ def main(argv: list[str] | None = None) -> int:
     from svvla.sim.env import TabletopEnv
 
     torch.set_num_threads(1)  # the edge shares its cores with the simulator
-    client, local = _connect(args)
+    try:
+        client, local = _connect(args)
+    except (ValueError, zenoh.ZError) as exc:
+        print(f"svvla-edge: cannot reach a planner: {exc}", file=sys.stderr)
+        return 2
     env = None
+    interrupted = False
     try:
         info = client.info()
         planner_what = f"{info.model} server {info.server_id}: " + (
@@ -220,26 +236,26 @@ def main(argv: list[str] | None = None) -> int:
         )
         episodes: list[EpisodeStats] = []
         on_frame = (lambda obs: video.append_data(obs["images"]["agentview"])) if video is not None else None
-        for i in range(args.episodes):
-            stats = runtime.run_episode(args.seed + i, on_frame=on_frame)
-            episodes.append(stats)
-            print(_episode_line(i, stats), flush=True)
-        summary = summarize(episodes)
-        untrained = not info.trained or (args.policy == "sv" and not verifier.trained)
-        _print_summary(summary, planner_what, verifier_what, args.policy, untrained)
-        if args.report is not None:
-            report = {
-                "config": {
-                    **{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-                    "planner": info.model_dump(mode="json"),
-                    "verifier": verifier_what,
-                    "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                },
-                "episodes": [e.to_json() for e in episodes],
-                "summary": summary,
-            }
-            args.report.parent.mkdir(parents=True, exist_ok=True)
-            args.report.write_text(json.dumps(report, indent=2))
+        config = {
+            **{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+            "planner": info.model_dump(mode="json"),
+            "verifier": verifier_what,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
+        try:
+            for i in range(args.episodes):
+                stats = runtime.run_episode(args.seed + i, on_frame=on_frame)
+                episodes.append(stats)
+                print(_episode_line(i, stats), flush=True)
+                if args.report is not None:  # after every episode: an interrupted run keeps what it finished
+                    _write_report(args.report, config, episodes)
+        except KeyboardInterrupt:
+            interrupted = True
+            print(f"\ninterrupted: {len(episodes)} of {args.episodes} episodes finished", flush=True)
+        if episodes:
+            untrained = not info.trained or (args.policy == "sv" and not verifier.trained)
+            _print_summary(summarize(episodes), planner_what, verifier_what, args.policy, untrained)
+        if args.report is not None and episodes:
             print(f"report written to {args.report}")
     finally:
         if video is not None:
@@ -250,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         client.close()
         if local is not None:
             local.stop()
-    return 0
+    return 130 if interrupted else 0
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ import sys
 import threading
 from pathlib import Path
 
+import zenoh
 from svvla.protocol.session import add_session_args, session_config_from_args
 from svvla.server.service import PlannerService, ServiceConfig
 
@@ -88,7 +89,11 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    service.start()
+    try:
+        service.start()
+    except zenoh.ZError as exc:
+        print(f"svvla-planner-server: cannot open the Zenoh session: {exc}", file=sys.stderr)
+        return 2
     endpoints = ", ".join(session.listen) or "(no listen endpoint)"
     print(f"svvla planner '{args.model}' server_id={server_id} ready on {endpoints}; model: {what}", flush=True)
     stop.wait()

@@ -4,9 +4,16 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
+
+from svvla.client import PlannerClient
+from svvla.client.local_planner import free_tcp_port
+from svvla.protocol import keys
+from svvla.protocol.session import SessionConfig
 
 from .conftest import start_server
 
@@ -54,13 +61,21 @@ def test_embedded_default_starts_a_local_planner_and_reports(tmp_path: Path) -> 
     assert data["summary"]["episodes"] == 2
 
 
-def test_open_loop_against_a_running_server(endpoint: str, tmp_path: Path) -> None:
+def test_open_loop_against_a_running_server_publishes_events(endpoint: str, tmp_path: Path) -> None:
     proc = start_server(endpoint, "srv-cli")
+    monitor = f"tcp/127.0.0.1:{free_tcp_port()}"  # a telemetry monitor the edge connects to directly
+    watcher = SessionConfig(listen=(monitor,)).open()
+    published: list[dict] = []
+    watcher.declare_subscriber(
+        keys.edge_events_key("robot-7"), lambda sample: published.append(json.loads(sample.payload.to_string()))
+    )
     try:
         report = tmp_path / "ol.json"
         run = edge(
             "--connect",
             endpoint,
+            "--connect",
+            monitor,
             "--policy",
             "open-loop",
             "--execute-horizon",
@@ -72,14 +87,22 @@ def test_open_loop_against_a_running_server(endpoint: str, tmp_path: Path) -> No
             "--report",
             str(report),
             "--events",
+            "--robot-id",
+            "robot-7",
         )
         assert run.returncode == 0, run.stderr
         assert "started a local planner" not in run.stdout
         (episode,) = json.loads(report.read_text())["episodes"]
         assert episode["planner_calls"] == math.ceil(30 / 8) and episode["verifier_calls"] == 0
-        events = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
-        assert [e["step"] for e in events if e["kind"] == "chunk_received"] == [0, 8, 16, 24]
+        printed = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
+        assert [e["step"] for e in printed if e["kind"] == "chunk_received"] == [0, 8, 16, 24]
+        deadline = time.monotonic() + 5
+        while len(published) < len(printed):
+            assert time.monotonic() < deadline, f"{len(published)} of {len(printed)} events published"
+            time.sleep(0.01)
+        assert published == printed  # the same event log, over Zenoh, in order
     finally:
+        watcher.close()
         proc.kill()
         proc.wait()
 
@@ -87,7 +110,45 @@ def test_open_loop_against_a_running_server(endpoint: str, tmp_path: Path) -> No
 def test_bad_arguments_fail_with_a_message() -> None:
     run = edge("--tau", "3")
     assert run.returncode == 2 and "tau" in run.stderr
+    run = edge("--task", "juggle")
+    assert run.returncode == 2 and "invalid choice" in run.stderr
+    run = edge("--connect", "not-an-endpoint")
+    assert run.returncode == 2 and "tcp/HOST:PORT" in run.stderr
     run = edge("--connect", "tcp/127.0.0.1:9", "--wait-for-planner", "1")
     assert run.returncode != 0 and "no liveliness" in run.stderr
     run = edge("--image-size", "64", "--episodes", "1")  # the local planner wants 128x128 images
     assert run.returncode != 0 and "see --image-size" in run.stderr
+
+
+def test_interrupted_run_keeps_finished_episodes_and_stops_its_local_planner(tmp_path: Path) -> None:
+    report = tmp_path / "partial.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "svvla.client.cli", "--episodes", "500", "--max-steps", "5", "--report", str(report)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    while not (report.exists() and len(json.loads(report.read_text())["episodes"]) >= 2):
+        assert time.monotonic() < deadline and proc.poll() is None, "no episode finished"
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, out
+    assert "interrupted:" in out and "stopped: served" in out  # the local planner was shut down too
+    data = json.loads(report.read_text())  # complete JSON, never half-written
+    assert 2 <= len(data["episodes"]) < 500
+    assert data["summary"]["episodes"] == len(data["episodes"])
+
+
+def test_server_refuses_a_listen_endpoint_in_use(endpoint: str) -> None:
+    first = start_server(endpoint, "srv-a")
+    try:
+        with PlannerClient(connect=[endpoint], timeout=5.0) as client:
+            client.wait_for_server(timeout=90.0)
+        second = start_server(endpoint, "srv-b")
+        out, _ = second.communicate(timeout=60)
+        assert second.returncode == 2 and b"Address already in use" in out
+    finally:
+        first.kill()
+        first.wait()
