@@ -1,6 +1,6 @@
 """Scripted expert with privileged state: a waypoint state machine emitting OSC_POSE delta actions.
 
-Optional action noise (`noise`) perturbs the executed action while the expert keeps closing the loop
+Optional action noise (`perturb`) perturbs the executed action while the expert keeps closing the loop
 on the real state, so recorded demonstrations include recoveries from states off the ideal path.
 """
 
@@ -117,10 +117,21 @@ class ScriptedExpert:
         action[:3] = np.clip((goal - eef) / POS_SCALE, -MAX_SPEED, MAX_SPEED)
         action[3:6] = np.clip(quat_error(yaw_quat(yaw), env.eef_quat) / ROT_SCALE, -MAX_SPEED, MAX_SPEED)
         action[6] = gripper
-        if cfg.noise > 0:
-            action[:3] += self.rng.normal(0.0, cfg.noise, 3)
-            action[3:6] += self.rng.normal(0.0, cfg.noise * 0.25, 3)  # yaw must still converge
         return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    def perturb(self, action: np.ndarray) -> np.ndarray:
+        """The action to execute: the expert's own plus Gaussian noise (none when `noise` is 0).
+
+        Demonstrations label each state with the clean action while executing the perturbed one, so
+        learners see states off the ideal path together with the expert's correction from there.
+        """
+        noise = self.config.noise
+        if noise <= 0:
+            return action
+        out = action.astype(np.float64)
+        out[:3] += self.rng.normal(0.0, noise, 3)
+        out[3:6] += self.rng.normal(0.0, noise * 0.25, 3)  # yaw must still converge
+        return np.clip(out, -1.0, 1.0).astype(np.float32)
 
     def _reached(self, goal: np.ndarray, eef: np.ndarray, xy_only: bool = False, tol: float | None = None) -> bool:
         tol = tol if tol is not None else self.config.pos_tol
@@ -136,6 +147,6 @@ def run_expert(env: TabletopEnv, seed: int, config: ExpertConfig | None = None) 
     env.reset(seed=seed)
     expert = ScriptedExpert(env, config, np.random.default_rng(seed))
     while True:
-        _, _, terminated, truncated, info = env.step(expert.act())
+        _, _, terminated, truncated, info = env.step(expert.perturb(expert.act()))
         if terminated or truncated:
             return bool(info["success"]), env.steps

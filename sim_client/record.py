@@ -1,0 +1,178 @@
+"""Record scripted-expert demonstrations in robomimic's HDF5 layout, with LIBERO's observation keys.
+
+Why this format: LIBERO ships its demonstrations this way, and robomimic, LIBERO and OpenVLA-OFT's
+LIBERO conversion scripts read it as is. Layout of the merged `demo.hdf5`::
+
+    data/                        attrs: env_args (JSON), total (samples), svvla (collection config)
+      demo_<i>/                  attrs: num_samples, seed, task, instruction, success
+        actions   (N, 7) f4      the expert's clean action for each state (the label)
+        executed  (N, 7) f4      what was executed: the label plus action noise
+        rewards (N,) f4, dones (N,) u1, states (N, nq+nv) f8 (MuJoCo qpos|qvel, for replay)
+        obs/agentview_rgb (N,H,W,3) u1, obs/eye_in_hand_rgb, obs/ee_pos, obs/ee_ori, obs/gripper_states
+
+Crash safety: each episode is written to `episodes/<seed>.hdf5` through a temporary file and an
+atomic rename, so a crash never leaves half an episode; a rerun skips seeds already on disk
+(resume). `demo.hdf5` is rebuilt from the episode files the same way at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+from svvla.sim.env import TabletopEnv
+from svvla.sim.expert import ExpertConfig, ScriptedExpert
+
+OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_pos", "ee_ori", "gripper_states")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What to record: which task family, which seeds, how much noise."""
+
+    out: Path
+    task: str = "pick_place"
+    episodes: int = 50
+    first_seed: int = 0
+    noise: float = 0.05
+    image_size: int = 128
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.noise < 0 or self.first_seed < 0:
+            raise ValueError("episodes must be >= 1, noise >= 0, first_seed >= 0")
+
+
+def record_episode(env: TabletopEnv, seed: int, noise: float) -> tuple[dict[str, np.ndarray], dict]:
+    """One expert episode as arrays (every state with its label) and its attributes."""
+    obs, info = env.reset(seed=seed)
+    expert = ScriptedExpert(env, ExpertConfig(noise=noise), np.random.default_rng(seed + 1_000_003))
+    rows: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("actions", "executed", "rewards", "dones", "states", *OBS_KEYS)
+    }
+    while True:
+        label = expert.act()
+        executed = expert.perturb(label)
+        rows["agentview_rgb"].append(obs["images"]["agentview"])
+        rows["eye_in_hand_rgb"].append(obs["images"]["wrist"])
+        rows["ee_pos"].append(obs["proprio"][:3])
+        rows["ee_ori"].append(obs["proprio"][3:6])
+        rows["gripper_states"].append(obs["proprio"][6:8])
+        rows["states"].append(np.concatenate([env.data.qpos, env.data.qvel]))
+        rows["actions"].append(label)
+        rows["executed"].append(executed)
+        obs, reward, terminated, truncated, info = env.step(executed)
+        rows["rewards"].append(np.float32(reward))
+        rows["dones"].append(np.uint8(terminated))
+        if terminated or truncated:
+            break
+    dtypes = {
+        "rewards": np.float32,
+        "dones": np.uint8,
+        "states": np.float64,
+        "agentview_rgb": np.uint8,
+        "eye_in_hand_rgb": np.uint8,
+    }
+    arrays = {k: np.stack(v).astype(dtypes.get(k, np.float32)) for k, v in rows.items()}
+    attrs = {
+        "seed": seed,
+        "task": info["task"],
+        "instruction": info["instruction"],
+        "success": bool(info["success"]),
+        "num_samples": len(rows["actions"]),
+    }
+    return arrays, attrs
+
+
+def _write_group(group: h5py.Group, arrays: dict[str, np.ndarray], attrs: dict) -> None:
+    for key, value in attrs.items():
+        group.attrs[key] = value
+    obs = group.create_group("obs")
+    for key, value in arrays.items():
+        target = obs if key in OBS_KEYS else group
+        chunks = (1, *value.shape[1:]) if value.ndim == 4 else None
+        target.create_dataset(
+            key,
+            data=value,
+            chunks=chunks,
+            compression="gzip" if value.ndim == 4 else None,
+            compression_opts=1 if value.ndim == 4 else None,
+        )
+
+
+def _atomic_h5(path: Path, write: Callable[[h5py.File], None]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with h5py.File(tmp, "w") as f:
+            write(f)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def episode_path(out: Path, seed: int) -> Path:
+    return out / "episodes" / f"{seed:07d}.hdf5"
+
+
+def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> Path:
+    """Record (or resume) `config.episodes` seeds, then rebuild `demo.hdf5`; returns its path."""
+    out = Path(config.out)
+    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    for stale in (out / "episodes").glob(".*.tmp"):  # left by a collector that was killed mid-write
+        stale.unlink()
+    meta_path = out / "collection.json"
+    meta = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()}
+    if meta_path.exists():
+        old = json.loads(meta_path.read_text())
+        changed = {k for k in ("task", "noise", "image_size") if old.get(k) != meta[k]}
+        if changed:
+            raise ValueError(f"{out} was collected with other {', '.join(sorted(changed))}; use a new --out")
+    meta_path.write_text(json.dumps(meta, indent=2))
+    seeds = range(config.first_seed, config.first_seed + config.episodes)
+    todo = [s for s in seeds if not episode_path(out, s).exists()]
+    if len(todo) < len(seeds):
+        progress(f"resuming: {len(seeds) - len(todo)} of {len(seeds)} episodes already recorded")
+    env = TabletopEnv(task=config.task, image_size=config.image_size)
+    start = time.perf_counter()
+    try:
+        for i, seed in enumerate(todo, 1):
+            arrays, attrs = record_episode(env, seed, config.noise)
+            _atomic_h5(episode_path(out, seed), lambda f, a=arrays, t=attrs: _write_group(f, a, t))
+            rate = (time.perf_counter() - start) / i
+            progress(
+                f"[{i}/{len(todo)}] seed {seed}: {'success' if attrs['success'] else 'FAILED'}, "
+                f"{attrs['num_samples']} steps; about {rate * (len(todo) - i):.0f} s left"
+            )
+    finally:
+        env.close()
+    return merge(out, seeds, env_args={"task": config.task, "image_size": config.image_size}, progress=progress)
+
+
+def merge(out: Path, seeds: range, env_args: dict, progress: Callable[[str], None] = print) -> Path:
+    """Rebuild `demo.hdf5` from the successful episodes of `seeds`, in seed order."""
+    target = out / "demo.hdf5"
+    kept, failed = [], []
+
+    def write(f: h5py.File) -> None:
+        data = f.create_group("data")
+        total = 0
+        for seed in seeds:
+            with h5py.File(episode_path(out, seed), "r") as ep:
+                if not ep.attrs["success"]:
+                    failed.append(seed)
+                    continue
+                ep.copy(ep["/"], data, name=f"demo_{len(kept)}")
+                total += int(ep.attrs["num_samples"])
+                kept.append(seed)
+        data.attrs["total"] = total
+        data.attrs["env_args"] = json.dumps({"env_name": "svvla_tabletop", **env_args})
+        data.attrs["svvla"] = json.dumps({"seeds": [seeds.start, seeds.stop], "failed_seeds": failed})
+
+    _atomic_h5(target, write)
+    progress(f"{target}: {len(kept)} demonstrations" + (f", {len(failed)} failed seeds left out" if failed else ""))
+    return target
