@@ -1,4 +1,4 @@
-"""`svvla`: umbrella command for the project's offline jobs (`svvla data collect`, ...)."""
+"""`svvla`: umbrella command for the project's offline jobs (`svvla data collect`, `svvla train planner`)."""
 
 from __future__ import annotations
 
@@ -27,6 +27,12 @@ def _data_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_planner(args: argparse.Namespace) -> int:
+    from svvla.train.planner import main_args
+
+    return main_args(args, sys.argv[1:])
+
+
 def build_parser() -> argparse.ArgumentParser:
     from svvla.sim.tasks import TASKS
 
@@ -41,6 +47,23 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--image-size", type=int, default=128)
     collect.add_argument("--out", type=Path, required=True, help="folder; rerunning resumes it")
     collect.set_defaults(run=_data_collect)
+
+    train = commands.add_parser("train", help="train the models").add_subparsers(dest="model", required=True)
+    planner = train.add_parser("planner", help="train the oft planner on demonstrations (OpenVLA-OFT recipe)")
+    planner.add_argument("--data", type=Path, nargs="+", required=True, help="demo.hdf5 files or their folders")
+    planner.add_argument("--out", type=Path, required=True, help="run folder; rerunning resumes it")
+    planner.add_argument("--model-config", type=Path, default=None, help="JSON of OFTConfig fields")
+    planner.add_argument("--steps", type=int, default=3000)
+    planner.add_argument("--batch-size", type=int, default=64)
+    planner.add_argument("--lr", type=float, default=5e-4)
+    planner.add_argument("--seed", type=int, default=0)
+    planner.add_argument("--val-fraction", type=float, default=0.1)
+    planner.add_argument("--eval-every", type=int, default=250)
+    planner.add_argument("--save-every", type=int, default=250)
+    planner.add_argument("--log-every", type=int, default=25)
+    planner.add_argument("--threads", type=int, default=None)
+    planner.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    planner.set_defaults(run=_train_planner)
     return parser
 
 

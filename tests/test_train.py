@@ -1,0 +1,91 @@
+"""Planner training end to end on a tiny recorded dataset: it learns, exports, records, resumes exactly."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from svvla.server.oft import OFTConfig, OFTPlanner
+from svvla.sim.record import CollectConfig, collect
+from svvla.train.data import content_hash, load_demos, split_by_demo
+from svvla.train.planner import PlannerTrainConfig, train_planner
+
+TINY = OFTConfig(image_size=32, grid=2, stem_channels=(8,), width=32, depth=2, heads=2)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("demos")
+    collect(CollectConfig(out=out, episodes=4, image_size=32), progress=lambda _: None)
+    return out
+
+
+def config(data: Path, out: Path, steps: int, **kw) -> PlannerTrainConfig:
+    return PlannerTrainConfig(
+        data=[data],
+        out=out,
+        model=TINY,
+        steps=steps,
+        batch_size=8,
+        lr=3e-3,
+        warmup_steps=2,
+        val_fraction=0.25,
+        eval_every=10,
+        save_every=5,
+        log_every=5,
+        threads=1,
+        **kw,
+    )
+
+
+def test_tiny_training_learns_and_exports_a_loadable_recorded_checkpoint(data: Path, tmp_path: Path) -> None:
+    lines: list[str] = []
+    path = train_planner(config(data, tmp_path, 40), command="svvla train planner (test)", log=lines.append)
+    meta = json.loads((path / "config.json").read_text())
+    history = meta["training"]["history"]
+    assert history[-1]["train_l1"] < history[0]["train_l1"] * 0.85  # it learned something
+    assert meta["training"]["data_sha256"] == content_hash([data])
+    assert meta["training"]["seed"] == 0 and meta["training"]["command"] == "svvla train planner (test)"
+    assert meta["training"]["train_demonstrations"] == 3 and meta["training"]["val_demonstrations"] == 1
+    assert meta["training"]["final_val_l1"] == history[-1]["val_l1"]
+    planner = OFTPlanner.load(path)
+    train, _ = split_by_demo(load_demos([data]), 0.25, seed=0)
+    actions = np.concatenate([d.actions for d in train])
+    spec = planner.spec()
+    assert spec.trained and spec.chunk_size == 64
+    q01, q99 = np.quantile(actions, 0.01, axis=0), np.quantile(actions, 0.99, axis=0)
+    assert np.all(np.array(spec.action_low) <= q01 + 1e-6) and np.all(np.array(spec.action_high) >= q99 - 1e-6)
+    moving = q99 - q01 > 0.05  # bounds are the quantiles themselves where a dimension moves
+    np.testing.assert_allclose(np.array(spec.action_low)[moving], q01[moving], atol=1e-5)
+    assert any("val L1" in line for line in lines)
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_resume_continues_exactly_where_it_stopped(data: Path, tmp_path: Path) -> None:
+    whole = train_planner(config(data, tmp_path / "whole", 20), log=lambda _: None)
+
+    def crash_at_step_12(line: str) -> None:
+        if line.startswith("step 12/"):
+            raise Interrupt  # like a kill: the last checkpoint is the one of step 10
+
+    cfg = config(data, tmp_path / "split", 20).model_copy(update={"log_every": 4})
+    with pytest.raises(Interrupt):
+        train_planner(cfg, log=crash_at_step_12)
+    lines: list[str] = []
+    split = train_planner(cfg, log=lines.append)
+    assert lines[0] == "resuming from step 10 of 20"
+    a, b = OFTPlanner.load(whole), OFTPlanner.load(split)
+    for (name, x), (_, y) in zip(a.model.state_dict().items(), b.model.state_dict().items(), strict=True):
+        torch.testing.assert_close(x, y, rtol=0, atol=0, msg=name)
+
+
+def test_a_run_folder_refuses_another_configuration(data: Path, tmp_path: Path) -> None:
+    train_planner(config(data, tmp_path, 5), log=lambda _: None)
+    with pytest.raises(ValueError, match="another configuration"):
+        train_planner(config(data, tmp_path, 10, seed=1), log=lambda _: None)

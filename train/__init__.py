@@ -1,0 +1,1 @@
+"""Training of svvla's models from recorded demonstrations (planner now; verifier next)."""

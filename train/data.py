@@ -1,0 +1,87 @@
+"""Demonstrations in memory for training: robomimic/LIBERO HDF5 in, chunk windows out."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+
+@dataclass
+class Demo:
+    """One demonstration: images by camera, proprio, labels (clean expert actions), instruction."""
+
+    images: dict[str, np.ndarray]  # camera -> (N, H, W, 3) uint8
+    proprio: np.ndarray  # (N, 8) float32
+    actions: np.ndarray  # (N, 7) float32
+    instruction: str
+    seed: int
+
+
+CAMERA_KEYS = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
+
+
+def load_demos(paths: list[Path]) -> list[Demo]:
+    """Every demo of every file (a `demo.hdf5` or a folder holding one), in file and demo order."""
+    demos = []
+    for path in paths:
+        path = path / "demo.hdf5" if path.is_dir() else path
+        with h5py.File(path, "r") as f:
+            for name in sorted(f["data"], key=lambda n: int(n.split("_")[1])):
+                g = f["data"][name]
+                obs = g["obs"]
+                demos.append(
+                    Demo(
+                        images={cam: obs[key][:] for cam, key in CAMERA_KEYS.items()},
+                        proprio=np.concatenate([obs["ee_pos"][:], obs["ee_ori"][:], obs["gripper_states"][:]], 1),
+                        actions=g["actions"][:].astype(np.float32),
+                        instruction=str(g.attrs["instruction"]),
+                        seed=int(g.attrs["seed"]),
+                    )
+                )
+    if not demos:
+        raise ValueError(f"no demonstrations in {', '.join(map(str, paths))}")
+    return demos
+
+
+def content_hash(paths: list[Path]) -> str:
+    """sha256 over the data files' bytes: names the exact data a checkpoint was trained on."""
+    h = hashlib.sha256()
+    for path in paths:
+        path = path / "demo.hdf5" if path.is_dir() else path
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def action_bounds(demos: list[Demo], min_span: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
+    """OFT's q01/q99 bounds per dimension, widened where a dimension barely moves."""
+    actions = np.concatenate([d.actions for d in demos])
+    low, high = np.quantile(actions, 0.01, axis=0), np.quantile(actions, 0.99, axis=0)
+    pad = np.maximum(min_span - (high - low), 0.0) / 2
+    return (low - pad).astype(np.float32), (high + pad).astype(np.float32)
+
+
+def normalize(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    return np.clip(2.0 * (actions - low) / (high - low) - 1.0, -1.0, 1.0).astype(np.float32)
+
+
+def chunk_targets(demo: Demo, t: int, k: int) -> np.ndarray:
+    """Actions t .. t+k-1, the last one repeated past the episode's end (the robot holds at the goal)."""
+    idx = np.minimum(np.arange(t, t + k), len(demo.actions) - 1)
+    return demo.actions[idx]
+
+
+def split_by_demo(demos: list[Demo], val_fraction: float, seed: int) -> tuple[list[Demo], list[Demo]]:
+    """Hold out whole demonstrations (never neighbouring frames of a training one)."""
+    order = np.random.default_rng(seed).permutation(len(demos))
+    if len(demos) < 2 or val_fraction == 0:
+        return list(demos), []
+    n_val = min(max(round(len(demos) * val_fraction), 1), len(demos) - 1)
+    val = [demos[i] for i in sorted(order[:n_val])]
+    train = [demos[i] for i in sorted(order[n_val:])]
+    return train, val

@@ -1,0 +1,242 @@
+"""`svvla train planner`: OpenVLA-OFT's recipe for the `oft` planner on recorded demonstrations.
+
+K-action chunks, L1 regression on actions normalised to [-1, 1] by the training data's q01/q99,
+AdamW with warm-up and cosine decay, bf16 autocast on CPU. Validation loss on held-out whole
+demonstrations; periodic checkpoints written atomically; rerunning the same command resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from svvla.server.oft import Normalization, OFTConfig, OFTModel, OFTPlanner, tokenize
+from svvla.train.data import Demo, action_bounds, chunk_targets, content_hash, load_demos, normalize, split_by_demo
+
+STATE_FILE = "train_state.pt"
+
+
+class PlannerTrainConfig(BaseModel):
+    """Everything that decides a planner training run (stored beside its checkpoint)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    data: list[Path]
+    out: Path
+    model: OFTConfig = Field(default_factory=OFTConfig)
+    steps: int = Field(default=3000, ge=1)
+    batch_size: int = Field(default=64, ge=1)
+    lr: float = Field(default=5e-4, gt=0)
+    weight_decay: float = Field(default=0.01, ge=0)
+    warmup_steps: int = Field(default=100, ge=0)
+    val_fraction: float = Field(default=0.1, ge=0, lt=1)
+    eval_every: int = Field(default=250, ge=1)
+    save_every: int = Field(default=250, ge=1)
+    log_every: int = Field(default=25, ge=1)
+    seed: int = 0
+    bf16: bool = True
+    threads: int | None = None
+
+
+class Batches:
+    """Random (demo, step) windows turned into model inputs and normalised chunk targets."""
+
+    def __init__(self, demos: list[Demo], cfg: OFTConfig, norm: Normalization) -> None:
+        self.demos, self.cfg = demos, cfg
+        self.index = np.array([(d, t) for d, demo in enumerate(demos) for t in range(len(demo.actions))])
+        self.low, self.high = np.asarray(norm.action_low, np.float32), np.asarray(norm.action_high, np.float32)
+        self.pmean, self.pstd = np.asarray(norm.proprio_mean, np.float32), np.asarray(norm.proprio_std, np.float32)
+        self.words = [tokenize(d.instruction, cfg.vocab_size, cfg.max_words) for d in demos]
+
+    def make(self, rows: np.ndarray) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor]:
+        demos = [self.demos[d] for d, _ in rows]
+        images = {
+            cam: torch.from_numpy(np.stack([demo.images[cam][t] for demo, (_, t) in zip(demos, rows, strict=True)]))
+            .permute(0, 3, 1, 2)
+            .float()
+            .div_(255.0)
+            for cam in self.cfg.cameras
+        }
+        words = torch.tensor([self.words[d] for d, _ in rows], dtype=torch.long)
+        proprio = torch.from_numpy(
+            (np.stack([demo.proprio[t] for demo, (_, t) in zip(demos, rows, strict=True)]) - self.pmean) / self.pstd
+        )
+        targets = np.stack(
+            [
+                normalize(chunk_targets(demo, t, self.cfg.chunk_size), self.low, self.high)
+                for demo, (_, t) in zip(demos, rows, strict=True)
+            ]
+        )
+        return images, words, proprio.float(), torch.from_numpy(targets)
+
+    def sample(self, rng: np.random.Generator, batch_size: int):
+        return self.make(self.index[rng.integers(0, len(self.index), batch_size)])
+
+    def fixed(self, limit: int = 512) -> list[np.ndarray]:
+        """A deterministic evaluation set: evenly spaced windows, in batches of 64."""
+        rows = self.index[np.linspace(0, len(self.index) - 1, min(limit, len(self.index))).astype(int)]
+        return [rows[i : i + 64] for i in range(0, len(rows), 64)]
+
+
+def _lr_at(step: int, cfg: PlannerTrainConfig) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _l1(model: OFTModel, batch, bf16: bool) -> torch.Tensor:
+    images, words, proprio, targets = batch
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        actions, _ = model(images, words, proprio)
+    return (actions.float() - targets).abs().mean()
+
+
+@torch.no_grad()
+def evaluate(model: OFTModel, batches: Batches, bf16: bool) -> float:
+    model.eval()
+    losses = [(_l1(model, batches.make(rows), bf16).item(), len(rows)) for rows in batches.fixed()]
+    model.train()
+    return sum(loss * n for loss, n in losses) / sum(n for _, n in losses)
+
+
+def _save_atomic(obj: dict, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str], None] = print) -> Path:
+    """Train (or resume) and export `cfg.out/planner`; returns that checkpoint folder."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    demos = load_demos(cfg.data)
+    train, val = split_by_demo(demos, cfg.val_fraction, cfg.seed)
+    low, high = action_bounds(train)
+    proprio = np.concatenate([d.proprio for d in train])
+    norm = Normalization(
+        action_low=tuple(map(float, low)),
+        action_high=tuple(map(float, high)),
+        proprio_mean=tuple(map(float, proprio.mean(0))),
+        proprio_std=tuple(map(float, np.maximum(proprio.std(0), 1e-3))),
+    )
+    train_b, val_b = Batches(train, cfg.model, norm), (Batches(val, cfg.model, norm) if val else None)
+    torch.manual_seed(cfg.seed)
+    model = OFTModel(cfg.model)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(cfg.seed)
+    step, history = 0, []
+    state_path = cfg.out / STATE_FILE
+    if state_path.exists():
+        state = torch.load(state_path, weights_only=True)
+        if state["config"] != cfg.model_dump(mode="json", exclude={"steps"}):
+            raise ValueError(f"{state_path} belongs to a run with another configuration; use a new --out")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        rng.bit_generator.state = json.loads(state["rng"])
+        torch.set_rng_state(state["torch_rng"])
+        step, history = int(state["step"]), json.loads(state["history"])
+        log(f"resuming from step {step} of {cfg.steps}")
+    n_params = sum(p.numel() for p in model.parameters())
+    log(
+        f"planner {n_params / 1e6:.2f} M parameters; {len(train)} train / {len(val)} val demonstrations, "
+        f"{len(train_b.index)} train windows; {cfg.steps} steps of batch {cfg.batch_size}"
+    )
+
+    def checkpoint() -> None:
+        _save_atomic(
+            {
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "step": step,
+                "rng": json.dumps(rng.bit_generator.state),
+                "torch_rng": torch.get_rng_state(),
+                "history": json.dumps(history),
+                "config": cfg.model_dump(mode="json", exclude={"steps"}),
+            },
+            state_path,
+        )
+
+    model.train()
+    start, start_step, ema = time.perf_counter(), step, None
+    while step < cfg.steps:
+        for group in opt.param_groups:
+            group["lr"] = _lr_at(step, cfg)
+        loss = _l1(model, train_b.sample(rng, cfg.batch_size), cfg.bf16)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+        record: dict[str, float] = {}
+        if val_b is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
+            record["val_l1"] = evaluate(model, val_b, cfg.bf16)
+        if step % cfg.log_every == 0 or step == cfg.steps or record:
+            rate = (step - start_step) / (time.perf_counter() - start)
+            record.update(step=step, train_l1=round(ema, 5))
+            history.append(record)
+            val_text = f"  val L1 {record['val_l1']:.4f}" if "val_l1" in record else ""
+            log(
+                f"step {step}/{cfg.steps}  train L1 {ema:.4f}{val_text}  {rate:.2f} steps/s  "
+                f"~{(cfg.steps - step) / max(rate, 1e-9) / 60:.1f} min left"
+            )
+        if step % cfg.save_every == 0 or step == cfg.steps:
+            checkpoint()
+    vals = [h["val_l1"] for h in history if "val_l1" in h]
+    extra = {
+        "training": {
+            "command": command,
+            "seed": cfg.seed,
+            "steps": cfg.steps,
+            "batch_size": cfg.batch_size,
+            "lr": cfg.lr,
+            "data": [str(p) for p in cfg.data],
+            "data_sha256": content_hash(cfg.data),
+            "demonstrations": len(demos),
+            "train_demonstrations": len(train),
+            "val_demonstrations": len(val),
+            "final_train_l1": history[-1]["train_l1"] if history else None,
+            "final_val_l1": vals[-1] if vals else None,
+            "history": history,
+        }
+    }
+    target = cfg.out / "planner"
+    OFTPlanner(model.eval(), norm, trained=True).save(target, extra=extra)
+    log(f"planner checkpoint written to {target}" + (f" (val L1 {vals[-1]:.4f})" if vals else ""))
+    return target
+
+
+def main_args(args, argv: list[str]) -> int:
+    """Entry from `svvla train planner`."""
+    model = OFTConfig.model_validate_json(args.model_config.read_text()) if args.model_config else OFTConfig()
+    try:
+        cfg = PlannerTrainConfig(
+            data=args.data,
+            out=args.out,
+            model=model,
+            steps=args.steps,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            seed=args.seed,
+            bf16=not args.fp32,
+            val_fraction=args.val_fraction,
+            eval_every=args.eval_every,
+            save_every=args.save_every,
+            log_every=args.log_every,
+            threads=args.threads,
+        )
+        train_planner(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
+    except (ValueError, OSError) as exc:
+        print(f"svvla train planner: {exc}", file=sys.stderr)
+        return 2
+    return 0
