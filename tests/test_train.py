@@ -79,7 +79,7 @@ def test_resume_continues_exactly_where_it_stopped(data: Path, tmp_path: Path) -
         train_planner(cfg, log=crash_at_step_12)
     lines: list[str] = []
     split = train_planner(cfg, log=lines.append)
-    assert lines[0] == "resuming from step 10 of 20"
+    assert "resuming from step 10 of 20" in lines
     a, b = OFTPlanner.load(whole), OFTPlanner.load(split)
     for (name, x), (_, y) in zip(a.model.state_dict().items(), b.model.state_dict().items(), strict=True):
         torch.testing.assert_close(x, y, rtol=0, atol=0, msg=name)

@@ -7,42 +7,25 @@ demonstrations; periodic checkpoints written atomically; rerunning the same comm
 
 from __future__ import annotations
 
-import json
-import math
-import os
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 from svvla.server.oft import Normalization, OFTConfig, OFTModel, OFTPlanner, tokenize
 from svvla.train.data import Demo, action_bounds, chunk_targets, content_hash, load_demos, normalize, split_by_demo
+from svvla.train.loop import LoopConfig, run_loop
 
-STATE_FILE = "train_state.pt"
 
-
-class PlannerTrainConfig(BaseModel):
+class PlannerTrainConfig(LoopConfig):
     """Everything that decides a planner training run (stored beside its checkpoint)."""
-
-    model_config = ConfigDict(extra="forbid")
 
     data: list[Path]
     out: Path
     model: OFTConfig = Field(default_factory=OFTConfig)
-    steps: int = Field(default=3000, ge=1)
-    batch_size: int = Field(default=64, ge=1)
-    lr: float = Field(default=5e-4, gt=0)
-    weight_decay: float = Field(default=0.01, ge=0)
-    warmup_steps: int = Field(default=100, ge=0)
     val_fraction: float = Field(default=0.1, ge=0, lt=1)
-    eval_every: int = Field(default=250, ge=1)
-    save_every: int = Field(default=250, ge=1)
-    log_every: int = Field(default=25, ge=1)
-    seed: int = 0
-    bf16: bool = True
     threads: int | None = None
 
 
@@ -86,32 +69,16 @@ class Batches:
         return [rows[i : i + 64] for i in range(0, len(rows), 64)]
 
 
-def _lr_at(step: int, cfg: PlannerTrainConfig) -> float:
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
-    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
-
-
-def _l1(model: OFTModel, batch, bf16: bool) -> torch.Tensor:
+def _l1(model: torch.nn.Module, batch) -> torch.Tensor:
     images, words, proprio, targets = batch
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        actions, _ = model(images, words, proprio)
+    actions, _ = model(images, words, proprio)
     return (actions.float() - targets).abs().mean()
 
 
-@torch.no_grad()
-def evaluate(model: OFTModel, batches: Batches, bf16: bool) -> float:
-    model.eval()
-    losses = [(_l1(model, batches.make(rows), bf16).item(), len(rows)) for rows in batches.fixed()]
-    model.train()
+def evaluate(model: torch.nn.Module, batches: Batches) -> float:
+    """Mean L1 over `batches.fixed()` (the caller sets eval mode and autocast)."""
+    losses = [(_l1(model, batches.make(rows)).item(), len(rows)) for rows in batches.fixed()]
     return sum(loss * n for loss, n in losses) / sum(n for _, n in losses)
-
-
-def _save_atomic(obj: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str], None] = print) -> Path:
@@ -132,66 +99,21 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     train_b, val_b = Batches(train, cfg.model, norm), (Batches(val, cfg.model, norm) if val else None)
     torch.manual_seed(cfg.seed)
     model = OFTModel(cfg.model)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    rng = np.random.default_rng(cfg.seed)
-    step, history = 0, []
-    state_path = cfg.out / STATE_FILE
-    if state_path.exists():
-        state = torch.load(state_path, weights_only=True)
-        if state["config"] != cfg.model_dump(mode="json", exclude={"steps"}):
-            raise ValueError(f"{state_path} belongs to a run with another configuration; use a new --out")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        rng.bit_generator.state = json.loads(state["rng"])
-        torch.set_rng_state(state["torch_rng"])
-        step, history = int(state["step"]), json.loads(state["history"])
-        log(f"resuming from step {step} of {cfg.steps}")
     n_params = sum(p.numel() for p in model.parameters())
     log(
         f"planner {n_params / 1e6:.2f} M parameters; {len(train)} train / {len(val)} val demonstrations, "
         f"{len(train_b.index)} train windows; {cfg.steps} steps of batch {cfg.batch_size}"
     )
-
-    def checkpoint() -> None:
-        _save_atomic(
-            {
-                "model": model.state_dict(),
-                "optimizer": opt.state_dict(),
-                "step": step,
-                "rng": json.dumps(rng.bit_generator.state),
-                "torch_rng": torch.get_rng_state(),
-                "history": json.dumps(history),
-                "config": cfg.model_dump(mode="json", exclude={"steps"}),
-            },
-            state_path,
-        )
-
-    model.train()
-    start, start_step, ema = time.perf_counter(), step, None
-    while step < cfg.steps:
-        for group in opt.param_groups:
-            group["lr"] = _lr_at(step, cfg)
-        loss = _l1(model, train_b.sample(rng, cfg.batch_size), cfg.bf16)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        step += 1
-        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
-        record: dict[str, float] = {}
-        if val_b is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
-            record["val_l1"] = evaluate(model, val_b, cfg.bf16)
-        if step % cfg.log_every == 0 or step == cfg.steps or record:
-            rate = (step - start_step) / (time.perf_counter() - start)
-            record.update(step=step, train_l1=round(ema, 5))
-            history.append(record)
-            val_text = f"  val L1 {record['val_l1']:.4f}" if "val_l1" in record else ""
-            log(
-                f"step {step}/{cfg.steps}  train L1 {ema:.4f}{val_text}  {rate:.2f} steps/s  "
-                f"~{(cfg.steps - step) / max(rate, 1e-9) / 60:.1f} min left"
-            )
-        if step % cfg.save_every == 0 or step == cfg.steps:
-            checkpoint()
+    history = run_loop(
+        model,
+        cfg.out,
+        cfg,
+        identity={"trainer": "planner"},
+        sample=lambda rng: train_b.sample(rng, cfg.batch_size),
+        loss_fn=_l1,
+        evaluate=(lambda m: {"val_l1": evaluate(m, val_b)}) if val_b is not None else None,
+        log=log,
+    )
     vals = [h["val_l1"] for h in history if "val_l1" in h]
     extra = {
         "training": {
@@ -211,7 +133,7 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         }
     }
     target = cfg.out / "planner"
-    OFTPlanner(model.eval(), norm, trained=True).save(target, extra=extra)
+    OFTPlanner(model, norm, trained=True).save(target, extra=extra)
     log(f"planner checkpoint written to {target}" + (f" (val L1 {vals[-1]:.4f})" if vals else ""))
     return target
 

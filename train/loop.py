@@ -1,0 +1,132 @@
+"""The training loop both trainers share: AdamW, warm-up + cosine, bf16 autocast, progress lines,
+periodic held-out evaluation, atomic checkpoints, and exact resume from `train_state.pt`."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+STATE_FILE = "train_state.pt"
+# Settings a resumed run may change without changing what it computes.
+BOOKKEEPING = {"steps", "eval_every", "save_every", "log_every", "threads", "out"}
+
+
+class LoopConfig(BaseModel):
+    """Optimisation and bookkeeping settings of one run."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    steps: int = Field(default=3000, ge=1)
+    batch_size: int = Field(default=64, ge=1)
+    lr: float = Field(default=5e-4, gt=0)
+    weight_decay: float = Field(default=0.01, ge=0)
+    warmup_steps: int = Field(default=100, ge=0)
+    eval_every: int = Field(default=250, ge=1)
+    save_every: int = Field(default=250, ge=1)
+    log_every: int = Field(default=25, ge=1)
+    seed: int = 0
+    bf16: bool = True
+
+
+def lr_at(step: int, cfg: LoopConfig) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _save_atomic(obj: dict, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def run_loop(
+    model: torch.nn.Module,
+    out: Path,
+    cfg: LoopConfig,
+    identity: dict[str, Any],
+    sample: Callable[[np.random.Generator], Any],
+    loss_fn: Callable[[torch.nn.Module, Any], torch.Tensor],
+    evaluate: Callable[[torch.nn.Module], dict[str, float]] | None,
+    log: Callable[[str], None],
+) -> list[dict[str, Any]]:
+    """Optimise `model` for `cfg.steps` steps and return the logged history.
+
+    `identity` is everything (but the step count) that makes the run what it is; a run folder
+    whose saved identity differs is refused rather than silently mixed.
+    """
+    opt = torch.optim.AdamW(
+        [p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
+    )
+    rng = np.random.default_rng(cfg.seed)
+    step, history = 0, []
+    state_path = out / STATE_FILE
+    settings = cfg.model_dump(mode="json", exclude=BOOKKEEPING & set(type(cfg).model_fields))
+    ident = json.loads(json.dumps({**identity, "settings": settings}, default=str))
+    if state_path.exists():
+        state = torch.load(state_path, weights_only=True)
+        if json.loads(state["identity"]) != ident:
+            raise ValueError(f"{state_path} belongs to a run with another configuration; use a new --out")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        rng.bit_generator.state = json.loads(state["rng"])
+        torch.set_rng_state(state["torch_rng"])
+        step, history = int(state["step"]), json.loads(state["history"])
+        log(f"resuming from step {step} of {cfg.steps}")
+
+    def checkpoint() -> None:
+        _save_atomic(
+            {
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "step": step,
+                "rng": json.dumps(rng.bit_generator.state),
+                "torch_rng": torch.get_rng_state(),
+                "history": json.dumps(history),
+                "identity": json.dumps(ident),
+            },
+            state_path,
+        )
+
+    model.train()
+    start, start_step, ema = time.perf_counter(), step, None
+    while step < cfg.steps:
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step, cfg)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            loss = loss_fn(model, sample(rng))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+        record: dict[str, Any] = {}
+        if evaluate is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
+            model.eval()
+            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                record.update(evaluate(model))
+            model.train()
+        if step % cfg.log_every == 0 or step == cfg.steps or record:
+            rate = (step - start_step) / (time.perf_counter() - start)
+            record = {"step": step, "train_l1": round(ema, 5), **record}
+            history.append(record)
+            extra = "".join(f"  {k} {v:.4f}" for k, v in record.items() if k.startswith("val") and isinstance(v, float))
+            log(
+                f"step {step}/{cfg.steps}  train L1 {ema:.4f}{extra}  {rate:.2f} steps/s  "
+                f"~{(cfg.steps - step) / max(rate, 1e-9) / 60:.1f} min left"
+            )
+        if step % cfg.save_every == 0 or step == cfg.steps:
+            checkpoint()
+    model.eval()
+    return history
