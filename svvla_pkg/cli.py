@@ -1,4 +1,4 @@
-"""`svvla`: umbrella command for the project's offline jobs (`svvla data collect`, `svvla train planner`)."""
+"""`svvla`: umbrella command for the project's offline jobs (`svvla data collect`, `svvla train planner|verifier`)."""
 
 from __future__ import annotations
 
@@ -29,6 +29,12 @@ def _data_collect(args: argparse.Namespace) -> int:
 
 def _train_planner(args: argparse.Namespace) -> int:
     from svvla.train.planner import main_args
+
+    return main_args(args, sys.argv[1:])
+
+
+def _train_verifier(args: argparse.Namespace) -> int:
+    from svvla.train.verifier import main_args
 
     return main_args(args, sys.argv[1:])
 
@@ -64,6 +70,25 @@ def build_parser() -> argparse.ArgumentParser:
     planner.add_argument("--threads", type=int, default=None)
     planner.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     planner.set_defaults(run=_train_planner)
+
+    verifier = train.add_parser("verifier", help="train the verifier against a frozen planner (paper Sec. 3.3)")
+    verifier.add_argument("--data", type=Path, nargs="+", required=True, help="demo.hdf5 files or their folders")
+    verifier.add_argument("--planner", type=Path, required=True, help="the frozen planner checkpoint folder")
+    verifier.add_argument("--out", type=Path, required=True, help="run folder; rerunning resumes it")
+    verifier.add_argument("--steps", type=int, default=2000)
+    verifier.add_argument("--batch-size", type=int, default=64)
+    verifier.add_argument("--lr", type=float, default=8e-4)
+    verifier.add_argument("--seed", type=int, default=0)
+    verifier.add_argument("--window-stride", type=int, default=4, help="a planning window every N demo steps")
+    verifier.add_argument("--no-context", action="store_true", help="ablation: verifier without F0")
+    verifier.add_argument("--no-image", action="store_true", help="ablation: verifier without I_t")
+    verifier.add_argument("--val-fraction", type=float, default=0.1)
+    verifier.add_argument("--eval-every", type=int, default=250)
+    verifier.add_argument("--save-every", type=int, default=250)
+    verifier.add_argument("--log-every", type=int, default=25)
+    verifier.add_argument("--threads", type=int, default=None)
+    verifier.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    verifier.set_defaults(run=_train_verifier)
     return parser
 
 

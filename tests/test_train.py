@@ -8,10 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from svvla.client.verifier import TorchVerifier, VerifierConfig
+from svvla.protocol import Observation
 from svvla.server.oft import OFTConfig, OFTPlanner
 from svvla.sim.record import CollectConfig, collect
 from svvla.train.data import content_hash, load_demos, split_by_demo
 from svvla.train.planner import PlannerTrainConfig, train_planner
+from svvla.train.verifier import VerifierTrainConfig, Windows, train_verifier
 
 TINY = OFTConfig(image_size=32, grid=2, stem_channels=(8,), width=32, depth=2, heads=2)
 
@@ -89,3 +92,72 @@ def test_a_run_folder_refuses_another_configuration(data: Path, tmp_path: Path) 
     train_planner(config(data, tmp_path, 5), log=lambda _: None)
     with pytest.raises(ValueError, match="another configuration"):
         train_planner(config(data, tmp_path, 10, seed=1), log=lambda _: None)
+
+
+@pytest.fixture(scope="module")
+def frozen_planner(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("planner") / "planner"
+    OFTPlanner.fresh(TINY, seed=4).save(path)
+    return path
+
+
+TINY_VERIFIER = VerifierConfig(image_size=32, patch=8, dim=32, depth=1, heads=2, context_dim=32, fusion_dim=32)
+
+
+def verifier_config(data: Path, planner: Path, out: Path, steps: int, **kw) -> VerifierTrainConfig:
+    return VerifierTrainConfig(
+        data=[data],
+        planner=planner,
+        out=out,
+        steps=steps,
+        batch_size=16,
+        lr=3e-3,
+        warmup_steps=2,
+        val_fraction=0.25,
+        eval_every=10,
+        save_every=10,
+        log_every=5,
+        threads=1,
+        window_stride=8,
+        **kw,
+    )
+
+
+def test_verifier_training_caches_f0_learns_and_records(data: Path, frozen_planner: Path, tmp_path: Path) -> None:
+    planner = OFTPlanner.load(frozen_planner)
+    demos = load_demos([data])
+    windows = Windows(demos, planner, "agentview", stride=8)
+    w = 3
+    d, t0 = windows.starts[w]
+    obs = Observation(
+        images={c: demos[d].images[c][t0] for c in ("agentview", "wrist")},
+        proprio=demos[d].proprio[t0],
+        instruction=demos[d].instruction,
+    )
+    np.testing.assert_allclose(windows.contexts[w], planner.plan([obs]).contexts[0], rtol=1e-5, atol=1e-6)
+    assert all(
+        1 <= t < 64 and windows.starts[wi][1] + t < len(demos[windows.starts[wi][0]].actions)
+        for wi, t in windows.samples
+    )
+
+    path = train_verifier(
+        verifier_config(data, frozen_planner, tmp_path, 40, verifier=TINY_VERIFIER),
+        command="svvla train verifier (test)",
+        log=lambda _: None,
+    )
+    meta = json.loads((path / "verifier.json").read_text())["training"]
+    assert meta["history"][-1]["train_l1"] < meta["history"][0]["train_l1"]
+    assert meta["planner"] == str(frozen_planner) and len(meta["planner_sha256"]) == 64
+    final = meta["final_eval"]
+    assert {"val_l1", "val_plan_l1", "t1-7"} <= set(final) and final["t1-7"]["n"] > 0
+    verifier = TorchVerifier.load(path)
+    ref = verifier.reference_action(demos[0].images["agentview"][5], windows.contexts[0])
+    assert ref.shape == (7,) and np.all(np.isfinite(ref))
+
+
+@pytest.mark.parametrize("ablation", [{"use_context": False}, {"use_image": False}])
+def test_verifier_ablations_train(data: Path, frozen_planner: Path, tmp_path: Path, ablation: dict) -> None:
+    vcfg = TINY_VERIFIER.model_copy(update=ablation)
+    path = train_verifier(verifier_config(data, frozen_planner, tmp_path, 5, verifier=vcfg), log=lambda _: None)
+    loaded = TorchVerifier.load(path)
+    assert loaded.cfg.use_context == vcfg.use_context and loaded.cfg.use_image == vcfg.use_image

@@ -1,0 +1,224 @@
+"""`svvla train verifier`: the paper's verifier training (Sec. 3.3) against a frozen planner.
+
+For windows starting at t0 (every `window_stride` steps of every demonstration) the planner runs
+once on the observation at t0; its F0 (and its chunk, for the "trust the plan" baseline) are cached.
+The verifier then learns (I_{t0+t}, F0(t0)) -> the demonstrated action at t0+t, t = 1 .. K-1, with
+L1 on actions normalised by the planner's own bounds (the space the deviation rule compares in).
+The image encoder is trained jointly from scratch: no ImageNet weights can be had here, and the
+planner's frames are the only images the verifier will ever see.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydantic import Field
+from svvla.client.verifier import TorchVerifier, VerifierConfig, VerifierModel
+from svvla.protocol import Observation
+from svvla.server.oft import OFTPlanner
+from svvla.train.data import Demo, content_hash, load_demos, normalize, split_by_demo
+from svvla.train.loop import LoopConfig, run_loop
+
+T_BUCKETS = ((1, 8), (8, 16), (16, 32), (32, 64))
+
+
+class VerifierTrainConfig(LoopConfig):
+    """Everything that decides a verifier training run."""
+
+    data: list[Path]
+    out: Path
+    planner: Path
+    verifier: VerifierConfig | None = None  # default: the standard verifier sized to the planner's F0
+    window_stride: int = Field(default=4, ge=1)
+    val_fraction: float = Field(default=0.1, ge=0, lt=1)
+    threads: int | None = None
+    lr: float = 8e-4  # paper Sec. 4.2
+    batch_size: int = 64
+
+
+class Windows:
+    """Cached planner outputs per window and the (window, t) samples drawn from them."""
+
+    def __init__(self, demos: list[Demo], planner: OFTPlanner, camera: str, stride: int) -> None:
+        self.demos, self.camera = demos, camera
+        k = planner.cfg.chunk_size
+        self.starts = [(d, t0) for d, demo in enumerate(demos) for t0 in range(0, len(demo.actions) - 1, stride)]
+        self.low = np.asarray(planner.norm.action_low, np.float32)
+        self.high = np.asarray(planner.norm.action_high, np.float32)
+        contexts, plans = [], []
+        for i in range(0, len(self.starts), 32):
+            obs = [self._observation(d, t0) for d, t0 in self.starts[i : i + 32]]
+            out = planner.plan(obs)
+            contexts.append(out.contexts)
+            plans.append(normalize(out.actions, self.low, self.high))
+        self.contexts = np.concatenate(contexts).astype(np.float32)
+        self.plans = np.concatenate(plans)  # (W, K, A), normalised
+        self.samples = np.array(
+            [(w, t) for w, (d, t0) in enumerate(self.starts) for t in range(1, k) if t0 + t < len(demos[d].actions)]
+        )
+
+    def _observation(self, d: int, t: int) -> Observation:
+        demo = self.demos[d]
+        return Observation(
+            images={cam: img[t] for cam, img in demo.images.items()},
+            proprio=demo.proprio[t],
+            instruction=demo.instruction,
+        )
+
+    def make(self, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
+        frames, targets = [], []
+        for w, t in rows:
+            d, t0 = self.starts[w]
+            frames.append(self.demos[d].images[self.camera][t0 + t])
+            targets.append(self.demos[d].actions[t0 + t])
+        images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float().div_(255.0)
+        target = normalize(np.stack(targets), self.low, self.high)
+        planned = self.plans[rows[:, 0], rows[:, 1]]
+        return images, torch.from_numpy(self.contexts[rows[:, 0]]), torch.from_numpy(target), planned, rows[:, 1]
+
+    def sample(self, rng: np.random.Generator, batch_size: int):
+        return self.make(self.samples[rng.integers(0, len(self.samples), batch_size)])
+
+    def fixed(self, limit: int = 2048) -> list[np.ndarray]:
+        rows = self.samples[np.linspace(0, len(self.samples) - 1, min(limit, len(self.samples))).astype(int)]
+        return [rows[i : i + 64] for i in range(0, len(rows), 64)]
+
+
+def _l1(model: torch.nn.Module, batch) -> torch.Tensor:
+    images, context, target, _, _ = batch
+    cfg = model.cfg
+    pred = model(images if cfg.use_image else None, context if cfg.use_context else None)
+    return (pred.float() - target).abs().mean()
+
+
+def evaluate(model: torch.nn.Module, windows: Windows) -> dict[str, float]:
+    """Verifier L1 and the planned action's own L1 to the demonstration, overall and by t bucket."""
+    cfg = model.cfg
+    err_v, err_p, ts = [], [], []
+    for rows in windows.fixed():
+        images, context, target, planned, t = windows.make(rows)
+        pred = model(images if cfg.use_image else None, context if cfg.use_context else None).float()
+        err_v.append((pred - target).abs().mean(1).numpy())
+        err_p.append(np.abs(planned - target.numpy()).mean(1))
+        ts.append(t)
+    ev, ep, t = np.concatenate(err_v), np.concatenate(err_p), np.concatenate(ts)
+    out = {"val_l1": float(ev.mean()), "val_plan_l1": float(ep.mean())}
+    for lo, hi in T_BUCKETS:
+        sel = (t >= lo) & (t < hi)
+        if sel.any():
+            out[f"t{lo}-{hi - 1}"] = {
+                "verifier_l1": round(float(ev[sel].mean()), 5),
+                "plan_l1": round(float(ep[sel].mean()), 5),
+                "n": int(sel.sum()),
+            }
+    return out
+
+
+def _file_hash(folder: Path) -> str:
+    h = hashlib.sha256()
+    for path in sorted(folder.iterdir()):
+        if path.is_file():
+            h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[str], None] = print) -> Path:
+    """Train (or resume) and export `cfg.out/verifier`; returns that checkpoint folder."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    planner = OFTPlanner.load(cfg.planner)
+    vcfg = cfg.verifier or VerifierConfig(image_size=planner.cfg.image_size, context_dim=planner.spec().context_dim)
+    if vcfg.use_context and vcfg.context_dim != planner.spec().context_dim:
+        raise ValueError(f"verifier context_dim {vcfg.context_dim} != planner F0 size {planner.spec().context_dim}")
+    demos = load_demos(cfg.data)
+    train, val = split_by_demo(demos, cfg.val_fraction, cfg.seed)
+    log(f"caching planner outputs for {len(train) + len(val)} demonstrations (every {cfg.window_stride} steps)")
+    train_w = Windows(train, planner, vcfg.camera, cfg.window_stride)
+    val_w = Windows(val, planner, vcfg.camera, cfg.window_stride) if val else None
+    torch.manual_seed(cfg.seed)
+    model = VerifierModel(vcfg)
+    log(
+        f"verifier {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters "
+        f"(image {'on' if vcfg.use_image else 'off'}, F0 {'on' if vcfg.use_context else 'off'}); "
+        f"{len(train_w.samples)} train samples from {len(train_w.starts)} windows"
+    )
+    history = run_loop(
+        model,
+        cfg.out,
+        cfg,
+        identity={"trainer": "verifier", "planner_sha256": _file_hash(cfg.planner)},
+        sample=lambda rng: train_w.sample(rng, cfg.batch_size),
+        loss_fn=_l1,
+        evaluate=(lambda m: evaluate(m, val_w)) if val_w is not None else None,
+        log=log,
+    )
+    last_eval = next((h for h in reversed(history) if "val_l1" in h), None)
+    extra = {
+        "training": {
+            "command": command,
+            "seed": cfg.seed,
+            "steps": cfg.steps,
+            "batch_size": cfg.batch_size,
+            "lr": cfg.lr,
+            "planner": str(cfg.planner),
+            "planner_sha256": _file_hash(cfg.planner),
+            "data": [str(p) for p in cfg.data],
+            "data_sha256": content_hash(cfg.data),
+            "train_demonstrations": len(train),
+            "val_demonstrations": len(val),
+            "final_train_l1": history[-1]["train_l1"] if history else None,
+            "final_eval": last_eval,
+            "history": history,
+        }
+    }
+    target = cfg.out / "verifier"
+    TorchVerifier(model, trained=True).save(target, extra=extra)
+    log(
+        f"verifier checkpoint written to {target}"
+        + (
+            f" (val L1 {last_eval['val_l1']:.4f}; the plan's own L1 {last_eval['val_plan_l1']:.4f})"
+            if last_eval
+            else ""
+        )
+    )
+    return target
+
+
+def main_args(args, argv: list[str]) -> int:
+    """Entry from `svvla train verifier`."""
+    try:
+        planner_cfg = OFTPlanner.load(args.planner).cfg
+        vcfg = VerifierConfig(
+            image_size=planner_cfg.image_size,
+            context_dim=planner_cfg.width,
+            use_context=not args.no_context,
+            use_image=not args.no_image,
+        )
+        cfg = VerifierTrainConfig(
+            data=args.data,
+            out=args.out,
+            planner=args.planner,
+            verifier=vcfg,
+            steps=args.steps,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            seed=args.seed,
+            bf16=not args.fp32,
+            val_fraction=args.val_fraction,
+            eval_every=args.eval_every,
+            save_every=args.save_every,
+            log_every=args.log_every,
+            threads=args.threads,
+            window_stride=args.window_stride,
+        )
+        train_verifier(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
+    except (ValueError, OSError) as exc:
+        print(f"svvla train verifier: {exc}", file=sys.stderr)
+        return 2
+    return 0
