@@ -39,6 +39,22 @@ def _train_verifier(args: argparse.Namespace) -> int:
     return main_args(args, sys.argv[1:])
 
 
+def _add_run_args(parser: argparse.ArgumentParser, steps: int, lr: float) -> None:
+    """Flags every trainer takes (they map onto `svvla.train.loop.LoopConfig`)."""
+    parser.add_argument("--data", type=Path, nargs="+", required=True, help="demo.hdf5 files or their folders")
+    parser.add_argument("--out", type=Path, required=True, help="run folder; rerunning resumes it")
+    parser.add_argument("--steps", type=int, default=steps)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--lr", type=float, default=lr)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--val-fraction", type=float, default=0.1, help="whole demonstrations held out")
+    parser.add_argument("--eval-every", type=int, default=250)
+    parser.add_argument("--save-every", type=int, default=250)
+    parser.add_argument("--log-every", type=int, default=25)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from svvla.sim.tasks import TASKS
 
@@ -56,38 +72,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     train = commands.add_parser("train", help="train the models").add_subparsers(dest="model", required=True)
     planner = train.add_parser("planner", help="train the oft planner on demonstrations (OpenVLA-OFT recipe)")
-    planner.add_argument("--data", type=Path, nargs="+", required=True, help="demo.hdf5 files or their folders")
-    planner.add_argument("--out", type=Path, required=True, help="run folder; rerunning resumes it")
+    _add_run_args(planner, steps=3000, lr=5e-4)
     planner.add_argument("--model-config", type=Path, default=None, help="JSON of OFTConfig fields")
-    planner.add_argument("--steps", type=int, default=3000)
-    planner.add_argument("--batch-size", type=int, default=64)
-    planner.add_argument("--lr", type=float, default=5e-4)
-    planner.add_argument("--seed", type=int, default=0)
-    planner.add_argument("--val-fraction", type=float, default=0.1)
-    planner.add_argument("--eval-every", type=int, default=250)
-    planner.add_argument("--save-every", type=int, default=250)
-    planner.add_argument("--log-every", type=int, default=25)
-    planner.add_argument("--threads", type=int, default=None)
-    planner.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     planner.set_defaults(run=_train_planner)
 
     verifier = train.add_parser("verifier", help="train the verifier against a frozen planner (paper Sec. 3.3)")
-    verifier.add_argument("--data", type=Path, nargs="+", required=True, help="demo.hdf5 files or their folders")
+    _add_run_args(verifier, steps=2000, lr=8e-4)
     verifier.add_argument("--planner", type=Path, required=True, help="the frozen planner checkpoint folder")
-    verifier.add_argument("--out", type=Path, required=True, help="run folder; rerunning resumes it")
-    verifier.add_argument("--steps", type=int, default=2000)
-    verifier.add_argument("--batch-size", type=int, default=64)
-    verifier.add_argument("--lr", type=float, default=8e-4)
-    verifier.add_argument("--seed", type=int, default=0)
     verifier.add_argument("--window-stride", type=int, default=4, help="a planning window every N demo steps")
     verifier.add_argument("--no-context", action="store_true", help="ablation: verifier without F0")
     verifier.add_argument("--no-image", action="store_true", help="ablation: verifier without I_t")
-    verifier.add_argument("--val-fraction", type=float, default=0.1)
-    verifier.add_argument("--eval-every", type=int, default=250)
-    verifier.add_argument("--save-every", type=int, default=250)
-    verifier.add_argument("--log-every", type=int, default=25)
-    verifier.add_argument("--threads", type=int, default=None)
-    verifier.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     verifier.set_defaults(run=_train_verifier)
     return parser
 

@@ -37,6 +37,24 @@ class LoopConfig(BaseModel):
     bf16: bool = True
 
 
+def run_args(args: Any) -> dict[str, Any]:
+    """The fields of a trainer config that come from the common command-line flags."""
+    return {
+        "data": args.data,
+        "out": args.out,
+        "steps": args.steps,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+        "seed": args.seed,
+        "bf16": not args.fp32,
+        "val_fraction": args.val_fraction,
+        "eval_every": args.eval_every,
+        "save_every": args.save_every,
+        "log_every": args.log_every,
+        "threads": args.threads,
+    }
+
+
 def lr_at(step: int, cfg: LoopConfig) -> float:
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps

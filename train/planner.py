@@ -16,7 +16,7 @@ import torch
 from pydantic import Field
 from svvla.server.oft import Normalization, OFTConfig, OFTModel, OFTPlanner, tokenize
 from svvla.train.data import Demo, action_bounds, chunk_targets, content_hash, load_demos, normalize, split_by_demo
-from svvla.train.loop import LoopConfig, run_loop
+from svvla.train.loop import LoopConfig, run_args, run_loop
 
 
 class PlannerTrainConfig(LoopConfig):
@@ -140,23 +140,9 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
 
 def main_args(args, argv: list[str]) -> int:
     """Entry from `svvla train planner`."""
-    model = OFTConfig.model_validate_json(args.model_config.read_text()) if args.model_config else OFTConfig()
     try:
-        cfg = PlannerTrainConfig(
-            data=args.data,
-            out=args.out,
-            model=model,
-            steps=args.steps,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            seed=args.seed,
-            bf16=not args.fp32,
-            val_fraction=args.val_fraction,
-            eval_every=args.eval_every,
-            save_every=args.save_every,
-            log_every=args.log_every,
-            threads=args.threads,
-        )
+        model = OFTConfig.model_validate_json(args.model_config.read_text()) if args.model_config else OFTConfig()
+        cfg = PlannerTrainConfig(model=model, **run_args(args))
         train_planner(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
     except (ValueError, OSError) as exc:
         print(f"svvla train planner: {exc}", file=sys.stderr)

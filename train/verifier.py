@@ -22,7 +22,7 @@ from svvla.client.verifier import TorchVerifier, VerifierConfig, VerifierModel
 from svvla.protocol import Observation
 from svvla.server.oft import OFTPlanner
 from svvla.train.data import Demo, content_hash, load_demos, normalize, split_by_demo
-from svvla.train.loop import LoopConfig, run_loop
+from svvla.train.loop import LoopConfig, run_args, run_loop
 
 T_BUCKETS = ((1, 8), (8, 16), (16, 32), (32, 64))
 
@@ -193,29 +193,15 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
 def main_args(args, argv: list[str]) -> int:
     """Entry from `svvla train verifier`."""
     try:
-        planner_cfg = OFTPlanner.load(args.planner).cfg
+        spec = OFTPlanner.load(args.planner).spec()
         vcfg = VerifierConfig(
-            image_size=planner_cfg.image_size,
-            context_dim=planner_cfg.width,
+            image_size=spec.image_shapes["agentview"][0],
+            context_dim=spec.context_dim,
             use_context=not args.no_context,
             use_image=not args.no_image,
         )
         cfg = VerifierTrainConfig(
-            data=args.data,
-            out=args.out,
-            planner=args.planner,
-            verifier=vcfg,
-            steps=args.steps,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            seed=args.seed,
-            bf16=not args.fp32,
-            val_fraction=args.val_fraction,
-            eval_every=args.eval_every,
-            save_every=args.save_every,
-            log_every=args.log_every,
-            threads=args.threads,
-            window_stride=args.window_stride,
+            planner=args.planner, verifier=vcfg, window_stride=args.window_stride, **run_args(args)
         )
         train_verifier(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
     except (ValueError, OSError) as exc:
