@@ -30,13 +30,13 @@ def _data_collect(args: argparse.Namespace) -> int:
 def _train_planner(args: argparse.Namespace) -> int:
     from svvla.train.planner import main_args
 
-    return main_args(args, sys.argv[1:])
+    return main_args(args, args.argv)
 
 
 def _train_verifier(args: argparse.Namespace) -> int:
     from svvla.train.verifier import main_args
 
-    return main_args(args, sys.argv[1:])
+    return main_args(args, args.argv)
 
 
 def _add_run_args(parser: argparse.ArgumentParser, steps: int, lr: float) -> None:
@@ -88,7 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
+    argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
+    args.argv = argv  # recorded beside trained weights as the command that made them
     return args.run(args)
 
 
