@@ -81,7 +81,7 @@ class PlannerClient(PlanSource):
         *,
         model: str = "oft",
         server_id: str | None = None,
-        mode: Mode = "peer",
+        mode: Mode | None = None,
         listen: Sequence[str] = (),
         config: str | Path | None = None,
         timeout: float = 5.0,

@@ -18,7 +18,7 @@ Mode = Literal["peer", "client", "router"]
 class SessionConfig:
     """Where a session listens and connects; everything else comes from `config_file` or Zenoh defaults."""
 
-    mode: Mode = "peer"
+    mode: Mode | None = None  # None: the config file's mode, else peer
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     config_file: Path | None = None
@@ -28,7 +28,7 @@ class SessionConfig:
     extra: dict[str, str] = field(default_factory=dict)  # json5 path -> json5 value
 
     def __post_init__(self) -> None:
-        if self.mode not in ("peer", "client", "router"):
+        if self.mode not in (None, "peer", "client", "router"):
             raise ValueError(f"mode must be peer, client or router, not {self.mode!r}")
         for ep in (*self.connect, *self.listen):
             if "/" not in ep:
@@ -38,12 +38,13 @@ class SessionConfig:
 
     def to_zenoh(self) -> zenoh.Config:
         cfg = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
-        cfg.insert_json5("mode", json.dumps(self.mode))
+        if self.mode is not None or self.config_file is None:  # flags override the file, the file the default
+            cfg.insert_json5("mode", json.dumps(self.mode or "peer"))
         if self.connect:
             cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         if self.listen:
             cfg.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        if not self.config_file or not self.multicast_scouting:
+        if self.config_file is None or self.multicast_scouting:  # a config file keeps its own scouting
             cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         if self.shared_memory is not None:
             cfg.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
@@ -57,10 +58,15 @@ class SessionConfig:
         return zenoh.open(self.to_zenoh())
 
 
-def add_session_args(parser: argparse.ArgumentParser, default_mode: Mode = "peer") -> None:
+def add_session_args(parser: argparse.ArgumentParser, default_mode: Mode | None = None) -> None:
     """The zenoh-python examples' common flags."""
     group = parser.add_argument_group("zenoh")
-    group.add_argument("--mode", choices=["peer", "client", "router"], default=default_mode)
+    group.add_argument(
+        "--mode",
+        choices=["peer", "client", "router"],
+        default=default_mode,
+        help="Zenoh mode (default: the --config file's, else peer)",
+    )
     group.add_argument(
         "--connect",
         "-e",
