@@ -136,8 +136,7 @@ def test_verifier_training_caches_f0_learns_and_records(data: Path, frozen_plann
     )
     np.testing.assert_allclose(windows.contexts[w], planner.plan([obs]).contexts[0], rtol=1e-5, atol=1e-6)
     assert all(
-        1 <= t < 64 and windows.starts[wi][1] + t < len(demos[windows.starts[wi][0]].actions)
-        for wi, t in windows.samples
+        1 <= t < 64 and windows.starts[wi][1] + t < len(demos[windows.starts[wi][0]].actions) for wi, t in windows.rows
     )
 
     path = train_verifier(

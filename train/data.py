@@ -85,3 +85,21 @@ def split_by_demo(demos: list[Demo], val_fraction: float, seed: int) -> tuple[li
     val = [demos[i] for i in sorted(order[:n_val])]
     train = [demos[i] for i in sorted(order[n_val:])]
     return train, val
+
+
+class SampleSet:
+    """Training rows (one per sample) and how to turn a set of rows into a batch; subclasses give `make`."""
+
+    rows: np.ndarray
+
+    def make(self, rows: np.ndarray):
+        raise NotImplementedError
+
+    def sample(self, rng: np.random.Generator, batch_size: int):
+        """A random batch (with replacement)."""
+        return self.make(self.rows[rng.integers(0, len(self.rows), batch_size)])
+
+    def fixed(self, limit: int, batch_size: int = 64) -> list[np.ndarray]:
+        """A deterministic evaluation set: `limit` evenly spaced rows, in batches."""
+        rows = self.rows[np.linspace(0, len(self.rows) - 1, min(limit, len(self.rows))).astype(int)]
+        return [rows[i : i + batch_size] for i in range(0, len(rows), batch_size)]

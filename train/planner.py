@@ -15,7 +15,16 @@ import numpy as np
 import torch
 from pydantic import Field
 from svvla.server.oft import Normalization, OFTConfig, OFTModel, OFTPlanner, tokenize
-from svvla.train.data import Demo, action_bounds, chunk_targets, content_hash, load_demos, normalize, split_by_demo
+from svvla.train.data import (
+    Demo,
+    SampleSet,
+    action_bounds,
+    chunk_targets,
+    content_hash,
+    load_demos,
+    normalize,
+    split_by_demo,
+)
 from svvla.train.loop import LoopConfig, run_args, run_loop
 
 
@@ -29,12 +38,12 @@ class PlannerTrainConfig(LoopConfig):
     threads: int | None = None
 
 
-class Batches:
+class Batches(SampleSet):
     """Random (demo, step) windows turned into model inputs and normalised chunk targets."""
 
     def __init__(self, demos: list[Demo], cfg: OFTConfig, norm: Normalization) -> None:
         self.demos, self.cfg = demos, cfg
-        self.index = np.array([(d, t) for d, demo in enumerate(demos) for t in range(len(demo.actions))])
+        self.rows = np.array([(d, t) for d, demo in enumerate(demos) for t in range(len(demo.actions))])
         self.low, self.high = np.asarray(norm.action_low, np.float32), np.asarray(norm.action_high, np.float32)
         self.pmean, self.pstd = np.asarray(norm.proprio_mean, np.float32), np.asarray(norm.proprio_std, np.float32)
         self.words = [tokenize(d.instruction, cfg.vocab_size, cfg.max_words) for d in demos]
@@ -60,14 +69,6 @@ class Batches:
         )
         return images, words, proprio.float(), torch.from_numpy(targets)
 
-    def sample(self, rng: np.random.Generator, batch_size: int):
-        return self.make(self.index[rng.integers(0, len(self.index), batch_size)])
-
-    def fixed(self, limit: int = 512) -> list[np.ndarray]:
-        """A deterministic evaluation set: evenly spaced windows, in batches of 64."""
-        rows = self.index[np.linspace(0, len(self.index) - 1, min(limit, len(self.index))).astype(int)]
-        return [rows[i : i + 64] for i in range(0, len(rows), 64)]
-
 
 def _l1(model: torch.nn.Module, batch) -> torch.Tensor:
     images, words, proprio, targets = batch
@@ -77,7 +78,7 @@ def _l1(model: torch.nn.Module, batch) -> torch.Tensor:
 
 def evaluate(model: torch.nn.Module, batches: Batches) -> float:
     """Mean L1 over `batches.fixed()` (the caller sets eval mode and autocast)."""
-    losses = [(_l1(model, batches.make(rows)).item(), len(rows)) for rows in batches.fixed()]
+    losses = [(_l1(model, batches.make(rows)).item(), len(rows)) for rows in batches.fixed(512)]
     return sum(loss * n for loss, n in losses) / sum(n for _, n in losses)
 
 
@@ -102,7 +103,7 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     n_params = sum(p.numel() for p in model.parameters())
     log(
         f"planner {n_params / 1e6:.2f} M parameters; {len(train)} train / {len(val)} val demonstrations, "
-        f"{len(train_b.index)} train windows; {cfg.steps} steps of batch {cfg.batch_size}"
+        f"{len(train_b.rows)} train windows; {cfg.steps} steps of batch {cfg.batch_size}"
     )
     history = run_loop(
         model,

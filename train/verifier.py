@@ -21,7 +21,7 @@ from pydantic import Field
 from svvla.client.verifier import TorchVerifier, VerifierConfig, VerifierModel
 from svvla.protocol import Observation
 from svvla.server.oft import OFTPlanner
-from svvla.train.data import Demo, content_hash, load_demos, normalize, split_by_demo
+from svvla.train.data import Demo, SampleSet, content_hash, load_demos, normalize, split_by_demo
 from svvla.train.loop import LoopConfig, run_args, run_loop
 
 T_BUCKETS = ((1, 8), (8, 16), (16, 32), (32, 64))
@@ -41,7 +41,7 @@ class VerifierTrainConfig(LoopConfig):
     batch_size: int = 64
 
 
-class Windows:
+class Windows(SampleSet):
     """Cached planner outputs per window and the (window, t) samples drawn from them."""
 
     def __init__(self, demos: list[Demo], planner: OFTPlanner, camera: str, stride: int) -> None:
@@ -58,7 +58,7 @@ class Windows:
             plans.append(normalize(out.actions, self.low, self.high))
         self.contexts = np.concatenate(contexts).astype(np.float32)
         self.plans = np.concatenate(plans)  # (W, K, A), normalised
-        self.samples = np.array(
+        self.rows = np.array(
             [(w, t) for w, (d, t0) in enumerate(self.starts) for t in range(1, k) if t0 + t < len(demos[d].actions)]
         )
 
@@ -81,13 +81,6 @@ class Windows:
         planned = self.plans[rows[:, 0], rows[:, 1]]
         return images, torch.from_numpy(self.contexts[rows[:, 0]]), torch.from_numpy(target), planned, rows[:, 1]
 
-    def sample(self, rng: np.random.Generator, batch_size: int):
-        return self.make(self.samples[rng.integers(0, len(self.samples), batch_size)])
-
-    def fixed(self, limit: int = 2048) -> list[np.ndarray]:
-        rows = self.samples[np.linspace(0, len(self.samples) - 1, min(limit, len(self.samples))).astype(int)]
-        return [rows[i : i + 64] for i in range(0, len(rows), 64)]
-
 
 def _l1(model: torch.nn.Module, batch) -> torch.Tensor:
     images, context, target, _, _ = batch
@@ -100,7 +93,7 @@ def evaluate(model: torch.nn.Module, windows: Windows) -> dict[str, float]:
     """Verifier L1 and the planned action's own L1 to the demonstration, overall and by t bucket."""
     cfg = model.cfg
     err_v, err_p, ts = [], [], []
-    for rows in windows.fixed():
+    for rows in windows.fixed(2048):
         images, context, target, planned, t = windows.make(rows)
         pred = model(images if cfg.use_image else None, context if cfg.use_context else None).float()
         err_v.append((pred - target).abs().mean(1).numpy())
@@ -141,18 +134,19 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
     log(f"caching planner outputs for {len(train) + len(val)} demonstrations (every {cfg.window_stride} steps)")
     train_w = Windows(train, planner, vcfg.camera, cfg.window_stride)
     val_w = Windows(val, planner, vcfg.camera, cfg.window_stride) if val else None
+    planner_sha256 = _file_hash(cfg.planner)
     torch.manual_seed(cfg.seed)
     model = VerifierModel(vcfg)
     log(
         f"verifier {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters "
         f"(image {'on' if vcfg.use_image else 'off'}, F0 {'on' if vcfg.use_context else 'off'}); "
-        f"{len(train_w.samples)} train samples from {len(train_w.starts)} windows"
+        f"{len(train_w.rows)} train samples from {len(train_w.starts)} windows"
     )
     history = run_loop(
         model,
         cfg.out,
         cfg,
-        identity={"trainer": "verifier", "planner_sha256": _file_hash(cfg.planner)},
+        identity={"trainer": "verifier", "planner_sha256": planner_sha256},
         sample=lambda rng: train_w.sample(rng, cfg.batch_size),
         loss_fn=_l1,
         evaluate=(lambda m: evaluate(m, val_w)) if val_w is not None else None,
@@ -167,7 +161,7 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
             "batch_size": cfg.batch_size,
             "lr": cfg.lr,
             "planner": str(cfg.planner),
-            "planner_sha256": _file_hash(cfg.planner),
+            "planner_sha256": planner_sha256,
             "data": [str(p) for p in cfg.data],
             "data_sha256": content_hash(cfg.data),
             "train_demonstrations": len(train),
