@@ -12,6 +12,7 @@ from pathlib import Path
 
 import zenoh
 from svvla.protocol.session import add_session_args, session_config_from_args
+from svvla.server.padded import PaddedPlanner
 from svvla.server.service import PlannerService, ServiceConfig
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -38,8 +39,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--seed", type=int, default=0, help="init seed of a fresh (untrained) model")
     p.add_argument("--max-batch", type=int, default=8, help="most requests gathered into one forward pass")
-    p.add_argument("--max-wait-ms", type=float, default=0.0, help="how long to wait to fill a batch")
+    p.add_argument(
+        "--max-wait-ms",
+        type=float,
+        default=3.0,
+        help="how long to wait to fill a batch while several edges are active (a lone edge never waits)",
+    )
     p.add_argument("--max-queue", type=int, default=64, help="queued requests beyond this get 'overloaded'")
+    p.add_argument(
+        "--min-latency-ms",
+        type=float,
+        default=0.0,
+        help="make every forward pass take at least this long (e.g. 1373 for the paper's 7B VLA call)",
+    )
     p.add_argument("--log-level", default="INFO")
     add_session_args(p)
     return p
@@ -82,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
             max_wait_ms=args.max_wait_ms,
         )
         planner, what = load_planner(args.model, args.checkpoint, args.device, args.seed, args.model_config)
+        if args.min_latency_ms > 0:
+            planner = PaddedPlanner(planner, args.min_latency_ms)
+            what += f", padded to >= {args.min_latency_ms:g} ms per forward pass"
     except (ValueError, OSError) as exc:
         print(f"svvla-planner-server: {exc}", file=sys.stderr)
         return 2

@@ -45,7 +45,7 @@ class ServiceConfig:
     session: SessionConfig = field(default_factory=SessionConfig)
     max_queue: int = 64
     max_batch: int = 8
-    max_wait_ms: float = 0.0
+    max_wait_ms: float = 3.0
 
     def __post_init__(self) -> None:
         keys.alive_key("x", self.server_id)  # validates the id
@@ -137,6 +137,7 @@ class PlannerService:
         # Zenoh callbacks only append here (never block, never call Zenoh); `_receive` does the rest.
         self._inbox: queue.SimpleQueue[zenoh.Query | zenoh.Sample | _Refusal | None] = queue.SimpleQueue()
         self._entities: list = []
+        self._last_batch = 0
 
     @property
     def plan_key(self) -> str:
@@ -262,18 +263,24 @@ class PlannerService:
     # ---- worker --------------------------------------------------------------------------------
 
     def _gather(self) -> list[_Pending]:
+        """The next batch. Waits up to `max_wait_ms` for company only when other edges are active
+        (work queued while the last pass ran, or the last pass was a batch): a lone edge never waits,
+        and closed-loop edges do not fall into a convoy of alternating batches of one."""
+        busy = not self._queue.empty() or self._last_batch > 1
         try:
             first = self._queue.get(timeout=0.1)
         except queue.Empty:
+            self._last_batch = 0
             return []
         batch = [first]
-        until = time.perf_counter() + self.config.max_wait_ms / 1000.0
+        until = time.perf_counter() + (self.config.max_wait_ms / 1000.0 if busy else 0.0)
         while len(batch) < self.config.max_batch:
             remaining = until - time.perf_counter()
             try:
                 batch.append(self._queue.get(timeout=remaining) if remaining > 0 else self._queue.get_nowait())
             except queue.Empty:
                 break
+        self._last_batch = len(batch)
         return batch
 
     def _live(self, batch: list[_Pending]) -> list[_Pending]:

@@ -259,3 +259,66 @@ def test_client_refuses_a_non_finite_plan(endpoint: str) -> None:
                 client.plan(good_observation(np.random.default_rng(0)))
     finally:
         svc.stop()
+
+
+def test_concurrent_requests_share_one_forward_pass_and_keep_their_own_timing(endpoint: str) -> None:
+    torch.manual_seed(0)
+    planner = GatedPlanner(OFTModel(TINY))
+    planner.gate.set()
+    svc = PlannerService(
+        planner, ServiceConfig(server_id="svc", session=SessionConfig(listen=(endpoint,)), max_batch=4)
+    )
+    svc.start()
+    planner.gate.clear()
+    planner.entered.clear()
+    planner.batches.clear()
+    session = SessionConfig(connect=(endpoint,)).open()
+    rng = np.random.default_rng(2)
+    key = keys.plan_key("oft", "svc")
+    observations = {f"r{i}": good_observation(rng).model_copy(update={"instruction": f"task {i}"}) for i in range(6)}
+
+    def request(rid: str):
+        payload = encode(PlanRequest(request_id=rid, observation=observations[rid]))
+        return session.get(key, timeout=10.0, payload=payload)
+
+    try:
+        first = request("r0")
+        assert planner.entered.wait(5)
+        rest = {rid: request(rid) for rid in ("r1", "r2", "r3", "r4", "r5")}
+        deadline = time.monotonic() + 5
+        while svc._queue.qsize() < 5:
+            assert time.monotonic() < deadline, "requests never reached the queue"
+            time.sleep(0.005)
+        planner.gate.set()
+        plans = {"r0": decode(next(iter(first)).ok.payload.to_bytes())}
+        for rid, handler in rest.items():
+            plans[rid] = decode(next(iter(handler)).ok.payload.to_bytes())
+        # one pass alone, then the five queued ones in passes of at most max_batch, in arrival order
+        assert planner.batches == [["task 0"], ["task 1", "task 2", "task 3", "task 4"], ["task 5"]]
+        sizes = {rid: p.server_timing.batch_size for rid, p in plans.items()}
+        assert sizes == {"r0": 1, "r1": 4, "r2": 4, "r3": 4, "r4": 4, "r5": 1}
+        assert all(p.request_id == rid for rid, p in plans.items())
+        # each reply says how long it itself waited: the queued ones waited for the gated pass
+        assert plans["r0"].server_timing.queue_ms < plans["r1"].server_timing.queue_ms
+        # batched results are the results each observation gets on its own
+        alone = OFTPlanner.plan(planner, [observations["r3"]])
+        np.testing.assert_allclose(plans["r3"].actions, alone.actions[0], atol=1e-4)
+    finally:
+        planner.gate.set()
+        session.close()
+        svc.stop()
+
+
+def test_padded_planner_really_takes_its_latency_and_plans_the_same() -> None:
+    from svvla.server.padded import PaddedPlanner
+
+    inner = OFTPlanner.fresh(TINY, seed=4)
+    padded = PaddedPlanner(inner, min_latency_ms=80.0)
+    obs = [good_observation(np.random.default_rng(3))]
+    start = time.perf_counter()
+    out = padded.plan(obs)
+    assert time.perf_counter() - start >= 0.08
+    np.testing.assert_array_equal(out.actions, inner.plan(obs).actions)
+    assert padded.spec() == inner.spec()
+    with pytest.raises(ValueError):
+        PaddedPlanner(inner, -1.0)
