@@ -1,7 +1,8 @@
 """`PlannerClient`: ask a planner service for action chunks over Zenoh.
 
 Servers are found through their liveliness tokens; each request goes to the known server with the
-fewest requests in flight. Failures are typed: `PlannerUnavailable` (nobody answered),
+fewest requests in flight, and a request whose server goes away before answering is retried once on
+another live server within its timeout. Failures are typed: `PlannerUnavailable` (nobody answered),
 `PlannerTimeout`, `PlannerError` (a typed error reply), `PlannerCancelled`, `InvalidPlan` (a
 reply that must not reach the robot).
 """
@@ -30,6 +31,7 @@ from svvla.client.errors import (
 from svvla.client.plan_source import PlanSource, ReceivedPlan
 from svvla.protocol import (
     Cancel,
+    ErrorCode,
     ErrorReply,
     Observation,
     Plan,
@@ -72,6 +74,10 @@ def validate_plan(plan: Plan, info: ServerInfo | None) -> None:
         raise InvalidPlan(f"context must end in {info.context_dim}, got {c.shape}")
 
 
+class _ServerGone(PlannerUnavailable):
+    """The server asked went away before answering; another one may take the request."""
+
+
 class PlannerClient(PlanSource):
     """Blocking and future-based access to one model's planner servers."""
 
@@ -103,6 +109,7 @@ class PlannerClient(PlanSource):
         self._info: dict[str, ServerInfo] = {}
         self._tokens: dict[str, tuple[zenoh.CancellationToken, str | None]] = {}
         self._cancelled: set[str] = set()
+        self._lost: set[str] = set()
         self._prefix = f"{os.getpid()}-{id(self) & 0xFFFF:x}"
         self._liveliness = self._session.liveliness().declare_subscriber(
             keys.alive_pattern(model), self._on_liveliness, history=True
@@ -128,6 +135,10 @@ class PlannerClient(PlanSource):
             else:
                 self._alive.discard(sid)
                 self._info.pop(sid, None)
+                lost = [(rid, token) for rid, (token, target) in self._tokens.items() if target == sid]
+                self._lost.update(rid for rid, _ in lost)
+                if lost:  # a hung server's requests end now, not at their timeout (off Zenoh's thread)
+                    threading.Thread(target=lambda: [t.cancel() for _, t in lost], daemon=True).start()
             self._lock.notify_all()
 
     def servers(self) -> list[str]:
@@ -152,13 +163,15 @@ class PlannerClient(PlanSource):
         with self._lock:
             return self._lock.wait_for(lambda: server_id not in self._alive, timeout=timeout)
 
-    def _pick(self) -> str | None:
+    def _pick(self, exclude: str | None = None) -> str | None:
+        """The server with the fewest requests in flight (ties by id); None when there is none."""
         with self._lock:
             if self.server_id:
-                return self.server_id
-            if not self._alive:
+                return self.server_id if exclude != self.server_id else None
+            candidates = self._alive - {exclude}
+            if not candidates:
                 return None
-            return min(self._alive, key=lambda s: (self._outstanding.get(s, 0), s))
+            return min(candidates, key=lambda s: (self._outstanding.get(s, 0), s))
 
     # ---- info ----------------------------------------------------------------------------------
 
@@ -192,13 +205,33 @@ class PlannerClient(PlanSource):
     def plan(
         self, obs: Observation | Mapping[str, Any], *, timeout: float | None = None, request_id: str | None = None
     ) -> ReceivedPlan:
-        """One chunk for `obs`; raises a `PlannerException` subclass on any failure."""
+        """One chunk for `obs`; raises a `PlannerException` subclass on any failure.
+
+        When the server asked goes away mid-request (its session closes, its liveliness token is
+        withdrawn, or it answers `shutting_down`) and another server of the model is alive, the
+        request is sent once more to that one, within what is left of `timeout`.
+        """
         if self._closed:
             raise RuntimeError("PlannerClient is closed")
         timeout = timeout or self.timeout
         rid = request_id or self.new_request_id()
         observation = as_observation(obs)
+        end = time.perf_counter() + timeout
         sid = self._pick()
+        try:
+            return self._attempt(observation, rid, sid, timeout)
+        except _ServerGone as gone:
+            retry = self._pick(exclude=sid)
+            left = end - time.perf_counter()
+            if sid is None or retry is None or left <= 0.0:
+                raise PlannerUnavailable(str(gone)) from None
+            log.warning("planner %s went away during request %s (%s); retrying on %s", sid, rid, gone, retry)
+            try:
+                return self._attempt(observation, rid, retry, left)
+            except _ServerGone as again:
+                raise PlannerUnavailable(f"{gone}; the retry on {retry} failed too: {again}") from None
+
+    def _attempt(self, observation: Observation, rid: str, sid: str | None, timeout: float) -> ReceivedPlan:
         key = keys.plan_key(self.model, sid or "*")
         frame = encode(PlanRequest(request_id=rid, observation=observation, timeout_ms=timeout * 1000.0))
         token = zenoh.CancellationToken()
@@ -224,14 +257,24 @@ class PlannerClient(PlanSource):
             rtt_ms = (time.perf_counter() - start) * 1000.0
             with self._lock:
                 cancelled = rid in self._cancelled
+                lost = rid in self._lost
                 self._cancelled.discard(rid)
+                self._lost.discard(rid)
             if cancelled:
                 raise PlannerCancelled(f"request {rid} was cancelled")
+            if lost:
+                raise _ServerGone(f"planner {sid} lost its liveliness while answering")
             if failure is not None:
                 raise PlannerUnavailable(f"query on {key} failed: {failure}")
+            if not replies:
+                raise _ServerGone(f"no planner answered on {key}")
             plan = self._read_replies(replies, key, rtt_ms, timeout)
             if plan.request_id != rid:
                 raise InvalidPlan(f"reply is for request {plan.request_id!r}, not {rid!r}")
+        except PlannerError as exc:
+            if exc.code == ErrorCode.SHUTTING_DOWN:
+                raise _ServerGone(f"planner {sid} is shutting down") from None
+            raise
         finally:
             with self._lock:
                 self._tokens.pop(rid, None)
@@ -251,8 +294,6 @@ class PlannerClient(PlanSource):
         )
 
     def _read_replies(self, replies: list[zenoh.Reply], key: str, rtt_ms: float, timeout: float) -> Plan:
-        if not replies:
-            raise PlannerUnavailable(f"no planner answered on {key}")
         reply = replies[0]
         if reply.ok is not None:
             try:

@@ -111,9 +111,10 @@ class EdgeRuntime:
         self._high = np.asarray(self.info.action_high, np.float64)
         self.sinks = sinks
         self.events: list[dict[str, Any]] = []
+        self._t0 = time.perf_counter()  # events carry seconds since the episode began
 
     def emit(self, kind: str, step: int, **fields: Any) -> None:
-        event = {"kind": kind, "step": step, **fields}
+        event = {"kind": kind, "step": step, "t_s": round(time.perf_counter() - self._t0, 4), **fields}
         self.events.append(event)
         for sink in self.sinks:
             sink(event)
@@ -121,6 +122,7 @@ class EdgeRuntime:
     def run_episode(self, seed: int, on_frame: Callable[[Mapping[str, Any]], None] | None = None) -> EpisodeStats:
         cfg = self.config
         self.events = []
+        self._t0 = time.perf_counter()
         obs, info = self.env.reset(seed=seed)
         stats = EpisodeStats(seed=seed, task=str(info.get("task", "")), instruction=str(obs.get("instruction", "")))
         chunk: np.ndarray | None = None

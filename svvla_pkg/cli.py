@@ -1,4 +1,5 @@
-"""`svvla`: umbrella command for the project's offline jobs (`svvla data collect`, `svvla train planner|verifier`)."""
+"""`svvla`: umbrella command for the project's jobs besides the two services: `svvla data collect`,
+`svvla train planner|verifier`, `svvla router`."""
 
 from __future__ import annotations
 
@@ -37,6 +38,12 @@ def _train_verifier(args: argparse.Namespace) -> int:
     from svvla.train.verifier import main_args
 
     return main_args(args, args.argv)
+
+
+def _router(args: argparse.Namespace) -> int:
+    from svvla.protocol.router import main_args
+
+    return main_args(args)
 
 
 def _add_run_args(parser: argparse.ArgumentParser, steps: int, lr: float) -> None:
@@ -83,6 +90,12 @@ def build_parser() -> argparse.ArgumentParser:
     verifier.add_argument("--no-context", action="store_true", help="ablation: verifier without F0")
     verifier.add_argument("--no-image", action="store_true", help="ablation: verifier without I_t")
     verifier.set_defaults(run=_train_verifier)
+
+    router = commands.add_parser("router", help="run a Zenoh router between edges and planner servers")
+    from svvla.protocol.router import add_router_args
+
+    add_router_args(router)
+    router.set_defaults(run=_router)
     return parser
 
 
