@@ -28,15 +28,15 @@ def endpoint() -> str:
     return f"tcp/127.0.0.1:{free_tcp_port()}"
 
 
-def start_server(endpoint: str, server_id: str, *extra: str) -> subprocess.Popen[bytes]:
-    """The real `svvla-planner-server` entry point in its own process."""
+def start_server(endpoint: str | None, server_id: str, *extra: str) -> subprocess.Popen[bytes]:
+    """The real `svvla-planner-server` entry point in its own process (listening on `endpoint`)."""
+    listen = ["--listen", endpoint] if endpoint else []
     return subprocess.Popen(
         [
             sys.executable,
             "-m",
             "svvla.server.cli",
-            "--listen",
-            endpoint,
+            *listen,
             "--server-id",
             server_id,
             "--threads",
