@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     server_id = args.server_id or f"{os.uname().nodename.split('.')[0]}-{os.getpid()}"
     try:
-        session = session_config_from_args(args, listen=() if args.connect else (DEFAULT_LISTEN,))
+        default_listen = () if args.connect or args.config else (DEFAULT_LISTEN,)  # a config file has its own
+        session = session_config_from_args(args, listen=default_listen)
         config = ServiceConfig(
             server_id=server_id,
             session=session,
@@ -109,8 +110,11 @@ def main(argv: list[str] | None = None) -> int:
     except zenoh.ZError as exc:
         print(f"svvla-planner-server: cannot open the Zenoh session: {exc}", file=sys.stderr)
         return 2
-    endpoints = ", ".join(session.listen) or "(no listen endpoint)"
-    print(f"svvla planner '{args.model}' server_id={server_id} ready on {endpoints}; model: {what}", flush=True)
+    if session.listen:
+        where = "listening on " + ", ".join(session.listen)
+    else:
+        where = "connected to " + (", ".join(session.connect) or f"the endpoints of {args.config}")
+    print(f"svvla planner '{args.model}' server_id={server_id} ready, {where}; model: {what}", flush=True)
     stop.wait()
     service.stop()
     print(
