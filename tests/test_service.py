@@ -21,6 +21,7 @@ from svvla.protocol import (
     Plan,
     PlanRequest,
     ServerInfo,
+    ServerTiming,
     decode,
     encode,
     keys,
@@ -322,3 +323,56 @@ def test_padded_planner_really_takes_its_latency_and_plans_the_same() -> None:
     assert padded.spec() == inner.spec()
     with pytest.raises(ValueError):
         PaddedPlanner(inner, -1.0)
+
+
+def test_client_refuses_replies_that_must_not_reach_the_robot(endpoint: str) -> None:
+    """A server that answers wrong things: every reply is refused before an action leaves the client."""
+    spec = OFTPlanner.fresh(TINY, seed=0)
+    info = PlannerService(spec, ServiceConfig(server_id="odd")).info
+    k, d = info.chunk_size, info.action_dim
+
+    def plan(rid: str, actions: np.ndarray, context: np.ndarray | None = None) -> bytes:
+        ctx = np.zeros(info.context_dim, np.float32) if context is None else context
+        timing = ServerTiming(queue_ms=0.0, inference_ms=1.0)
+        return encode(
+            Plan(request_id=rid, server_id="odd", model="oft", actions=actions, context=ctx, server_timing=timing)
+        )
+
+    def other_version(frame: bytes) -> bytes:
+        marker = msgpack.packb("protocol_version") + msgpack.packb(1)
+        assert marker in frame
+        return frame.replace(marker, msgpack.packb("protocol_version") + msgpack.packb(2), 1)
+
+    good = np.zeros((k, d), np.float32)
+    cases = {
+        "wrong version": (lambda rid: other_version(plan(rid, good)), "undecodable"),
+        "wrong shape": (lambda rid: plan(rid, np.zeros((k - 1, d), np.float32)), "must be"),
+        "float64": (lambda rid: plan(rid, good.astype(np.float64)), "float32"),
+        "inf": (lambda rid: plan(rid, np.full((k, d), np.inf, np.float32)), "not finite"),
+        "bad context": (lambda rid: plan(rid, good, np.zeros(info.context_dim + 1, np.float32)), "context"),
+        "other request": (lambda rid: plan("someone-else", good), "reply is for request"),
+        "not a plan": (lambda rid: encode(info), "expected a plan"),
+    }
+    current: list[str] = []
+    server = SessionConfig(listen=(endpoint,)).open()
+
+    def answer_plan(query: zenoh.Query) -> None:
+        rid = decode(query.payload.to_bytes()).request_id
+        query.reply(query.key_expr, cases[current[0]][0](rid))
+
+    entities = [
+        server.declare_queryable(keys.plan_key("oft", "odd"), answer_plan),
+        server.declare_queryable(keys.info_key("oft", "odd"), lambda q: q.reply(q.key_expr, encode(info))),
+        server.liveliness().declare_token(keys.alive_key("oft", "odd")),
+    ]
+    try:
+        with PlannerClient(connect=[endpoint], timeout=5.0) as client:
+            client.wait_for_server(10)
+            for name, (_, why) in cases.items():
+                current[:] = [name]
+                with pytest.raises(InvalidPlan, match=why):
+                    client.plan(good_observation(np.random.default_rng(0)))
+    finally:
+        for e in entities:
+            e.undeclare()
+        server.close()
