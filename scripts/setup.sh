@@ -10,3 +10,7 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 .venv/bin/python -m pip install -qq "torch==2.13.0"
 .venv/bin/python -m pip install -qq -e ".[${extras}]"
+# The network-fault tests need iptables inside namespaces (they skip, saying so, without it).
+if [ "$extras" = "test" ] && [ "$(id -u)" = 0 ] && ! command -v iptables >/dev/null && command -v apt-get >/dev/null; then
+  apt-get install -y -qq iptables >/dev/null 2>&1 || echo "setup: could not install iptables; network-fault tests will skip"
+fi

@@ -66,7 +66,7 @@ class FaultEnv(gym.Wrapper):
         if hook is not None:
             self.fault_s[len(self.executed)] = time.perf_counter() - self._t0
             hook()
-        self._next += 1.0 / CONTROL_HZ
+        self._next = max(self._next + 1.0 / CONTROL_HZ, time.perf_counter())  # late steps are not caught up
         time.sleep(max(0.0, self._next - time.perf_counter()))
         return self.env.step(action)
 
@@ -110,14 +110,19 @@ def processes() -> Iterator[list[subprocess.Popen[bytes]]]:
             p.wait()
 
 
-def run_episode(client: RecordingClient, hooks: dict[int, Callable[[], None]], steps: int) -> tuple:
+def run_episode(
+    client: RecordingClient, hooks: dict[int, Callable[[], None]], steps: int, plan_timeout: float = 0.5
+) -> tuple:
     env = FaultEnv(TabletopEnv(max_steps=steps), hooks)
     runtime = EdgeRuntime(
         env,
         client,
         None,
-        EdgeConfig(policy="open-loop", execute_horizon=HORIZON, plan_timeout=0.5, max_consecutive_faults=10_000),
+        EdgeConfig(
+            policy="open-loop", execute_horizon=HORIZON, plan_timeout=plan_timeout, max_consecutive_faults=10_000
+        ),
     )
+    client.chunks.clear()
     stats = runtime.run_episode(seed=3)
     check_safety(env, client, runtime.events)
     assert stats.steps == steps, "the episode ran to its end without an edge restart"
