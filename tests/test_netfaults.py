@@ -32,11 +32,10 @@ STEPS = 80
 @pytest.fixture(scope="module")
 def link() -> Iterator[tuple[NetnsPair, tuple[str, int]]]:
     pair = NetnsPair(f"svn{os.getpid() % 100000}", subnet=random.randint(100, 250)).up()
+    cmd = [sys.executable, "-m", "svvla.server.cli", "--listen", f"tcp/{pair.ip_there}:7447", "--no-shm"]
+    cmd += ["--threads", "1", "--server-id", "net", "--log-level", "WARNING"]
     server = subprocess.Popen(
-        pair.exec_args(
-            [sys.executable, "-m", "svvla.server.cli", "--listen", f"tcp/{pair.ip_there}:7447", "--no-shm",
-             "--threads", "1", "--server-id", "net", "--log-level", "WARNING"],
-        ),  # fmt: skip
+        pair.exec_args(cmd),
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
     )
