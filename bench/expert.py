@@ -1,6 +1,9 @@
-"""Scripted expert success rate over seeded episodes (physics only; rendering does not change it).
+"""Scripted expert success rate per task over seeded episodes (physics only; rendering does not
+change it). Goal: every task of every suite >= 95%.
 
-python bench/expert.py [--episodes 200] [--noise 0.0] [--first-seed 1000]
+    python bench/expert.py [--suites spatial,object,goal] [--episodes 40] [--noise 0.0] [--first-seed 1000]
+
+`--episodes` is per task.
 """
 
 from __future__ import annotations
@@ -15,30 +18,30 @@ from svvla.sim.expert import ExpertConfig, run_expert
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="pick_place")
-    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--suites", default="spatial,object,goal")
+    parser.add_argument("--episodes", type=int, default=40, help="episodes per task")
     parser.add_argument("--first-seed", type=int, default=1000)
     parser.add_argument("--noise", type=float, default=0.0, help="std of action noise on position dims")
     args = parser.parse_args()
-    env = TabletopEnv(task=args.task, render_images=False)
-    start = time.perf_counter()
-    results = [
-        run_expert(env, s, ExpertConfig(noise=args.noise))
-        for s in range(args.first_seed, args.first_seed + args.episodes)
-    ]
-    env.close()
-    ok = [steps for success, steps in results if success]
-    failed = [
-        s
-        for s, (success, _) in zip(range(args.first_seed, args.first_seed + args.episodes), results, strict=True)
-        if not success
-    ]
-    print(
-        f"task {args.task}, noise {args.noise}: success {len(ok)}/{len(results)} = {len(ok) / len(results):.1%}, "
-        f"mean steps of successes {sum(ok) / max(len(ok), 1):.1f}, {time.perf_counter() - start:.1f} s"
-    )
-    if failed:
-        print(f"failed seeds: {failed[:20]}")
+    worst = 1.0
+    for suite in args.suites.split(","):
+        for task in TabletopEnv(suite, render_images=False).suite.tasks:
+            env = TabletopEnv(suite, task, render_images=False)
+            start = time.perf_counter()
+            seeds = range(args.first_seed, args.first_seed + args.episodes)
+            results = [run_expert(env, s, ExpertConfig(noise=args.noise)) for s in seeds]
+            env.close()
+            ok = [steps for success, steps in results if success]
+            failed = [s for s, (success, _) in zip(seeds, results, strict=True) if not success]
+            rate = len(ok) / len(results)
+            worst = min(worst, rate)
+            print(
+                f"{suite}/{task}, noise {args.noise}: {len(ok)}/{len(results)} = {rate:.1%}, "
+                f"mean steps {sum(ok) / max(len(ok), 1):.0f}, {time.perf_counter() - start:.1f} s"
+                + (f"; failed seeds {failed[:10]}" if failed else ""),
+                flush=True,
+            )
+    print(f"worst task: {worst:.1%} (goal >= 95%)")
     return 0
 
 

@@ -21,7 +21,7 @@ from svvla.client.local_planner import LocalPlanner
 from svvla.client.planner_client import PlannerClient
 from svvla.client.runtime import EdgeConfig, EdgeRuntime, EpisodeStats, summarize
 from svvla.protocol.session import add_session_args, session_config_from_args
-from svvla.sim.tasks import TASKS
+from svvla.sim.tasks import SUITES
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 log = logging.getLogger("svvla.edge")
@@ -32,7 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="svvla-edge", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--sim", choices=["mujoco"], default="mujoco", help="environment backend")
-    p.add_argument("--task", default="pick_place", choices=sorted(TASKS), help="task family")
+    p.add_argument("--suite", default="pick_place", choices=sorted(SUITES), help="task suite")
+    p.add_argument("--task", default=None, help="one task of the suite (default: each episode draws one)")
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i")
     p.add_argument("--tau", type=float, default=0.2, help="deviation threshold in (0, 1)")
@@ -190,6 +191,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         print("svvla-edge: --episodes must be >= 1", file=sys.stderr)
         return 2
+    tasks = SUITES[args.suite].tasks
+    if args.task is not None and args.task not in tasks:
+        print(f"svvla-edge: suite {args.suite!r} has no task {args.task!r}; tasks: {', '.join(tasks)}", file=sys.stderr)
+        return 2
     video = None
     if args.video is not None:
         try:
@@ -217,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
             f"trained checkpoint {info.checkpoint}" if info.trained else "UNTRAINED (freshly initialised)"
         )
         verifier, verifier_what = _load_verifier(args.verifier, info.context_dim)
-        env = TabletopEnv(task=args.task, image_size=args.image_size, max_steps=args.max_steps)
+        env = TabletopEnv(args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps)
         _check_compatible(env, info, verifier if args.policy == "sv" else None)
         sinks = []
         if args.events:
@@ -229,7 +234,9 @@ def main(argv: list[str] | None = None) -> int:
             sinks.append(lambda e: publisher.put(json.dumps(e)))
         runtime = EdgeRuntime(env, client, verifier if args.policy == "sv" else None, edge_config, info, tuple(sinks))
         print(
-            f"running {args.episodes} episode(s) of {args.task!r}, policy {args.policy}"
+            f"running {args.episodes} episode(s) of {args.suite!r}"
+            + (f" task {args.task!r}" if args.task else "")
+            + f", policy {args.policy}"
             + (f", tau {args.tau}" if args.policy == "sv" else f", horizon {edge_config.horizon}")
             + f", chunk {args.chunk}",
             flush=True,

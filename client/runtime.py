@@ -63,6 +63,7 @@ class EpisodeStats:
     seed: int
     task: str
     instruction: str
+    suite: str = ""
     success: bool = False
     steps: int = 0
     planner_calls: int = 0
@@ -124,7 +125,12 @@ class EdgeRuntime:
         self.events = []
         self._t0 = time.perf_counter()
         obs, info = self.env.reset(seed=seed)
-        stats = EpisodeStats(seed=seed, task=str(info.get("task", "")), instruction=str(obs.get("instruction", "")))
+        stats = EpisodeStats(
+            seed=seed,
+            task=str(info.get("task", "")),
+            instruction=str(obs.get("instruction", "")),
+            suite=str(info.get("suite", "")),
+        )
         chunk: np.ndarray | None = None
         context: np.ndarray | None = None
         idx = 0

@@ -36,6 +36,7 @@ class OFTConfig(BaseModel):
     image_size: int = Field(default=128, ge=32)
     cameras: tuple[str, ...] = ("agentview", "wrist")
     grid: int = Field(default=4, ge=1)  # vision tokens per camera = grid**2
+    keypoints: int = Field(default=0, ge=0)  # spatial-softmax keypoints per camera, as one extra token (0: none)
     stem_channels: tuple[int, ...] = (32, 64, 96)
     width: int = Field(default=128, ge=16)
     depth: int = Field(default=4, ge=2)  # >= 2 so a second-to-top layer exists
@@ -59,8 +60,12 @@ class OFTConfig(BaseModel):
         return self
 
     @property
+    def vision_tokens(self) -> int:
+        return len(self.cameras) * (self.grid**2 + (1 if self.keypoints else 0))
+
+    @property
     def num_tokens(self) -> int:
-        return len(self.cameras) * self.grid**2 + self.max_words + 1 + self.num_queries
+        return self.vision_tokens + self.max_words + 1 + self.num_queries
 
 
 class Normalization(BaseModel):
@@ -85,9 +90,11 @@ def tokenize(instruction: str, vocab_size: int, max_words: int) -> list[int]:
 
 
 class ConvStem(nn.Module):
-    """uint8-range image -> grid x grid tokens of `width` channels."""
+    """uint8-range image -> grid x grid tokens of `width` channels, plus (with `keypoints`) one token
+    of spatial-softmax keypoints: the expected (x, y) of each of K learned feature maps, which keeps
+    positions precise where average pooling to a coarse grid blurs them (robomimic's encoder)."""
 
-    def __init__(self, channels: Sequence[int], width: int, grid: int) -> None:
+    def __init__(self, channels: Sequence[int], width: int, grid: int, keypoints: int = 0) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         c_in = 3
@@ -98,11 +105,27 @@ class ConvStem(nn.Module):
                 nn.GELU(),
             ]
             c_in = c
-        layers += [nn.Conv2d(c_in, width, 3, stride=2, padding=1), nn.AdaptiveAvgPool2d(grid)]
-        self.net = nn.Sequential(*layers)
+        self.features = nn.Sequential(*layers)
+        self.to_grid = nn.Sequential(nn.Conv2d(c_in, width, 3, stride=2, padding=1), nn.AdaptiveAvgPool2d(grid))
+        self.keypoints = keypoints
+        if keypoints:
+            self.to_maps = nn.Conv2d(c_in, keypoints, 1)
+            self.log_temperature = nn.Parameter(torch.zeros(()))
+            self.to_token = nn.Sequential(nn.Linear(2 * keypoints, width), nn.GELU(), nn.Linear(width, width))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:  # (B, 3, H, W) in [0, 1]
-        return self.net(images).flatten(2).transpose(1, 2)  # (B, grid*grid, width)
+        f = self.features(images)
+        tokens = self.to_grid(f).flatten(2).transpose(1, 2)  # (B, grid*grid, width)
+        if not self.keypoints:
+            return tokens
+        maps = self.to_maps(f)  # (B, K, h, w)
+        b, k, h, w = maps.shape
+        attn = torch.softmax(maps.flatten(2).float() / self.log_temperature.exp(), dim=-1).view(b, k, h, w)
+        ys = torch.linspace(-1.0, 1.0, h, device=f.device)
+        xs = torch.linspace(-1.0, 1.0, w, device=f.device)
+        points = torch.stack([(attn.sum(2) * xs).sum(-1), (attn.sum(3) * ys).sum(-1)], dim=-1)  # (B, K, 2)
+        point_token = self.to_token(points.flatten(1).to(tokens.dtype)).unsqueeze(1)
+        return torch.cat([tokens, point_token], dim=1)
 
 
 class OFTModel(nn.Module):
@@ -112,7 +135,9 @@ class OFTModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         w = cfg.width
-        self.stems = nn.ModuleDict({cam: ConvStem(cfg.stem_channels, w, cfg.grid) for cam in cfg.cameras})
+        self.stems = nn.ModuleDict(
+            {cam: ConvStem(cfg.stem_channels, w, cfg.grid, cfg.keypoints) for cam in cfg.cameras}
+        )
         self.word_embed = nn.Embedding(cfg.vocab_size, w, padding_idx=0)
         self.proprio_proj = nn.Sequential(nn.Linear(cfg.proprio_dim, w), nn.GELU(), nn.Linear(w, w))
         self.queries = nn.Parameter(torch.randn(cfg.num_queries, w) * 0.02)
@@ -141,7 +166,7 @@ class OFTModel(nn.Module):
         tokens.append(self.queries.expand(batch, -1, -1))
         x = torch.cat(tokens, dim=1) + self.pos
         pad = torch.zeros(batch, x.shape[1], dtype=torch.bool, device=x.device)
-        start = len(cfg.cameras) * cfg.grid**2
+        start = cfg.vision_tokens
         pad[:, start : start + cfg.max_words] = words == 0
         context = x
         for i, layer in enumerate(self.layers):

@@ -14,8 +14,8 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 from svvla.sim.rotations import axis_angle_to_quat, quat_mul, quat_to_axis_angle, yaw_quat
-from svvla.sim.scene import CUBE_HALF, FINGER_TRAVEL, PLATE_HALF_HEIGHT, build_mjcf
-from svvla.sim.tasks import Episode, make_task
+from svvla.sim.scene import FINGER_TRAVEL, PLATE_HALF_HEIGHT, build_mjcf, half_height
+from svvla.sim.tasks import Episode, make_suite
 
 POS_SCALE = 0.05
 ROT_SCALE = 0.5
@@ -26,19 +26,37 @@ MAX_LEAD = 0.08  # how far the pose target may run ahead of the real gripper (no
 START_Z = 0.25
 
 
+# Freeing a MuJoCo EGL context (Renderer.close, or its __del__) calls eglReleaseThread, after which
+# every other live renderer in the process returns wrong images (measured: mean abs error 35/255
+# against a fresh process). So renderers of closed environments are kept, not freed; each holds
+# only a 128x128 offscreen buffer.
+_RETIRED_RENDERERS: list[mujoco.Renderer] = []
+
+
 class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
-    """A seeded pick-and-place tabletop with a mocap-driven parallel gripper and two cameras."""
+    """A seeded tabletop suite (`svvla.sim.tasks`) with a mocap-driven parallel gripper and two cameras.
+
+    `task` fixes one task of the suite; otherwise each reset draws one (or `options={"task": ...}`)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}  # noqa: RUF012
 
     def __init__(
-        self, task: str = "pick_place", image_size: int = 128, render_images: bool = True, max_steps: int | None = None
+        self,
+        suite: str = "pick_place",
+        task: str | None = None,
+        image_size: int = 128,
+        render_images: bool = True,
+        max_steps: int | None = None,
     ) -> None:
-        self.task = make_task(task)
+        self.suite = make_suite(suite)
+        if task is not None and task not in self.suite.tasks:
+            raise ValueError(f"suite {suite!r} has no task {task!r}; tasks: {', '.join(self.suite.tasks)}")
+        self.task = task  # None: each reset draws one of the suite's tasks
         self.image_size = image_size
         self.render_images = render_images
-        self.max_steps = max_steps or self.task.max_steps
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.task.objects(), image_size))
+        self.max_steps = max_steps or self.suite.max_steps
+        self._shapes = {o.name: o.shape for o in self.suite.objects()}
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.suite.objects(), image_size))
         self.data = mujoco.MjData(self.model)
         self.n_substeps = round(1.0 / (CONTROL_HZ * self.model.opt.timestep))
         self._renderer: mujoco.Renderer | None = None
@@ -64,7 +82,8 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        self.episode = self.task.sample(self.np_random)
+        task = (options or {}).get("task", self.task)
+        self.episode = self.suite.sample(self.np_random, task)
         mujoco.mj_resetData(self.model, self.data)
         for p in self.episode.placements:
             body = self.model.body(p.name)
@@ -72,7 +91,7 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
                 self.model.body_pos[body.id] = (p.xy[0], p.xy[1], PLATE_HALF_HEIGHT)
             else:
                 adr = self.model.joint(f"{p.name}_joint").qposadr[0]
-                self.data.qpos[adr : adr + 3] = (p.xy[0], p.xy[1], CUBE_HALF + 0.001)
+                self.data.qpos[adr : adr + 3] = (p.xy[0], p.xy[1], half_height(self._shapes[p.name]) + 0.001)
                 self.data.qpos[adr + 3 : adr + 7] = yaw_quat(p.yaw)
         start = np.array([*self.episode.gripper_xy, START_Z])
         gadr = self.model.joint("gripper_joint").qposadr[0]
@@ -105,9 +124,12 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         return self._observation(), float(success), success, truncated, self._info(success)
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
+        if getattr(self, "_renderer", None) is not None:  # (__init__ may have failed before it was set)
+            _RETIRED_RENDERERS.append(self._renderer)  # see _RETIRED_RENDERERS: never freed
             self._renderer = None
+
+    def __del__(self) -> None:
+        self.close()
 
     def render(self) -> np.ndarray:
         return self._render("agentview")
@@ -162,8 +184,8 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
     def success(self) -> bool:
         ep = self.episode
         assert ep is not None
-        return self.task.success(
-            self.body_pos(ep.object_name), self.body_pos(ep.target_name), self.grasped(ep.object_name)
+        return self.suite.success(
+            ep, self.body_pos(ep.object_name), self.body_pos(ep.target_name), self.grasped(ep.object_name)
         )
 
     # ---- observation ---------------------------------------------------------------------------
@@ -194,6 +216,7 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         return {
             "success": success,
             "step": self.steps,
+            "suite": self.episode.suite,
             "task": self.episode.task,
             "instruction": self.episode.instruction,
         }

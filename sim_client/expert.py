@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from svvla.sim.env import POS_SCALE, ROT_SCALE, TabletopEnv
 from svvla.sim.rotations import quat_error, quat_yaw, yaw_quat
-from svvla.sim.scene import CUBE_HALF, PLATE_HALF_HEIGHT
+from svvla.sim.scene import CUBE_HALF
 
 APPROACH_Z = 0.12
 CARRY_Z = 0.14
@@ -66,7 +66,7 @@ class ScriptedExpert:
         if self.phase in ("approach", "descend"):
             self._yaw = self._goal_yaw()
         yaw = self._yaw if self._yaw is not None else quat_yaw(env.eef_quat)
-        place_z = tgt[2] + PLATE_HALF_HEIGHT + GRASP_Z + 0.01
+        place_z = tgt[2] + env.suite.support_height(ep.target_name) + GRASP_Z + 0.01
 
         if self.phase == "approach":
             goal = np.array([obj[0], obj[1], obj[2] + APPROACH_Z])
@@ -110,8 +110,8 @@ class ScriptedExpert:
                 self.phase = "retreat"
         if self.phase == "retreat":
             goal, gripper = np.array([eef[0], eef[1], CARRY_Z]), -1.0
-            if np.linalg.norm(obj[:2] - tgt[:2]) > 0.05 and eef[2] > APPROACH_Z:
-                self.phase = "approach"  # it fell off: start over
+            if eef[2] > APPROACH_Z and not env.success():
+                self.phase = "approach"  # it fell off or missed the target: start over
 
         action = np.zeros(7)
         action[:3] = np.clip((goal - eef) / POS_SCALE, -MAX_SPEED, MAX_SPEED)

@@ -4,7 +4,7 @@ Why this format: LIBERO ships its demonstrations this way, and robomimic, LIBERO
 LIBERO conversion scripts read it as is. Layout of the merged `demo.hdf5`::
 
     data/                        attrs: env_args (JSON), total (samples), svvla (collection config)
-      demo_<i>/                  attrs: num_samples, seed, task, instruction, success
+      demo_<i>/                  attrs: num_samples, seed, suite, task, instruction, success
         actions   (N, 7) f4      the expert's clean action for each state (the label)
         executed  (N, 7) f4      what was executed: the label plus action noise
         rewards (N,) f4, dones (N,) u1, states (N, nq+nv) f8 (MuJoCo qpos|qvel, for replay)
@@ -34,10 +34,11 @@ OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_pos", "ee_ori", "gripper_sta
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """What to record: which task family, which seeds, how much noise."""
+    """What to record: which suite (and task, or all of its tasks), which seeds, how much noise."""
 
     out: Path
-    task: str = "pick_place"
+    suite: str = "pick_place"
+    task: str | None = None
     episodes: int = 50
     first_seed: int = 0
     noise: float = 0.05
@@ -81,6 +82,7 @@ def record_episode(env: TabletopEnv, seed: int, noise: float) -> tuple[dict[str,
     arrays = {k: np.stack(v).astype(dtypes.get(k, np.float32)) for k, v in rows.items()}
     attrs = {
         "seed": seed,
+        "suite": info["suite"],
         "task": info["task"],
         "instruction": info["instruction"],
         "success": bool(info["success"]),
@@ -129,7 +131,7 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     meta = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()}
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
-        changed = {k for k in ("task", "noise", "image_size") if old.get(k) != meta[k]}
+        changed = {k for k in ("suite", "task", "noise", "image_size") if old.get(k) != meta[k]}
         if changed:
             raise ValueError(f"{out} was collected with other {', '.join(sorted(changed))}; use a new --out")
     meta_path.write_text(json.dumps(meta, indent=2))
@@ -137,7 +139,7 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     todo = [s for s in seeds if not episode_path(out, s).exists()]
     if len(todo) < len(seeds):
         progress(f"resuming: {len(seeds) - len(todo)} of {len(seeds)} episodes already recorded")
-    env = TabletopEnv(task=config.task, image_size=config.image_size)
+    env = TabletopEnv(config.suite, config.task, image_size=config.image_size)
     start = time.perf_counter()
     try:
         for i, seed in enumerate(todo, 1):
@@ -150,7 +152,8 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
             )
     finally:
         env.close()
-    return merge(out, seeds, env_args={"task": config.task, "image_size": config.image_size}, progress=progress)
+    env_args = {"suite": config.suite, "task": config.task, "image_size": config.image_size}
+    return merge(out, seeds, env_args=env_args, progress=progress)
 
 
 def merge(out: Path, seeds: range, env_args: dict, progress: Callable[[str], None] = print) -> Path:

@@ -28,6 +28,14 @@ class ObjectSpec:
     movable: bool = True
 
 
+CYLINDER_HALF_HEIGHT = CUBE_HALF * 1.25
+
+
+def half_height(shape: str) -> float:
+    """Height of an object's centre above the surface it rests on."""
+    return {"cube": CUBE_HALF, "cylinder": CYLINDER_HALF_HEIGHT, "plate": PLATE_HALF_HEIGHT}[shape]
+
+
 def _geom(spec: ObjectSpec) -> str:
     rgba = " ".join(f"{c:g}" for c in spec.rgba)
     if spec.shape == "cube":
@@ -37,7 +45,7 @@ def _geom(spec: ObjectSpec) -> str:
         )
     if spec.shape == "cylinder":
         return (
-            f'<geom name="{spec.name}" type="cylinder" size="{CUBE_HALF} {CUBE_HALF * 1.25}" '
+            f'<geom name="{spec.name}" type="cylinder" size="{CUBE_HALF} {CYLINDER_HALF_HEIGHT}" '
             f'rgba="{rgba}" mass="0.05" friction="1.5 0.01 0.001" condim="4"/>'
         )
     return (
@@ -50,7 +58,7 @@ def build_mjcf(objects: list[ObjectSpec], image_size: int = 128) -> str:
     """The whole scene as an MJCF string; objects start at the origin and are placed at reset."""
     bodies = []
     for spec in objects:
-        z = PLATE_HALF_HEIGHT if spec.shape == "plate" else CUBE_HALF
+        z = half_height(spec.shape)
         joint = f'<freejoint name="{spec.name}_joint"/>' if spec.movable else ""
         bodies.append(f'<body name="{spec.name}" pos="0 0 {z}">{joint}{_geom(spec)}</body>')
     tx, ty = TABLE_HALF

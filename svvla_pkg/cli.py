@@ -15,7 +15,8 @@ def _data_collect(args: argparse.Namespace) -> int:
     try:
         config = CollectConfig(
             out=args.out,
-            task=args.suite,
+            suite=args.suite,
+            task=args.task,
             episodes=args.episodes,
             first_seed=args.first_seed,
             noise=args.noise,
@@ -63,13 +64,14 @@ def _add_run_args(parser: argparse.ArgumentParser, steps: int, lr: float) -> Non
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from svvla.sim.tasks import TASKS
+    from svvla.sim.tasks import SUITES
 
     parser = argparse.ArgumentParser(prog="svvla", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
     data = commands.add_parser("data", help="demonstration data").add_subparsers(dest="action", required=True)
     collect = data.add_parser("collect", help="record scripted-expert demonstrations (robomimic/LIBERO HDF5)")
-    collect.add_argument("--suite", default="pick_place", choices=sorted(TASKS), help="task family to record")
+    collect.add_argument("--suite", default="pick_place", choices=sorted(SUITES), help="task suite to record")
+    collect.add_argument("--task", default=None, help="one task of the suite (default: each episode draws one)")
     collect.add_argument("--episodes", type=int, default=50)
     collect.add_argument("--first-seed", type=int, default=0)
     collect.add_argument("--noise", type=float, default=0.05, help="std of action noise executed (labels stay clean)")
@@ -81,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     planner = train.add_parser("planner", help="train the oft planner on demonstrations (OpenVLA-OFT recipe)")
     _add_run_args(planner, steps=3000, lr=5e-4)
     planner.add_argument("--model-config", type=Path, default=None, help="JSON of OFTConfig fields")
+    planner.add_argument("--augment-shift", type=int, default=0, help="random image shift in pixels (0: none)")
     planner.set_defaults(run=_train_planner)
 
     verifier = train.add_parser("verifier", help="train the verifier against a frozen planner (paper Sec. 3.3)")

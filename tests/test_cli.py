@@ -54,7 +54,7 @@ def test_embedded_default_starts_a_local_planner_and_reports(tmp_path: Path) -> 
     assert [e["seed"] for e in episodes] == [7, 8]
     for e in episodes:
         assert EPISODE_KEYS <= set(e)
-        assert e["steps"] == 25 and e["task"] == "pick_place"
+        assert e["steps"] == 25 and e["suite"] == "pick_place" and e["task"].endswith("_plate")
         # every step but planning ones is verified; planning happens at start and after each replan/exhaustion
         assert e["verifier_calls"] + e["planner_calls"] == e["steps"]
         assert e["planner_ms"] > 0 and e["verifier_ms"] > 0
@@ -110,8 +110,10 @@ def test_open_loop_against_a_running_server_publishes_events(endpoint: str, tmp_
 def test_bad_arguments_fail_with_a_message() -> None:
     run = edge("--tau", "3")
     assert run.returncode == 2 and "tau" in run.stderr
-    run = edge("--task", "juggle")
+    run = edge("--suite", "juggle")
     assert run.returncode == 2 and "invalid choice" in run.stderr
+    run = edge("--suite", "spatial", "--task", "juggle")
+    assert run.returncode == 2 and "no task 'juggle'" in run.stderr and "left, right" in run.stderr
     run = edge("--connect", "not-an-endpoint")
     assert run.returncode == 2 and "tcp/HOST:PORT" in run.stderr
     run = edge("--connect", "tcp/127.0.0.1:9", "--wait-for-planner", "1")

@@ -135,3 +135,55 @@ def test_expert_solves_at_least_95_percent_of_seeds() -> None:
     env.close()
     assert sum(ok for ok, _ in results) / len(results) >= 0.95
     assert sum(ok for ok, _ in noisy) / len(noisy) >= 0.9
+
+
+@pytest.mark.parametrize("suite", ["spatial", "object", "goal"])
+def test_every_task_of_every_suite_is_solved_by_the_expert(suite: str) -> None:
+    env = TabletopEnv(suite, render_images=False)
+    for task in env.suite.tasks:
+        env.task = task
+        results = [run_expert(env, seed) for seed in range(200, 205)]
+        assert all(ok for ok, _ in results), f"{suite}/{task}: {results}"
+        assert env.episode is not None and env.episode.task == task and env.episode.suite == suite
+    env.close()
+
+
+def test_spatial_instructions_name_the_cube_where_it_is() -> None:
+    env = TabletopEnv("spatial", render_images=False)
+    for task, axis, pick_larger in (("left", 1, False), ("right", 1, True), ("near", 0, True), ("far", 0, False)):
+        for seed in range(10):
+            env.reset(seed=seed, options={"task": task})
+            ep = env.episode
+            assert ep is not None
+            other = "cube_b" if ep.object_name == "cube_a" else "cube_a"
+            mine, theirs = env.body_pos(ep.object_name)[axis], env.body_pos(other)[axis]
+            assert (mine > theirs) == pick_larger and abs(mine - theirs) >= 0.09, (task, seed)
+    env.close()
+
+
+def test_suite_success_needs_the_named_object_on_the_named_target() -> None:
+    env = TabletopEnv("goal", "red_on_blue", render_images=False)
+    env.reset(seed=1)
+    ep = env.episode
+    assert ep is not None and ep.object_name == "red_cube" and ep.target_name == "blue_cube"
+    blue = env.body_pos("blue_cube")
+    on_top = np.array([blue[0], blue[1], blue[2] + 0.04])
+    beside = np.array([blue[0] + 0.05, blue[1], 0.02])
+    assert env.suite.success(ep, on_top, blue, grasped=False)
+    assert not env.suite.success(ep, on_top, blue, grasped=True)
+    assert not env.suite.success(ep, beside, blue, grasped=False)
+    with pytest.raises(ValueError, match="no task"):
+        TabletopEnv("goal", "juggle")
+    env.close()
+
+
+def test_closing_one_environment_does_not_spoil_another_ones_images() -> None:
+    first = TabletopEnv("goal")
+    second = TabletopEnv("object")
+    before, _ = second.reset(seed=2)
+    first.close()
+    del first
+    after, _ = second.reset(seed=2)
+    np.testing.assert_array_equal(after["images"]["agentview"], before["images"]["agentview"])
+    np.testing.assert_array_equal(after["images"]["wrist"], before["images"]["wrist"])
+    second.close()

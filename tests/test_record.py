@@ -24,7 +24,7 @@ def test_layout_labels_and_replayable_states(tmp_path: Path) -> None:
     with h5py.File(path, "r") as f:
         data = f["data"]
         assert sorted(data) == ["demo_0", "demo_1"]
-        assert json.loads(data.attrs["env_args"])["task"] == "pick_place"
+        assert json.loads(data.attrs["env_args"])["suite"] == "pick_place"
         total = 0
         for name in data:
             demo = data[name]

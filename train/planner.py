@@ -36,19 +36,26 @@ class PlannerTrainConfig(LoopConfig):
     model: OFTConfig = Field(default_factory=OFTConfig)
     val_fraction: float = Field(default=0.1, ge=0, lt=1)
     threads: int | None = None
+    augment_shift: int = Field(default=0, ge=0)  # random shift of training images by up to this many pixels
 
 
 class Batches(SampleSet):
     """Random (demo, step) windows turned into model inputs and normalised chunk targets."""
 
-    def __init__(self, demos: list[Demo], cfg: OFTConfig, norm: Normalization) -> None:
-        self.demos, self.cfg = demos, cfg
+    def __init__(self, demos: list[Demo], cfg: OFTConfig, norm: Normalization, shift: int = 0) -> None:
+        self.demos, self.cfg, self.shift = demos, cfg, shift
         self.rows = np.array([(d, t) for d, demo in enumerate(demos) for t in range(len(demo.actions))])
         self.low, self.high = np.asarray(norm.action_low, np.float32), np.asarray(norm.action_high, np.float32)
         self.pmean, self.pstd = np.asarray(norm.proprio_mean, np.float32), np.asarray(norm.proprio_std, np.float32)
         self.words = [tokenize(d.instruction, cfg.vocab_size, cfg.max_words) for d in demos]
 
-    def make(self, rows: np.ndarray) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor]:
+    def sample(self, rng: np.random.Generator, batch_size: int):
+        """A random batch; training images are shifted with the same generator (so a resume is exact)."""
+        return self.make(self.rows[rng.integers(0, len(self.rows), batch_size)], rng)
+
+    def make(
+        self, rows: np.ndarray, rng: np.random.Generator | None = None
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor]:
         demos = [self.demos[d] for d, _ in rows]
         images = {
             cam: torch.from_numpy(np.stack([demo.images[cam][t] for demo, (_, t) in zip(demos, rows, strict=True)]))
@@ -57,6 +64,8 @@ class Batches(SampleSet):
             .div_(255.0)
             for cam in self.cfg.cameras
         }
+        if self.shift and rng is not None:
+            images = {cam: random_shift(img, self.shift, rng) for cam, img in images.items()}
         words = torch.tensor([self.words[d] for d, _ in rows], dtype=torch.long)
         proprio = torch.from_numpy(
             (np.stack([demo.proprio[t] for demo, (_, t) in zip(demos, rows, strict=True)]) - self.pmean) / self.pstd
@@ -68,6 +77,15 @@ class Batches(SampleSet):
             ]
         )
         return images, words, proprio.float(), torch.from_numpy(targets)
+
+
+def random_shift(images: torch.Tensor, shift: int, rng: np.random.Generator) -> torch.Tensor:
+    """Each image moved by up to `shift` pixels each way, edges replicated (DrQ's augmentation): the
+    policy must read where things are relative to each other, not memorise pixel positions."""
+    b, _, h, w = images.shape
+    padded = torch.nn.functional.pad(images, (shift,) * 4, mode="replicate")
+    dx, dy = rng.integers(0, 2 * shift + 1, (2, b))
+    return torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b)])
 
 
 def _l1(model: torch.nn.Module, batch) -> torch.Tensor:
@@ -97,7 +115,8 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         proprio_mean=tuple(map(float, proprio.mean(0))),
         proprio_std=tuple(map(float, np.maximum(proprio.std(0), 1e-3))),
     )
-    train_b, val_b = Batches(train, cfg.model, norm), (Batches(val, cfg.model, norm) if val else None)
+    train_b = Batches(train, cfg.model, norm, shift=cfg.augment_shift)
+    val_b = Batches(val, cfg.model, norm) if val else None
     torch.manual_seed(cfg.seed)
     model = OFTModel(cfg.model)
     n_params = sum(p.numel() for p in model.parameters())
@@ -143,7 +162,7 @@ def main_args(args, argv: list[str]) -> int:
     """Entry from `svvla train planner`."""
     try:
         model = OFTConfig.model_validate_json(args.model_config.read_text()) if args.model_config else OFTConfig()
-        cfg = PlannerTrainConfig(model=model, **run_args(args))
+        cfg = PlannerTrainConfig(model=model, augment_shift=args.augment_shift, **run_args(args))
         train_planner(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
     except (ValueError, OSError) as exc:
         print(f"svvla train planner: {exc}", file=sys.stderr)
