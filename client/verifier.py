@@ -32,6 +32,7 @@ class VerifierConfig(BaseModel):
     depth: int = Field(default=2, ge=1)
     heads: int = Field(default=4, ge=1)
     mlp_ratio: float = 2.0
+    norm_eps: float = 1e-5  # timm's ViTs use 1e-6
     context_dim: int = Field(default=128, ge=1)
     fusion_dim: int = Field(default=256, ge=8)
     action_dim: int = 7
@@ -63,12 +64,13 @@ class TinyViT(nn.Module):
                 int(cfg.dim * cfg.mlp_ratio),
                 0.0,
                 activation="gelu",
+                layer_norm_eps=cfg.norm_eps,
                 batch_first=True,
                 norm_first=True,
             )
             for _ in range(cfg.depth)
         )
-        self.norm = nn.LayerNorm(cfg.dim)
+        self.norm = nn.LayerNorm(cfg.dim, eps=cfg.norm_eps)
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), persistent=False)
 
@@ -78,6 +80,81 @@ class TinyViT(nn.Module):
         for block in self.blocks:
             x = block(x)
         return self.norm(x[:, 0])
+
+
+VIT_TINY = {"patch": 16, "dim": 192, "depth": 12, "heads": 3, "mlp_ratio": 4.0, "norm_eps": 1e-6}
+"""timm's `vit_tiny_patch16_224` shape, for `VerifierConfig(**VIT_TINY)` and `load_timm_vit`."""
+
+
+_TIMM_FIXED = {
+    "patch_embed.proj.weight": "patch.weight",
+    "patch_embed.proj.bias": "patch.bias",
+    "cls_token": "cls",
+    "pos_embed": "pos",
+    "norm.weight": "norm.weight",
+    "norm.bias": "norm.bias",
+}
+_TIMM_BLOCK = {
+    "attn.qkv.weight": "self_attn.in_proj_weight",  # both stack q, k, v along the output dim
+    "attn.qkv.bias": "self_attn.in_proj_bias",
+    "attn.proj.weight": "self_attn.out_proj.weight",
+    "attn.proj.bias": "self_attn.out_proj.bias",
+    "mlp.fc1.weight": "linear1.weight",
+    "mlp.fc1.bias": "linear1.bias",
+    "mlp.fc2.weight": "linear2.weight",
+    "mlp.fc2.bias": "linear2.bias",
+    "norm1.weight": "norm1.weight",
+    "norm1.bias": "norm1.bias",
+    "norm2.weight": "norm2.weight",
+    "norm2.bias": "norm2.bias",
+}
+
+
+def _timm_to_ours(key: str) -> str | None:
+    """timm ViT state-dict key -> `TinyViT` key (None: not part of the encoder, e.g. the classifier)."""
+    if key in _TIMM_FIXED:
+        return _TIMM_FIXED[key]
+    if not key.startswith("blocks."):
+        return None
+    _, i, rest = key.split(".", 2)
+    return f"blocks.{i}.{_TIMM_BLOCK[rest]}" if rest in _TIMM_BLOCK else None
+
+
+def load_timm_vit(encoder: TinyViT, path: str | Path) -> list[str]:
+    """Load timm-format ViT weights (e.g. ImageNet `vit_tiny_patch16_224`, as .safetensors or a torch
+    state dict) into `encoder`, resampling the position grid to this image size. Every encoder
+    weight must be covered; returns the file's keys that were not used (the classifier head)."""
+    path = Path(path)
+    state = (
+        load_file(path) if path.suffix == ".safetensors" else torch.load(path, map_location="cpu", weights_only=True)
+    )
+    if "model" in state and isinstance(state["model"], dict):
+        state = state["model"]
+    ours: dict[str, torch.Tensor] = {}
+    unused = []
+    for key, value in state.items():
+        name = _timm_to_ours(key)
+        if name is None:
+            unused.append(key)
+        else:
+            ours[name] = value
+    pos = ours.get("pos")
+    if pos is not None and pos.shape != encoder.pos.shape:
+        ours["pos"] = _resample_pos(pos, encoder.pos.shape[1] - 1)
+    missing = sorted(set(encoder.state_dict()) - set(ours))
+    if missing:
+        raise ValueError(f"{path} lacks encoder weights {missing[:5]}{'...' if len(missing) > 5 else ''}")
+    encoder.load_state_dict(ours)
+    return unused
+
+
+def _resample_pos(pos: torch.Tensor, n_patches: int) -> torch.Tensor:
+    """(1, 1 + g*g, d) position embeddings -> (1, 1 + n_patches, d), bicubic over the patch grid."""
+    cls, grid = pos[:, :1], pos[:, 1:]
+    g_old, g_new = round(grid.shape[1] ** 0.5), round(n_patches**0.5)
+    grid = grid.reshape(1, g_old, g_old, -1).permute(0, 3, 1, 2)
+    grid = nn.functional.interpolate(grid, size=(g_new, g_new), mode="bicubic", align_corners=False)
+    return torch.cat([cls, grid.permute(0, 2, 3, 1).reshape(1, g_new * g_new, -1)], dim=1)
 
 
 class VerifierModel(nn.Module):

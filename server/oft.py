@@ -37,6 +37,7 @@ class OFTConfig(BaseModel):
     cameras: tuple[str, ...] = ("agentview", "wrist")
     grid: int = Field(default=4, ge=1)  # vision tokens per camera = grid**2
     keypoints: int = Field(default=0, ge=0)  # spatial-softmax keypoints per camera, as one extra token (0: none)
+    film: bool = False  # condition every conv stage on the instruction (FiLM, as RT-1 does)
     stem_channels: tuple[int, ...] = (32, 64, 96)
     width: int = Field(default=128, ge=16)
     depth: int = Field(default=4, ge=2)  # >= 2 so a second-to-top layer exists
@@ -94,18 +95,22 @@ class ConvStem(nn.Module):
     of spatial-softmax keypoints: the expected (x, y) of each of K learned feature maps, which keeps
     positions precise where average pooling to a coarse grid blurs them (robomimic's encoder)."""
 
-    def __init__(self, channels: Sequence[int], width: int, grid: int, keypoints: int = 0) -> None:
+    def __init__(self, channels: Sequence[int], width: int, grid: int, keypoints: int = 0, film: bool = False) -> None:
         super().__init__()
-        layers: list[nn.Module] = []
+        self.convs = nn.ModuleList()
+        self.norms = nn.ModuleList()
         c_in = 3
         for i, c in enumerate(channels):
-            layers += [
-                nn.Conv2d(c_in, c, 5 if i == 0 else 3, stride=2, padding=2 if i == 0 else 1),
-                nn.GroupNorm(8 if c % 8 == 0 else 1, c),
-                nn.GELU(),
-            ]
+            self.convs.append(nn.Conv2d(c_in, c, 5 if i == 0 else 3, stride=2, padding=2 if i == 0 else 1))
+            self.norms.append(nn.GroupNorm(8 if c % 8 == 0 else 1, c))
             c_in = c
-        self.features = nn.Sequential(*layers)
+        # FiLM: the instruction scales and shifts every stage's channels, so the features (and the
+        # keypoints) can pick out the object the instruction names instead of every object
+        self.films = nn.ModuleList(nn.Linear(width, 2 * c) for c in channels) if film else None
+        if self.films is not None:
+            for layer in self.films:
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
         self.to_grid = nn.Sequential(nn.Conv2d(c_in, width, 3, stride=2, padding=1), nn.AdaptiveAvgPool2d(grid))
         self.keypoints = keypoints
         if keypoints:
@@ -113,8 +118,16 @@ class ConvStem(nn.Module):
             self.log_temperature = nn.Parameter(torch.zeros(()))
             self.to_token = nn.Sequential(nn.Linear(2 * keypoints, width), nn.GELU(), nn.Linear(width, width))
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:  # (B, 3, H, W) in [0, 1]
-        f = self.features(images)
+    def forward(self, images: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] (and the instruction embedding (B, width) with FiLM) -> tokens."""
+        f = images
+        for i, (conv, norm) in enumerate(zip(self.convs, self.norms, strict=True)):
+            f = norm(conv(f))
+            if self.films is not None:
+                assert cond is not None
+                gamma, beta = self.films[i](cond).unsqueeze(-1).unsqueeze(-1).chunk(2, dim=1)
+                f = f * (1.0 + gamma) + beta
+            f = nn.functional.gelu(f)
         tokens = self.to_grid(f).flatten(2).transpose(1, 2)  # (B, grid*grid, width)
         if not self.keypoints:
             return tokens
@@ -136,9 +149,10 @@ class OFTModel(nn.Module):
         self.cfg = cfg
         w = cfg.width
         self.stems = nn.ModuleDict(
-            {cam: ConvStem(cfg.stem_channels, w, cfg.grid, cfg.keypoints) for cam in cfg.cameras}
+            {cam: ConvStem(cfg.stem_channels, w, cfg.grid, cfg.keypoints, cfg.film) for cam in cfg.cameras}
         )
         self.word_embed = nn.Embedding(cfg.vocab_size, w, padding_idx=0)
+        self.instruction_mlp = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, w)) if cfg.film else None
         self.proprio_proj = nn.Sequential(nn.Linear(cfg.proprio_dim, w), nn.GELU(), nn.Linear(w, w))
         self.queries = nn.Parameter(torch.randn(cfg.num_queries, w) * 0.02)
         self.pos = nn.Parameter(torch.randn(cfg.num_tokens, w) * 0.02)
@@ -160,8 +174,13 @@ class OFTModel(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         cfg = self.cfg
         batch = proprio.shape[0]
-        tokens = [self.stems[cam](images[cam]) for cam in cfg.cameras]
-        tokens.append(self.word_embed(words))
+        word_tokens = self.word_embed(words)
+        cond = None
+        if cfg.film:
+            present = (words != 0).unsqueeze(-1).to(word_tokens.dtype)
+            cond = self.instruction_mlp((word_tokens * present).sum(1) / present.sum(1).clamp(min=1.0))
+        tokens = [self.stems[cam](images[cam], cond) for cam in cfg.cameras]
+        tokens.append(word_tokens)
         tokens.append(self.proprio_proj(proprio).unsqueeze(1))
         tokens.append(self.queries.expand(batch, -1, -1))
         x = torch.cat(tokens, dim=1) + self.pos

@@ -92,6 +92,11 @@ def build_parser() -> argparse.ArgumentParser:
     verifier.add_argument("--window-stride", type=int, default=4, help="a planning window every N demo steps")
     verifier.add_argument("--no-context", action="store_true", help="ablation: verifier without F0")
     verifier.add_argument("--no-image", action="store_true", help="ablation: verifier without I_t")
+    verifier.add_argument("--vit-tiny", action="store_true", help="the paper's encoder size (ViT-Tiny: 192 x 12)")
+    verifier.add_argument(
+        "--encoder-weights", type=Path, default=None, help="timm-format ViT weights (.safetensors/.pth) for the encoder"
+    )
+    verifier.add_argument("--freeze-encoder", action="store_true", help="keep the loaded encoder fixed (the paper's)")
     verifier.set_defaults(run=_train_verifier)
 
     router = commands.add_parser("router", help="run a Zenoh router between edges and planner servers")

@@ -119,3 +119,98 @@ def test_tokenizer_is_stable_and_padded() -> None:
     ids = tokenize("Put the RED cube!", 1024, 8)
     assert ids == tokenize("put the red cube", 1024, 8)
     assert len(ids) == 8 and ids[4:] == [0] * 4 and all(0 < i < 1024 for i in ids[:4])
+
+
+def _timm_reference(state: dict[str, torch.Tensor], images: torch.Tensor, heads: int, depth: int) -> torch.Tensor:
+    """timm's ViT forward written out from its state dict alone (pre-logits CLS feature)."""
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    w, bias = state["patch_embed.proj.weight"], state["patch_embed.proj.bias"]
+    x = torch.nn.functional.conv2d((images - mean) / std, w, bias, stride=16)
+    x = x.flatten(2).transpose(1, 2)
+    x = torch.cat([state["cls_token"].expand(x.shape[0], -1, -1), x], 1) + state["pos_embed"]
+    ln = torch.nn.functional.layer_norm
+    for i in range(depth):
+        p = {k.split(".", 2)[2]: v for k, v in state.items() if k.startswith(f"blocks.{i}.")}
+        h = ln(x, x.shape[-1:], p["norm1.weight"], p["norm1.bias"], eps=1e-6)
+        b, n, d = h.shape
+        qkv = (
+            (h @ p["attn.qkv.weight"].T + p["attn.qkv.bias"]).reshape(b, n, 3, heads, d // heads).permute(2, 0, 3, 1, 4)
+        )
+        att = ((qkv[0] @ qkv[1].transpose(-2, -1)) * (d // heads) ** -0.5).softmax(-1)
+        x = x + ((att @ qkv[2]).transpose(1, 2).reshape(b, n, d) @ p["attn.proj.weight"].T + p["attn.proj.bias"])
+        h = ln(x, x.shape[-1:], p["norm2.weight"], p["norm2.bias"], eps=1e-6)
+        h = torch.nn.functional.gelu(h @ p["mlp.fc1.weight"].T + p["mlp.fc1.bias"])
+        x = x + (h @ p["mlp.fc2.weight"].T + p["mlp.fc2.bias"])
+    return ln(x, x.shape[-1:], state["norm.weight"], state["norm.bias"], eps=1e-6)[:, 0]
+
+
+def _timm_state(dim: int, depth: int, grid: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    """A random state dict with timm `vit_*_patch16` key names and shapes (classifier included)."""
+    g = torch.Generator().manual_seed(seed)
+
+    def r(*shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=g) * 0.05
+
+    shapes = {
+        "patch_embed.proj.weight": (dim, 3, 16, 16),
+        "patch_embed.proj.bias": (dim,),
+        "cls_token": (1, 1, dim),
+        "pos_embed": (1, grid * grid + 1, dim),
+        "norm.weight": (dim,),
+        "norm.bias": (dim,),
+        "head.weight": (1000, dim),
+        "head.bias": (1000,),
+    }
+    block = {
+        "norm1.weight": (dim,),
+        "norm1.bias": (dim,),
+        "attn.qkv.weight": (3 * dim, dim),
+        "attn.qkv.bias": (3 * dim,),
+        "attn.proj.weight": (dim, dim),
+        "attn.proj.bias": (dim,),
+        "norm2.weight": (dim,),
+        "norm2.bias": (dim,),
+        "mlp.fc1.weight": (4 * dim, dim),
+        "mlp.fc1.bias": (4 * dim,),
+        "mlp.fc2.weight": (dim, 4 * dim),
+        "mlp.fc2.bias": (dim,),
+    }
+    for i in range(depth):
+        shapes.update({f"blocks.{i}.{k}": v for k, v in block.items()})
+    state = {k: r(*v) for k, v in shapes.items()}
+    for k in state:
+        if k.endswith(("norm.weight", "norm1.weight", "norm2.weight")):
+            state[k] += 1.0
+    return state
+
+
+def test_timm_format_vit_weights_load_and_compute_what_timm_computes(tmp_path) -> None:
+    from safetensors.torch import save_file
+    from svvla.client.verifier import VIT_TINY, TinyViT, VerifierConfig, load_timm_vit
+
+    depth = 2  # ViT-Tiny's width and heads, fewer blocks to keep the test quick
+    state = _timm_state(VIT_TINY["dim"], depth, grid=14)
+    save_file(state, tmp_path / "vit.safetensors")
+    torch.save(state, tmp_path / "vit.pth")
+    images = torch.rand(2, 3, 224, 224, generator=torch.Generator().manual_seed(1))
+    expected = _timm_reference(state, images, heads=VIT_TINY["heads"], depth=depth)
+    for name in ("vit.safetensors", "vit.pth"):
+        encoder = TinyViT(VerifierConfig(image_size=224, **{**VIT_TINY, "depth": depth})).eval()
+        unused = load_timm_vit(encoder, tmp_path / name)
+        assert sorted(unused) == ["head.bias", "head.weight"]
+        with torch.no_grad():
+            torch.testing.assert_close(encoder(images), expected, atol=2e-5, rtol=1e-4)
+
+    # at the project's 128x128 the 14x14 position grid is resampled to 8x8; the CLS position is kept
+    small = TinyViT(VerifierConfig(image_size=128, **{**VIT_TINY, "depth": depth}))
+    load_timm_vit(small, tmp_path / "vit.safetensors")
+    assert small.pos.shape == (1, 65, VIT_TINY["dim"])
+    torch.testing.assert_close(small.pos[:, 0], state["pos_embed"][:, 0])
+    # a file for another architecture is refused, naming what is missing
+    del state["blocks.1.mlp.fc2.bias"]
+    save_file(state, tmp_path / "broken.safetensors")
+    with pytest.raises(ValueError, match="lacks encoder weights"):
+        load_timm_vit(
+            TinyViT(VerifierConfig(image_size=224, **{**VIT_TINY, "depth": depth})), tmp_path / "broken.safetensors"
+        )

@@ -61,8 +61,11 @@ def test_tiny_training_learns_and_exports_a_loadable_recorded_checkpoint(data: P
     assert spec.trained and spec.chunk_size == 64
     q01, q99 = np.quantile(actions, 0.01, axis=0), np.quantile(actions, 0.99, axis=0)
     assert np.all(np.array(spec.action_low) <= q01 + 1e-6) and np.all(np.array(spec.action_high) >= q99 - 1e-6)
-    moving = q99 - q01 > 0.05  # bounds are the quantiles themselves where a dimension moves
+    moving = q99 - q01 > 0.5  # bounds are the quantiles themselves where a dimension moves enough
+    assert moving.sum() >= 3
     np.testing.assert_allclose(np.array(spec.action_low)[moving], q01[moving], atol=1e-5)
+    span = np.array(spec.action_high) - np.array(spec.action_low)
+    np.testing.assert_allclose(span[~moving], 0.5, atol=1e-5)  # and widened to 0.5 where it barely moves
     assert any("val L1" in line for line in lines)
 
 
@@ -160,3 +163,37 @@ def test_verifier_ablations_train(data: Path, frozen_planner: Path, tmp_path: Pa
     path = train_verifier(verifier_config(data, frozen_planner, tmp_path, 5, verifier=vcfg), log=lambda _: None)
     loaded = TorchVerifier.load(path)
     assert loaded.cfg.use_context == vcfg.use_context and loaded.cfg.use_image == vcfg.use_image
+
+
+def test_verifier_trains_on_a_frozen_timm_format_encoder(data: Path, frozen_planner: Path, tmp_path: Path) -> None:
+    from safetensors.torch import save_file
+    from svvla.client.verifier import _TIMM_FIXED, TinyViT, VerifierModel
+
+    # a timm-named file for the tiny test encoder: our own fresh encoder's weights under timm's names
+    source = TinyViT(TINY_VERIFIER).state_dict()
+    ours_to_timm = {v: k for k, v in _TIMM_FIXED.items()}
+    block = {"self_attn.in_proj_weight": "attn.qkv.weight", "self_attn.in_proj_bias": "attn.qkv.bias",
+             "self_attn.out_proj.weight": "attn.proj.weight", "self_attn.out_proj.bias": "attn.proj.bias",
+             "linear1.weight": "mlp.fc1.weight", "linear1.bias": "mlp.fc1.bias", "linear2.weight": "mlp.fc2.weight",
+             "linear2.bias": "mlp.fc2.bias", "norm1.weight": "norm1.weight", "norm1.bias": "norm1.bias",
+             "norm2.weight": "norm2.weight", "norm2.bias": "norm2.bias"}  # fmt: skip
+    timm = {}
+    for key, value in source.items():
+        if key in ours_to_timm:
+            timm[ours_to_timm[key]] = value
+        else:
+            _, i, rest = key.split(".", 2)
+            timm[f"blocks.{i}.{block[rest]}"] = value
+    save_file({k: v.contiguous() for k, v in timm.items()}, tmp_path / "encoder.safetensors")
+
+    cfg = verifier_config(data, frozen_planner, tmp_path / "run", 10, verifier=TINY_VERIFIER,
+                          encoder_weights=tmp_path / "encoder.safetensors", freeze_encoder=True)  # fmt: skip
+    path = train_verifier(cfg, log=lambda _: None)
+    trained = TorchVerifier.load(path).model
+    for key, value in source.items():  # the frozen encoder is exactly the loaded one
+        torch.testing.assert_close(trained.encoder.state_dict()[key], value)
+    torch.manual_seed(cfg.seed)  # the trainer's initialisation: the head did move away from it
+    assert not torch.equal(trained.head[0].weight, VerifierModel(TINY_VERIFIER).head[0].weight)
+    with pytest.raises(ValueError, match="needs --encoder-weights"):
+        train_verifier(verifier_config(data, frozen_planner, tmp_path / "r2", 2, verifier=TINY_VERIFIER,
+                                       freeze_encoder=True), log=lambda _: None)  # fmt: skip

@@ -58,8 +58,10 @@ def content_hash(paths: list[Path]) -> str:
     return h.hexdigest()
 
 
-def action_bounds(demos: list[Demo], min_span: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
-    """OFT's q01/q99 bounds per dimension, widened where a dimension barely moves."""
+def action_bounds(demos: list[Demo], min_span: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """OFT's q01/q99 bounds per dimension, widened to `min_span` where a dimension barely moves: a
+    dimension that only carries small corrections (here the roll and pitch of a gripper that only
+    yaws, q01/q99 about +-0.03) would otherwise have its noise magnified ~30x into the loss."""
     actions = np.concatenate([d.actions for d in demos])
     low, high = np.quantile(actions, 0.01, axis=0), np.quantile(actions, 0.99, axis=0)
     pad = np.maximum(min_span - (high - low), 0.0) / 2

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from pydantic import Field
-from svvla.client.verifier import TorchVerifier, VerifierConfig, VerifierModel
+from svvla.client.verifier import VIT_TINY, TorchVerifier, VerifierConfig, VerifierModel, load_timm_vit
 from svvla.protocol import Observation
 from svvla.server.oft import OFTPlanner
 from svvla.train.data import Demo, SampleSet, content_hash, load_demos, normalize, split_by_demo
@@ -37,6 +37,8 @@ class VerifierTrainConfig(LoopConfig):
     window_stride: int = Field(default=4, ge=1)
     val_fraction: float = Field(default=0.1, ge=0, lt=1)
     threads: int | None = None
+    encoder_weights: Path | None = None  # timm-format ViT weights to start the encoder from
+    freeze_encoder: bool = False  # the paper's frozen ViT-Tiny (needs encoder_weights)
     lr: float = 8e-4  # paper Sec. 4.2
     batch_size: int = 64
 
@@ -137,6 +139,15 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
     planner_sha256 = _file_hash(cfg.planner)
     torch.manual_seed(cfg.seed)
     model = VerifierModel(vcfg)
+    if cfg.freeze_encoder and cfg.encoder_weights is None:
+        raise ValueError("--freeze-encoder needs --encoder-weights (a frozen random encoder sees nothing)")
+    if cfg.encoder_weights is not None:
+        if model.encoder is None:
+            raise ValueError("--encoder-weights with --no-image: there is no encoder to load")
+        unused = load_timm_vit(model.encoder, cfg.encoder_weights)
+        log(f"encoder initialised from {cfg.encoder_weights} (ignored: {', '.join(unused) or 'nothing'})")
+        if cfg.freeze_encoder:
+            model.encoder.requires_grad_(False)
     log(
         f"verifier {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters "
         f"(image {'on' if vcfg.use_image else 'off'}, F0 {'on' if vcfg.use_context else 'off'}); "
@@ -193,9 +204,15 @@ def main_args(args, argv: list[str]) -> int:
             context_dim=spec.context_dim,
             use_context=not args.no_context,
             use_image=not args.no_image,
+            **(VIT_TINY if args.vit_tiny else {}),
         )
         cfg = VerifierTrainConfig(
-            planner=args.planner, verifier=vcfg, window_stride=args.window_stride, **run_args(args)
+            planner=args.planner,
+            verifier=vcfg,
+            window_stride=args.window_stride,
+            encoder_weights=args.encoder_weights,
+            freeze_encoder=args.freeze_encoder,
+            **run_args(args),
         )
         train_verifier(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
     except (ValueError, OSError) as exc:
