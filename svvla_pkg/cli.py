@@ -41,6 +41,23 @@ def _train_verifier(args: argparse.Namespace) -> int:
     return main_args(args, args.argv)
 
 
+def _checkpoints(args: argparse.Namespace) -> int:
+    from svvla.train.ship import pack, verify
+
+    try:
+        if args.action == "pack":
+            reports = dict(item.split("=", 1) for item in args.report)
+            manifest = pack(args.root, args.planner, args.verifier, {k: Path(v) for k, v in reports.items()})
+            print(f"packed into {args.root}: {manifest['total_bytes'] / 2**20:.2f} MiB, results {sorted(reports)}")
+        else:
+            manifest = verify(args.root)
+            print(f"{args.root}: every file matches its manifest; both models load")
+    except (ValueError, OSError, KeyError) as exc:
+        print(f"svvla checkpoints {args.action}: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _router(args: argparse.Namespace) -> int:
     from svvla.protocol.router import main_args
 
@@ -98,6 +115,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     verifier.add_argument("--freeze-encoder", action="store_true", help="keep the loaded encoder fixed (the paper's)")
     verifier.set_defaults(run=_train_verifier)
+
+    ship = commands.add_parser("checkpoints", help="the shipped models and their manifest")
+    ship_actions = ship.add_subparsers(dest="action", required=True)
+    from svvla.server.defaults import checkpoint_root
+
+    for action, text in (("pack", "copy trained models in and write the manifest"), ("verify", "check the manifest")):
+        sub = ship_actions.add_parser(action, help=text)
+        sub.add_argument("--root", type=Path, default=checkpoint_root(), help="checkpoint folder")
+        if action == "pack":
+            sub.add_argument("--planner", type=Path, required=True, help="exported planner folder")
+            sub.add_argument("--verifier", type=Path, required=True, help="exported verifier folder")
+            sub.add_argument(
+                "--report", action="append", default=[], metavar="NAME=FILE", help="svvla-edge --report JSON"
+            )
+        sub.set_defaults(run=_checkpoints)
 
     router = commands.add_parser("router", help="run a Zenoh router between edges and planner servers")
     from svvla.protocol.router import add_router_args

@@ -27,10 +27,10 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def config(data: Path, out: Path, steps: int, **kw) -> PlannerTrainConfig:
+    kw.setdefault("model", TINY)
     return PlannerTrainConfig(
         data=[data],
         out=out,
-        model=TINY,
         steps=steps,
         batch_size=8,
         lr=3e-3,
@@ -197,3 +197,42 @@ def test_verifier_trains_on_a_frozen_timm_format_encoder(data: Path, frozen_plan
     with pytest.raises(ValueError, match="needs --encoder-weights"):
         train_verifier(verifier_config(data, frozen_planner, tmp_path / "r2", 2, verifier=TINY_VERIFIER,
                                        freeze_encoder=True), log=lambda _: None)  # fmt: skip
+
+
+def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path: Path) -> None:
+    from svvla.train.ship import MANIFEST, pack, verify
+
+    planner = train_planner(config(data, tmp_path / "p", 4, model=TINY.model_copy(update={"film": True})), log=str)
+    verifier = train_verifier(
+        verifier_config(data, planner, tmp_path / "v", 3, verifier=TINY_VERIFIER), log=lambda _: None
+    )
+    report = tmp_path / "k8.json"
+    report.write_text(json.dumps({"config": {"policy": "open-loop"}, "episodes": [], "summary": {"success_rate": 0.5}}))
+    root = tmp_path / "checkpoints"
+    manifest = pack(root, planner, verifier, {"base_k8": report})
+    assert manifest["results"]["base_k8"]["summary"]["success_rate"] == 0.5
+    record = manifest["models"]["planner"]["training"]
+    assert record["seed"] == 0 and record["data_sha256"] == content_hash([data]) and "history" not in record
+    assert manifest["models"]["verifier"]["training"]["planner_sha256"]
+    assert verify(root)["total_bytes"] == manifest["total_bytes"]
+
+    weights = root / "planner" / "model.safetensors"
+    blob = bytearray(weights.read_bytes())
+    blob[-1] ^= 0xFF
+    weights.write_bytes(bytes(blob))
+    with pytest.raises(ValueError, match="does not match its sha256"):
+        verify(root)
+    assert (root / MANIFEST).is_file()
+
+
+def test_the_shipped_checkpoints_load_and_match_their_manifest() -> None:
+    from svvla.server.defaults import checkpoint_root
+    from svvla.train.ship import MANIFEST, SIZE_LIMIT, verify
+
+    root = checkpoint_root()
+    if not (root / MANIFEST).is_file():
+        pytest.skip(f"no checkpoints shipped in {root} yet")
+    manifest = verify(root)
+    assert manifest["total_bytes"] <= SIZE_LIMIT
+    for model in manifest["models"].values():
+        assert model["training"]["command"] and len(model["training"]["data_sha256"]) == 64

@@ -1,0 +1,79 @@
+"""`svvla checkpoints pack|verify`: the shipped default models and their manifest.
+
+`pack` copies an exported planner and verifier into `checkpoints/` and writes `manifest.json` from
+their own training records (command, seed, data paths and content hash, validation losses) plus the
+sha256 of every file, and the evaluation reports given with `--report NAME=FILE` (success rates and
+calls, each with the command that produced it). `verify` recomputes every hash and checks each
+model loads and that its training record is the one the manifest states: what the tests run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+MANIFEST = "manifest.json"
+SIZE_LIMIT = 30 * 1024 * 1024  # what may be committed, all files together
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _record(folder: Path, meta_file: str) -> dict[str, Any]:
+    meta = json.loads((folder / meta_file).read_text())
+    training = dict(meta.get("training") or {})
+    training.pop("history", None)  # the full loss curve stays in the checkpoint's own file
+    return training
+
+
+def pack(root: Path, planner: Path, verifier: Path, reports: dict[str, Path]) -> dict[str, Any]:
+    """Copy both models under `root` and write the manifest; refuses more than `SIZE_LIMIT` bytes."""
+    root.mkdir(parents=True, exist_ok=True)
+    entries: dict[str, Any] = {}
+    for name, source, meta_file in (("planner", planner, "config.json"), ("verifier", verifier, "verifier.json")):
+        if not (source / meta_file).is_file():
+            raise ValueError(f"{source} is not an exported {name} (no {meta_file})")
+        target = root / name
+        if target.resolve() != source.resolve():
+            shutil.rmtree(target, ignore_errors=True)
+            shutil.copytree(source, target)
+        files = {p.name: {"sha256": _sha256(p), "bytes": p.stat().st_size} for p in sorted(target.iterdir())}
+        entries[name] = {"path": name, "files": files, "training": _record(target, meta_file)}
+    total = sum(f["bytes"] for e in entries.values() for f in e["files"].values())
+    if total > SIZE_LIMIT:
+        limit = SIZE_LIMIT / 2**20
+        raise ValueError(f"checkpoints are {total / 2**20:.1f} MiB together, over the {limit:.0f} MiB limit")
+    results = {}
+    for name, report in reports.items():
+        data = json.loads(report.read_text())
+        results[name] = {"summary": data["summary"], "config": data["config"]}
+    manifest = {"total_bytes": total, "models": entries, "results": results}
+    (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def verify(root: Path) -> dict[str, Any]:
+    """Check `root` against its manifest; raises ValueError naming the first mismatch."""
+    from svvla.client.verifier import TorchVerifier
+    from svvla.server.oft import OFTPlanner
+
+    manifest = json.loads((root / MANIFEST).read_text())
+    for name, entry in manifest["models"].items():
+        folder = root / entry["path"]
+        for file, info in entry["files"].items():
+            if _sha256(folder / file) != info["sha256"]:
+                raise ValueError(f"{folder / file} does not match its sha256 in the manifest")
+        meta_file = "config.json" if name == "planner" else "verifier.json"
+        if _record(folder, meta_file) != entry["training"]:
+            raise ValueError(f"{name}'s training record differs from the manifest's")
+    OFTPlanner.load(root / manifest["models"]["planner"]["path"])
+    TorchVerifier.load(root / manifest["models"]["verifier"]["path"])
+    return manifest
