@@ -41,6 +41,40 @@ def _train_verifier(args: argparse.Namespace) -> int:
     return main_args(args, args.argv)
 
 
+def _eval(args: argparse.Namespace) -> int:
+    from svvla.evaluation.runner import EvalConfig, run_eval
+
+    try:
+        cfg = EvalConfig(
+            out=args.out,
+            suites=args.suites.split(","),
+            methods=args.methods.split(","),
+            episodes=args.episodes,
+            first_seed=args.first_seed,
+            planner=args.planner,
+            verifiers={
+                "full": args.verifier,
+                "no-context": args.verifier_no_context,
+                "no-image": args.verifier_no_image,
+            },
+            max_steps=args.max_steps,
+        )
+        from svvla.sim.tasks import SUITES
+
+        unknown = [s for s in cfg.suites if s not in SUITES]
+        if unknown or cfg.episodes < 1:
+            raise ValueError(f"unknown suites {unknown}" if unknown else "--episodes must be >= 1")
+        tables = run_eval(cfg, progress=lambda line: print(line, flush=True))
+    except ValueError as exc:
+        print(f"svvla eval: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("svvla eval: interrupted; finished episodes are kept, rerun the command to go on", file=sys.stderr)
+        return 130
+    print(tables.read_text())
+    return 0
+
+
 def _checkpoints(args: argparse.Namespace) -> int:
     from svvla.train.ship import pack, verify
 
@@ -115,6 +149,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     verifier.add_argument("--freeze-encoder", action="store_true", help="keep the loaded encoder fixed (the paper's)")
     verifier.set_defaults(run=_train_verifier)
+
+    ev = commands.add_parser("eval", help="suites x methods x seeds through the real planner and edge; tables")
+    ev.add_argument("--suites", default="spatial,object,goal")
+    ev.add_argument("--methods", default="base-k8,base-k64,sv", help="comma-separated, see svvla.evaluation.methods")
+    ev.add_argument("--episodes", type=int, default=50, help="per suite and method")
+    ev.add_argument("--first-seed", type=int, default=10_000, help="held-out seeds start here")
+    ev.add_argument("--out", type=Path, required=True, help="folder; rerunning resumes it")
+    ev.add_argument("--planner", type=Path, default=None, help="planner checkpoint (default: the shipped one)")
+    ev.add_argument("--verifier", type=Path, default=None, help="verifier checkpoint (default: the shipped one)")
+    ev.add_argument("--verifier-no-context", type=Path, default=None, help="for sv-no-context")
+    ev.add_argument("--verifier-no-image", type=Path, default=None, help="for sv-no-image")
+    ev.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
+    ev.set_defaults(run=_eval)
 
     ship = commands.add_parser("checkpoints", help="the shipped models and their manifest")
     ship_actions = ship.add_subparsers(dest="action", required=True)

@@ -1,0 +1,50 @@
+"""The execution methods `svvla eval` compares, by name (paper Tables 1-3)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from svvla.client.runtime import EdgeConfig
+
+
+@dataclass(frozen=True)
+class Method:
+    """How the edge executes chunks, and which verifier variant it needs (None: no verifier)."""
+
+    name: str
+    policy: str
+    horizon: int | None = None
+    tau: float = 0.2
+    verifier: str | None = None  # "full", "no-context", "no-image"
+    missing: str | None = None  # why the method cannot run yet
+
+    def edge_config(self, plan_timeout: float) -> EdgeConfig:
+        return EdgeConfig(policy=self.policy, tau=self.tau, execute_horizon=self.horizon, plan_timeout=plan_timeout)  # type: ignore[arg-type]
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("base-k8", "open-loop", horizon=8),
+        Method("base-k64", "open-loop", horizon=64),
+        Method("sv", "sv", tau=0.2, verifier="full"),
+        Method("sv-tau0.1", "sv", tau=0.1, verifier="full"),
+        Method("sv-tau0.4", "sv", tau=0.4, verifier="full"),
+        Method("sv-no-context", "sv", tau=0.2, verifier="no-context"),
+        Method("sv-no-image", "sv", tau=0.2, verifier="no-image"),
+        Method("sv-no-replan", "sv", missing="executing the verifier's own actions is not built yet"),
+        Method("spec-decoding", "sv", missing="needs an autoregressive planner variant (its own issue)"),
+    )
+}
+
+
+def resolve(names: list[str]) -> list[Method]:
+    """The methods named, in order; a clear error for unknown or not-yet-runnable ones."""
+    out = []
+    for name in names:
+        if name not in METHODS:
+            raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
+        if METHODS[name].missing:
+            raise ValueError(f"method {name!r} cannot run: {METHODS[name].missing}")
+        out.append(METHODS[name])
+    return out

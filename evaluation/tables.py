@@ -1,0 +1,123 @@
+"""Tables from `results.jsonl`: success with Wilson intervals, calls, time, speed-up vs base-k8."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+PAPER_COST = (1.373, 0.081)  # seconds per planner call and per verifier call (paper Table 2)
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def load_results(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            rows.append(json.loads(line))
+    return rows
+
+
+def summarize(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST) -> dict[tuple[str, str], dict]:
+    """Per (suite, method): n, success, interval, calls, time, and speed-ups vs base-k8 on the same seeds."""
+    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for r in rows:
+        groups[(r["suite"], r["method"])].append(r)
+    out: dict[tuple[str, str], dict] = {}
+    for (suite, method), eps in groups.items():
+        n = len(eps)
+        wins = sum(bool(e["success"]) for e in eps)
+
+        def mean(key: str, e: list[dict] = eps) -> float:
+            return sum(float(x[key]) for x in e) / max(len(e), 1)
+
+        out[(suite, method)] = {
+            "n": n,
+            "success": wins / n if n else 0.0,
+            "interval": wilson(wins, n),
+            "planner_calls": mean("planner_calls"),
+            "verifier_calls": mean("verifier_calls"),
+            "steps": mean("steps"),
+            "steps_per_call": sum(e["steps"] for e in eps) / max(sum(e["planner_calls"] for e in eps), 1),
+            "inference_ms": mean("planner_ms") + mean("transport_ms") + mean("verifier_ms"),
+            "planner_ms": mean("planner_ms"),
+            "transport_ms": mean("transport_ms"),
+            "verifier_ms": mean("verifier_ms"),
+            "projected_s": mean("planner_calls") * cost[0] + mean("verifier_calls") * cost[1],
+        }
+    for (suite, _method), s in out.items():
+        base = out.get((suite, "base-k8"))
+        s["speedup_projected"] = base["projected_s"] / s["projected_s"] if base and s["projected_s"] else None
+        s["speedup_measured"] = base["inference_ms"] / s["inference_ms"] if base and s["inference_ms"] else None
+    return out
+
+
+def _fmt(x: float | None, spec: str = ".2f") -> str:
+    return "—" if x is None else format(x, spec)
+
+
+def markdown(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST) -> str:
+    stats = summarize(rows, cost)
+    suites = sorted({s for s, _ in stats})
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    lines = [
+        "# Results",
+        "",
+        f"Projected speed-up: inference time per episode from call counts at {cost[0]} s per planner call and "
+        f"{cost[1]} s per verifier call (paper Table 2), relative to base-k8 on the same suite; measured: this "
+        "machine's planner + transport + verifier time.",
+        "",
+        "## Table 1: success (95% Wilson interval) and speed-up",
+        "",
+        "| method | " + " | ".join(suites) + " | average | speed-up projected | speed-up measured |",
+        "|---|" + "---|" * (len(suites) + 3),
+    ]
+    for m in methods:
+        cells, rates, proj, meas = [], [], [], []
+        for s in suites:
+            st = stats.get((s, m))
+            if st is None:
+                cells.append("—")
+                continue
+            lo, hi = st["interval"]
+            cells.append(f"{st['success']:.1%} [{lo:.0%}, {hi:.0%}] (n={st['n']})")
+            rates.append(st["success"])
+            proj.append(st["speedup_projected"])
+            meas.append(st["speedup_measured"])
+        avg = sum(rates) / len(rates) if rates else None
+        p = [x for x in proj if x is not None]
+        q = [x for x in meas if x is not None]
+        lines.append(
+            f"| {m} | " + " | ".join(cells) + f" | {_fmt(avg, '.1%')} | "
+            f"{_fmt(sum(p) / len(p) if p else None)}× | {_fmt(sum(q) / len(q) if q else None)}× |"
+        )
+    lines += [
+        "",
+        "## Table 2: calls and inference time per episode (all suites)",
+        "",
+        "| method | planner calls | verifier calls | steps | steps per planner call | planner ms | transport ms "
+        "| verifier ms | projected s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for m in methods:
+        eps = [r for r in rows if r["method"] == m]
+        st = summarize([{**r, "suite": "all"} for r in eps], cost)[("all", m)]
+        lines.append(
+            f"| {m} | {st['planner_calls']:.1f} | {st['verifier_calls']:.1f} | {st['steps']:.1f} | "
+            f"{st['steps_per_call']:.1f} | {st['planner_ms']:.0f} | {st['transport_ms']:.0f} | "
+            f"{st['verifier_ms']:.0f} | {st['projected_s']:.2f} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,57 @@
+"""`svvla eval`: real planner server and edge runtime, resumable results, tables with Wilson intervals."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from svvla.evaluation.methods import resolve
+from svvla.evaluation.runner import EvalConfig, run_eval
+from svvla.evaluation.tables import load_results, summarize, wilson
+
+
+def test_wilson_interval_matches_the_published_values() -> None:
+    lo, hi = wilson(0, 10)  # standard 95% Wilson intervals (e.g. Brown, Cai & DasGupta 2001)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = wilson(5, 10)
+    assert (lo, hi) == (pytest.approx(0.2366, abs=1e-4), pytest.approx(0.7634, abs=1e-4))
+    lo, hi = wilson(50, 50)
+    assert lo == pytest.approx(0.9287, abs=1e-4) and hi == 1.0
+
+
+def test_unknown_and_unbuilt_methods_are_refused_with_a_reason() -> None:
+    with pytest.raises(ValueError, match="unknown method"):
+        resolve(["base-k9"])
+    with pytest.raises(ValueError, match="autoregressive planner"):
+        resolve(["spec-decoding"])
+
+
+def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
+    cfg = EvalConfig(out=tmp_path, suites=["goal"], methods=["base-k8", "sv"], episodes=2, max_steps=12)
+    lines: list[str] = []
+    tables = run_eval(cfg, progress=lines.append)
+    rows = load_results(tmp_path / "results.jsonl")
+    assert sorted((r["method"], r["seed"]) for r in rows) == [
+        ("base-k8", 10_000), ("base-k8", 10_001), ("sv", 10_000), ("sv", 10_001)
+    ]  # fmt: skip
+    for r in rows:
+        assert r["suite"] == "goal" and r["steps"] == 12
+        # base-k8 plans every 8 steps; sv verifies every step it does not plan
+        if r["method"] == "base-k8":
+            assert r["planner_calls"] == 2 and r["verifier_calls"] == 0
+        else:
+            assert r["verifier_calls"] + r["planner_calls"] == 12
+    text = tables.read_text()
+    assert "| base-k8 |" in text and "| sv |" in text and "(n=2)" in text
+    stats = summarize(rows)
+    assert stats[("goal", "base-k8")]["speedup_projected"] == pytest.approx(1.0)
+
+    # a second run of the same command runs nothing new; a larger budget runs only the new seeds
+    lines.clear()
+    run_eval(cfg, progress=lines.append)
+    assert any("4 of 4 episodes already" in line for line in lines)
+    assert len(load_results(tmp_path / "results.jsonl")) == 4
+    run_eval(EvalConfig(**{**cfg.__dict__, "episodes": 3, "methods": ["base-k8"]}), progress=lines.append)
+    rows = [json.loads(x) for x in (tmp_path / "results.jsonl").read_text().splitlines()]
+    assert len(rows) == 5 and rows[-1]["seed"] == 10_002 and rows[-1]["method"] == "base-k8"
