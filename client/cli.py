@@ -38,7 +38,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i")
     p.add_argument("--tau", type=float, default=0.2, help="deviation threshold in (0, 1)")
     p.add_argument("--chunk", type=int, default=64, help="actions of each plan that may be used")
-    p.add_argument("--policy", choices=["sv", "open-loop"], default="sv")
+    p.add_argument(
+        "--policy",
+        choices=["sv", "open-loop", "verifier-action"],
+        default="sv",
+        help="sv: verify every step (SV-VLA); open-loop: BASE; verifier-action: the no-replanning ablation",
+    )
     p.add_argument("--execute-horizon", type=int, default=None, help="open-loop: actions executed per chunk")
     p.add_argument(
         "--verifier",
@@ -157,7 +162,7 @@ def _print_summary(
 ) -> None:
     print("\n=== svvla edge summary ===")
     print(f"planner : {planner_what}")
-    print(f"verifier: {verifier_what if policy == 'sv' else 'not used (open-loop)'}")
+    print(f"verifier: {verifier_what if policy != 'open-loop' else 'not used (open-loop)'}")
     print(f"success : {summary['success_rate'] * 100:.1f}% of {summary['episodes']} episodes")
     print(
         f"per episode: planner calls {summary['mean_planner_calls']}, verifier calls "
@@ -223,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         verifier, verifier_what = _load_verifier(args.verifier, info.context_dim)
         env = TabletopEnv(args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps)
-        _check_compatible(env, info, verifier if args.policy == "sv" else None)
+        uses_verifier = args.policy != "open-loop"
+        _check_compatible(env, info, verifier if uses_verifier else None)
         sinks = []
         if args.events:
             sinks.append(lambda e: print(json.dumps(e), flush=True))
@@ -232,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
 
             publisher = client.session.declare_publisher(keys.edge_events_key(args.robot_id))
             sinks.append(lambda e: publisher.put(json.dumps(e)))
-        runtime = EdgeRuntime(env, client, verifier if args.policy == "sv" else None, edge_config, info, tuple(sinks))
+        runtime = EdgeRuntime(env, client, verifier if uses_verifier else None, edge_config, info, tuple(sinks))
         print(
             f"running {args.episodes} episode(s) of {args.suite!r}"
             + (f" task {args.task!r}" if args.task else "")
@@ -260,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
             interrupted = True
             print(f"\ninterrupted: {len(episodes)} of {args.episodes} episodes finished", flush=True)
         if episodes:
-            untrained = not info.trained or (args.policy == "sv" and not verifier.trained)
+            untrained = not info.trained or (uses_verifier and not verifier.trained)
             _print_summary(summarize(episodes), planner_what, verifier_what, args.policy, untrained)
         if args.report is not None and episodes:
             print(f"report written to {args.report}")

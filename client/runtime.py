@@ -4,7 +4,9 @@ Per step: with no chunk, or the chunk used up, plan and execute its first action
 (policy `sv`) ask the verifier for a'_t from the current image and F0, compute E_t, and either
 execute the planned a_t (E_t <= tau) or drop the rest of the chunk, replan from the current
 observation and execute the new chunk's first action. Policy `open-loop` executes
-`execute_horizon` actions of each chunk (BASE in the paper). When the planner fails, the robot
+`execute_horizon` actions of each chunk (BASE in the paper); `verifier-action` executes the
+verifier's a'_t instead of the planned action and replans only when the chunk is used up (the
+paper's "w/o replanning" ablation). When the planner fails, the robot
 holds still (zero motion, gripper as it was) and the runtime retries next step; it never executes
 an action past the end of the chunk it holds.
 """
@@ -26,7 +28,7 @@ from svvla.protocol import ServerInfo
 
 log = logging.getLogger(__name__)
 
-Policy = Literal["sv", "open-loop"]
+Policy = Literal["sv", "open-loop", "verifier-action"]
 
 
 @dataclass(frozen=True)
@@ -42,8 +44,8 @@ class EdgeConfig:
     gripper_index: int = 6
 
     def __post_init__(self) -> None:
-        if self.policy not in ("sv", "open-loop"):
-            raise ValueError(f"policy must be 'sv' or 'open-loop', not {self.policy!r}")
+        if self.policy not in ("sv", "open-loop", "verifier-action"):
+            raise ValueError(f"policy must be 'sv', 'open-loop' or 'verifier-action', not {self.policy!r}")
         if not 0.0 < self.tau < 1.0:
             raise ValueError("tau must lie in (0, 1)")
         if self.chunk < 1:
@@ -99,8 +101,8 @@ class EdgeRuntime:
         info: ServerInfo | None = None,
         sinks: tuple[EventSink, ...] = (),
     ) -> None:
-        if config.policy == "sv" and verifier is None:
-            raise ValueError("policy 'sv' needs a verifier")
+        if config.policy in ("sv", "verifier-action") and verifier is None:
+            raise ValueError(f"policy {config.policy!r} needs a verifier")
         self.env = env
         self.planner = planner
         self.verifier = verifier
@@ -143,10 +145,20 @@ class EdgeRuntime:
             if on_frame is not None:
                 on_frame(obs)
             need_plan: str | None = None
+            override: np.ndarray | None = None
             if chunk is None:
                 need_plan = "start" if stats.planner_calls == 0 else "retry"
             elif idx >= (cfg.horizon if cfg.policy == "open-loop" else cfg.chunk):
                 need_plan = "exhausted"
+            elif cfg.policy == "verifier-action":  # ablation: the verifier's own action, never a replan
+                assert self.verifier is not None and context is not None
+                v0 = time.perf_counter()
+                ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
+                stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
+                stats.verifier_calls += 1
+                override = (0.5 * (np.clip(ref, -1.0, 1.0) + 1.0) * (self._high - self._low) + self._low).astype(
+                    np.float32
+                )
             elif cfg.policy == "sv":
                 assert self.verifier is not None and context is not None
                 v0 = time.perf_counter()
@@ -195,7 +207,7 @@ class EdgeRuntime:
                 stats.hold_steps += 1
                 self.emit("hold", t)
             else:
-                action = chunk[idx]
+                action = chunk[idx] if override is None else override
                 idx += 1
             last_action = np.asarray(action, np.float32)
             obs, _, terminated, truncated, info = self.env.step(action)

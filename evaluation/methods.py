@@ -32,7 +32,7 @@ METHODS: dict[str, Method] = {
         Method("sv-tau0.4", "sv", tau=0.4, verifier="full"),
         Method("sv-no-context", "sv", tau=0.2, verifier="no-context"),
         Method("sv-no-image", "sv", tau=0.2, verifier="no-image"),
-        Method("sv-no-replan", "sv", missing="executing the verifier's own actions is not built yet"),
+        Method("sv-no-replan", "verifier-action", verifier="full"),
         Method("spec-decoding", "sv", missing="needs an autoregressive planner variant (its own issue)"),
     )
 }

@@ -197,3 +197,23 @@ def test_config_is_validated() -> None:
         EdgeConfig(execute_horizon=100)
     with pytest.raises(ValueError, match="needs a verifier"):
         EdgeRuntime(StepEnv(3), ScriptedPlanner(), None, EdgeConfig(policy="sv"))
+
+
+def test_verifier_action_ablation_executes_the_verifiers_actions_and_replans_only_at_chunk_end() -> None:
+    env = StepEnv(length=70)
+    planner = ScriptedPlanner()
+    verifier = ScriptedVerifier(deviate_at={5, 9})  # deviations do not matter here: nothing replans on them
+    rt = EdgeRuntime(env, planner, verifier, EdgeConfig(policy="verifier-action"))
+    stats = rt.run_episode(seed=0)
+    assert planner.seen_steps == [0, 64] and stats.replans == 0
+    assert tags(env)[0] == (1, 0) and tags(env)[64] == (2, 0)  # each chunk's first action is the planned one
+    for t, action in enumerate(env.executed):
+        if t in (0, 64):
+            continue
+        # bounds are [-1, 1], so the verifier's normalised reference is executed as is
+        expected = np.full(7, 0.9 if t in (5, 9) else 0.0)
+        expected[6] = 0.0
+        np.testing.assert_allclose(action, expected, atol=1e-6, err_msg=f"step {t}")
+    assert stats.verifier_calls == 68
+    with pytest.raises(ValueError, match="needs a verifier"):
+        EdgeRuntime(env, planner, None, EdgeConfig(policy="verifier-action"))
