@@ -262,12 +262,11 @@ class PlannerClient(PlanSource):
                 self._lost.discard(rid)
             if cancelled:
                 raise PlannerCancelled(f"request {rid} was cancelled")
-            if lost:
-                raise _ServerGone(f"planner {sid} lost its liveliness while answering")
-            if failure is not None:
+            if failure is not None and not lost:
                 raise PlannerUnavailable(f"query on {key} failed: {failure}")
-            if not replies:
-                raise _ServerGone(f"no planner answered on {key}")
+            if not replies:  # a reply that made it before a lost token is still used
+                why = "lost its liveliness while answering" if lost else "did not answer"
+                raise _ServerGone(f"planner {sid or '*'} {why} on {key}")
             plan = self._read_replies(replies, key, rtt_ms, timeout)
             if plan.request_id != rid:
                 raise InvalidPlan(f"reply is for request {plan.request_id!r}, not {rid!r}")
