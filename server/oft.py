@@ -36,9 +36,9 @@ class OFTConfig(BaseModel):
     image_size: int = Field(default=128, ge=32)
     cameras: tuple[str, ...] = ("agentview", "wrist")
     grid: int = Field(default=4, ge=1)  # vision tokens per camera = grid**2
-    keypoints: int = Field(default=0, ge=0)  # spatial-softmax keypoints per camera, as one extra token (0: none)
-    film: bool = False  # condition every conv stage on the instruction (FiLM, as RT-1 does)
-    stem_channels: tuple[int, ...] = (32, 64, 96)
+    keypoints: int = Field(default=32, ge=0)  # spatial-softmax keypoints per camera, as one extra token (0: none)
+    film: bool = True  # condition every conv stage on the instruction (FiLM, as RT-1 does)
+    stem_channels: tuple[int, ...] = (16, 32, 64)  # 2.5x cheaper a training step here than (32, 64, 96)
     width: int = Field(default=128, ge=16)
     depth: int = Field(default=4, ge=2)  # >= 2 so a second-to-top layer exists
     heads: int = Field(default=4, ge=1)
@@ -152,7 +152,11 @@ class OFTModel(nn.Module):
             {cam: ConvStem(cfg.stem_channels, w, cfg.grid, cfg.keypoints, cfg.film) for cam in cfg.cameras}
         )
         self.word_embed = nn.Embedding(cfg.vocab_size, w, padding_idx=0)
-        self.instruction_mlp = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, w)) if cfg.film else None
+        # FiLM's instruction vector reads the word slots in order ("stack the red cube on the blue cube"
+        # and "... blue ... red ..." hold the same words), not their bag
+        self.instruction_mlp = (
+            nn.Sequential(nn.Linear(cfg.max_words * w, w), nn.GELU(), nn.Linear(w, w)) if cfg.film else None
+        )
         self.proprio_proj = nn.Sequential(nn.Linear(cfg.proprio_dim, w), nn.GELU(), nn.Linear(w, w))
         self.queries = nn.Parameter(torch.randn(cfg.num_queries, w) * 0.02)
         self.pos = nn.Parameter(torch.randn(cfg.num_tokens, w) * 0.02)
@@ -177,8 +181,7 @@ class OFTModel(nn.Module):
         word_tokens = self.word_embed(words)
         cond = None
         if cfg.film:
-            present = (words != 0).unsqueeze(-1).to(word_tokens.dtype)
-            cond = self.instruction_mlp((word_tokens * present).sum(1) / present.sum(1).clamp(min=1.0))
+            cond = self.instruction_mlp(word_tokens.flatten(1))  # padding embeds to zero (padding_idx)
         tokens = [self.stems[cam](images[cam], cond) for cam in cfg.cameras]
         tokens.append(word_tokens)
         tokens.append(self.proprio_proj(proprio).unsqueeze(1))

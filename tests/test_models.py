@@ -35,7 +35,7 @@ def test_chunk_shape_and_context_from_the_second_to_top_layer() -> None:
         _, context = planner.model(images, words, proprio)
     handle.remove()
     keep = (words != 0).float()
-    vision = 2 * SMALL.grid**2
+    vision = SMALL.vision_tokens
     mask = torch.ones(1, captured[0].shape[1])
     mask[:, vision : vision + SMALL.max_words] = keep
     pooled = (captured[0] * mask.unsqueeze(-1)).sum(1) / mask.sum()
@@ -214,3 +214,14 @@ def test_timm_format_vit_weights_load_and_compute_what_timm_computes(tmp_path) -
         load_timm_vit(
             TinyViT(VerifierConfig(image_size=224, **{**VIT_TINY, "depth": depth})), tmp_path / "broken.safetensors"
         )
+
+
+def test_film_conditioning_reads_word_order() -> None:
+    """The same words in another order name another goal; FiLM must see the difference."""
+    planner = OFTPlanner.fresh(SMALL, seed=1)
+    a, b = "stack the red cube on the blue cube", "stack the blue cube on the red cube"
+    words = torch.tensor([tokenize(t, SMALL.vocab_size, SMALL.max_words) for t in (a, b)])
+    assert sorted(words[0].tolist()) == sorted(words[1].tolist())
+    with torch.inference_mode():
+        cond = planner.model.instruction_mlp(planner.model.word_embed(words).flatten(1))
+    assert not torch.allclose(cond[0], cond[1])
