@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -68,6 +69,22 @@ def _save_atomic(obj: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def export_atomic(target: Path, write: Callable[[Path], None]) -> None:
+    """Write a checkpoint folder with `write(folder)` so that `target` is always whole: either the
+    previous export or the new one, never a mix (a reader may load it while training goes on)."""
+    partial = target.with_name(target.name + ".partial")
+    old = target.with_name(target.name + ".old")
+    for leftover in (partial, old):
+        if leftover.exists():
+            shutil.rmtree(leftover)
+    write(partial)
+    if target.exists():
+        os.replace(target, old)
+    os.replace(partial, target)
+    if old.exists():
+        shutil.rmtree(old)
+
+
 def run_loop(
     model: torch.nn.Module,
     out: Path,
@@ -77,11 +94,14 @@ def run_loop(
     loss_fn: Callable[[torch.nn.Module, Any], torch.Tensor],
     evaluate: Callable[[torch.nn.Module], dict[str, float]] | None,
     log: Callable[[str], None],
+    on_checkpoint: Callable[[int, list[dict[str, Any]]], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Optimise `model` for `cfg.steps` steps and return the logged history.
 
     `identity` is everything (but the step count) that makes the run what it is; a run folder
-    whose saved identity differs is refused rather than silently mixed.
+    whose saved identity differs is refused rather than silently mixed. `on_checkpoint(step,
+    history)` runs after every periodic save (the trainers export a loadable checkpoint there, so a
+    run can be evaluated while it trains).
     """
     opt = torch.optim.AdamW(
         [p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
@@ -146,5 +166,9 @@ def run_loop(
             )
         if step % cfg.save_every == 0 or step == cfg.steps:
             checkpoint()
+            if on_checkpoint is not None and step < cfg.steps:
+                model.eval()
+                on_checkpoint(step, history)
+                model.train()
     model.eval()
     return history

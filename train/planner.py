@@ -25,7 +25,7 @@ from svvla.train.data import (
     normalize,
     split_by_demo,
 )
-from svvla.train.loop import LoopConfig, run_args, run_loop
+from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop
 
 
 class PlannerTrainConfig(LoopConfig):
@@ -124,6 +124,31 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         f"planner {n_params / 1e6:.2f} M parameters; {len(train)} train / {len(val)} val demonstrations, "
         f"{len(train_b.rows)} train windows; {cfg.steps} steps of batch {cfg.batch_size}"
     )
+    target = cfg.out / "planner"
+
+    def export(history: list[dict], step: int) -> None:
+        vals = [h["val_l1"] for h in history if "val_l1" in h]
+        extra = {
+            "training": {
+                "command": command,
+                "seed": cfg.seed,
+                "steps": cfg.steps,
+                "completed_steps": step,
+                "batch_size": cfg.batch_size,
+                "lr": cfg.lr,
+                "data": [str(p) for p in cfg.data],
+                "data_sha256": data_sha256,
+                "demonstrations": len(demos),
+                "train_demonstrations": len(train),
+                "val_demonstrations": len(val),
+                "final_train_l1": history[-1]["train_l1"] if history else None,
+                "final_val_l1": vals[-1] if vals else None,
+                "history": history,
+            }
+        }
+        export_atomic(target, lambda folder: OFTPlanner(model, norm, trained=True).save(folder, extra=extra))
+
+    data_sha256 = content_hash(cfg.data)
     history = run_loop(
         model,
         cfg.out,
@@ -133,27 +158,10 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         loss_fn=_l1,
         evaluate=(lambda m: {"val_l1": evaluate(m, val_b)}) if val_b is not None else None,
         log=log,
+        on_checkpoint=lambda step, history: export(history, step),
     )
+    export(history, cfg.steps)
     vals = [h["val_l1"] for h in history if "val_l1" in h]
-    extra = {
-        "training": {
-            "command": command,
-            "seed": cfg.seed,
-            "steps": cfg.steps,
-            "batch_size": cfg.batch_size,
-            "lr": cfg.lr,
-            "data": [str(p) for p in cfg.data],
-            "data_sha256": content_hash(cfg.data),
-            "demonstrations": len(demos),
-            "train_demonstrations": len(train),
-            "val_demonstrations": len(val),
-            "final_train_l1": history[-1]["train_l1"] if history else None,
-            "final_val_l1": vals[-1] if vals else None,
-            "history": history,
-        }
-    }
-    target = cfg.out / "planner"
-    OFTPlanner(model, norm, trained=True).save(target, extra=extra)
     log(f"planner checkpoint written to {target}" + (f" (val L1 {vals[-1]:.4f})" if vals else ""))
     return target
 

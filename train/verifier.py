@@ -22,7 +22,7 @@ from svvla.client.verifier import VIT_TINY, TorchVerifier, VerifierConfig, Verif
 from svvla.protocol import Observation
 from svvla.server.oft import OFTPlanner
 from svvla.train.data import Demo, SampleSet, content_hash, load_demos, normalize, split_by_demo
-from svvla.train.loop import LoopConfig, run_args, run_loop
+from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop
 
 T_BUCKETS = ((1, 8), (8, 16), (16, 32), (32, 64))
 
@@ -153,6 +153,33 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
         f"(image {'on' if vcfg.use_image else 'off'}, F0 {'on' if vcfg.use_context else 'off'}); "
         f"{len(train_w.rows)} train samples from {len(train_w.starts)} windows"
     )
+    target = cfg.out / "verifier"
+    data_sha256 = content_hash(cfg.data)
+
+    def export(history: list[dict], step: int) -> dict | None:
+        last_eval = next((h for h in reversed(history) if "val_l1" in h), None)
+        extra = {
+            "training": {
+                "command": command,
+                "seed": cfg.seed,
+                "steps": cfg.steps,
+                "completed_steps": step,
+                "batch_size": cfg.batch_size,
+                "lr": cfg.lr,
+                "planner": str(cfg.planner),
+                "planner_sha256": planner_sha256,
+                "data": [str(p) for p in cfg.data],
+                "data_sha256": data_sha256,
+                "train_demonstrations": len(train),
+                "val_demonstrations": len(val),
+                "final_train_l1": history[-1]["train_l1"] if history else None,
+                "final_eval": last_eval,
+                "history": history,
+            }
+        }
+        export_atomic(target, lambda folder: TorchVerifier(model, trained=True).save(folder, extra=extra))
+        return last_eval
+
     history = run_loop(
         model,
         cfg.out,
@@ -162,28 +189,9 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
         loss_fn=_l1,
         evaluate=(lambda m: evaluate(m, val_w)) if val_w is not None else None,
         log=log,
+        on_checkpoint=lambda step, history: export(history, step),
     )
-    last_eval = next((h for h in reversed(history) if "val_l1" in h), None)
-    extra = {
-        "training": {
-            "command": command,
-            "seed": cfg.seed,
-            "steps": cfg.steps,
-            "batch_size": cfg.batch_size,
-            "lr": cfg.lr,
-            "planner": str(cfg.planner),
-            "planner_sha256": planner_sha256,
-            "data": [str(p) for p in cfg.data],
-            "data_sha256": content_hash(cfg.data),
-            "train_demonstrations": len(train),
-            "val_demonstrations": len(val),
-            "final_train_l1": history[-1]["train_l1"] if history else None,
-            "final_eval": last_eval,
-            "history": history,
-        }
-    }
-    target = cfg.out / "verifier"
-    TorchVerifier(model, trained=True).save(target, extra=extra)
+    last_eval = export(history, cfg.steps)
     log(
         f"verifier checkpoint written to {target}"
         + (
