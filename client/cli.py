@@ -45,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="sv: verify every step (SV-VLA); open-loop: BASE; verifier-action: the no-replanning ablation",
     )
     p.add_argument("--execute-horizon", type=int, default=None, help="open-loop: actions executed per chunk")
+    p.add_argument("--verify-every", type=int, default=1, help="sv: check every N-th action of a chunk (default 1)")
     p.add_argument(
         "--verifier",
         type=Path,
@@ -188,6 +189,7 @@ def main(argv: list[str] | None = None) -> int:
             tau=args.tau,
             chunk=args.chunk,
             execute_horizon=args.execute_horizon,
+            verify_every=args.verify_every,
             plan_timeout=args.plan_timeout,
         )
     except ValueError as exc:

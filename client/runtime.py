@@ -3,7 +3,8 @@
 Per step: with no chunk, or the chunk used up, plan and execute its first action. Otherwise
 (policy `sv`) ask the verifier for a'_t from the current image and F0, compute E_t, and either
 execute the planned a_t (E_t <= tau) or drop the rest of the chunk, replan from the current
-observation and execute the new chunk's first action. Policy `open-loop` executes
+observation and execute the new chunk's first action (`verify_every` N > 1 checks only every N-th
+action, as the paper's official code does with 8). Policy `open-loop` executes
 `execute_horizon` actions of each chunk (BASE in the paper); `verifier-action` executes the
 verifier's a'_t instead of the planned action and replans only when the chunk is used up (the
 paper's "w/o replanning" ablation). When the planner fails, the robot
@@ -39,6 +40,7 @@ class EdgeConfig:
     tau: float = 0.2
     chunk: int = 64  # at most this many actions of each plan are used
     execute_horizon: int | None = None  # open-loop: actions executed per chunk (default: chunk)
+    verify_every: int = 1  # sv: check every N-th action of a chunk (the paper's official code: 8)
     plan_timeout: float = 5.0
     max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
     gripper_index: int = 6
@@ -52,6 +54,8 @@ class EdgeConfig:
             raise ValueError("chunk must be >= 1")
         if self.execute_horizon is not None and not 1 <= self.execute_horizon <= self.chunk:
             raise ValueError("execute_horizon must lie in [1, chunk]")
+        if not 1 <= self.verify_every <= self.chunk:
+            raise ValueError("verify_every must lie in [1, chunk]")
 
     @property
     def horizon(self) -> int:
@@ -159,7 +163,7 @@ class EdgeRuntime:
                 override = (0.5 * (np.clip(ref, -1.0, 1.0) + 1.0) * (self._high - self._low) + self._low).astype(
                     np.float32
                 )
-            elif cfg.policy == "sv":
+            elif cfg.policy == "sv" and idx % cfg.verify_every == 0:
                 assert self.verifier is not None and context is not None
                 v0 = time.perf_counter()
                 ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)

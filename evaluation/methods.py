@@ -15,11 +15,18 @@ class Method:
     policy: str
     horizon: int | None = None
     tau: float = 0.2
+    verify_every: int = 1
     verifier: str | None = None  # "full", "no-context", "no-image"
     missing: str | None = None  # why the method cannot run yet
 
     def edge_config(self, plan_timeout: float) -> EdgeConfig:
-        return EdgeConfig(policy=self.policy, tau=self.tau, execute_horizon=self.horizon, plan_timeout=plan_timeout)  # type: ignore[arg-type]
+        return EdgeConfig(
+            policy=self.policy,  # type: ignore[arg-type]
+            tau=self.tau,
+            execute_horizon=self.horizon,
+            verify_every=self.verify_every,
+            plan_timeout=plan_timeout,
+        )
 
 
 METHODS: dict[str, Method] = {
@@ -30,6 +37,8 @@ METHODS: dict[str, Method] = {
         Method("sv", "sv", tau=0.2, verifier="full"),
         Method("sv-tau0.1", "sv", tau=0.1, verifier="full"),
         Method("sv-tau0.4", "sv", tau=0.4, verifier="full"),
+        Method("sv-every4", "sv", tau=0.2, verify_every=4, verifier="full"),
+        Method("sv-every8", "sv", tau=0.2, verify_every=8, verifier="full"),  # the official code's setting
         Method("sv-no-context", "sv", tau=0.2, verifier="no-context"),
         Method("sv-no-image", "sv", tau=0.2, verifier="no-image"),
         Method("sv-no-replan", "verifier-action", verifier="full"),

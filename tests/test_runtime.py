@@ -217,3 +217,15 @@ def test_verifier_action_ablation_executes_the_verifiers_actions_and_replans_onl
     assert stats.verifier_calls == 68
     with pytest.raises(ValueError, match="needs a verifier"):
         EdgeRuntime(env, planner, None, EdgeConfig(policy="verifier-action"))
+
+
+def test_verify_every_checks_only_every_nth_action_of_a_chunk() -> None:
+    env = StepEnv(length=20)
+    planner = ScriptedPlanner()
+    verifier = ScriptedVerifier(deviate_at={5, 8})  # step 5 is index 5 (unchecked), step 8 is index 8 (checked)
+    stats = EdgeRuntime(env, planner, verifier, EdgeConfig(policy="sv", tau=0.3, verify_every=4)).run_episode(0)
+    assert verifier.steps == [4, 8, 12, 16]  # indices 4, 8 of chunk 1, then 4, 8 of chunk 2 (from step 8)
+    assert tags(env) == [(1, i) for i in range(8)] + [(2, i) for i in range(12)]
+    assert stats.verifier_calls == 4 and stats.replans == 1 and planner.seen_steps == [0, 8]
+    with pytest.raises(ValueError, match="verify_every"):
+        EdgeConfig(verify_every=0)
