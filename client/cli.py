@@ -53,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="verifier checkpoint (default: the shipped one if present, else untrained)",
     )
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
+    p.add_argument("--dynamic", action="store_true", help="dynamic scene: one seeded perturbation per episode")
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--plan-timeout", type=float, default=5.0, help="seconds to wait for one chunk")
     p.add_argument("--server-id", default=None, help="use this planner server only")
@@ -229,7 +230,9 @@ def main(argv: list[str] | None = None) -> int:
             f"trained checkpoint {info.checkpoint}" if info.trained else "UNTRAINED (freshly initialised)"
         )
         verifier, verifier_what = _load_verifier(args.verifier, info.context_dim)
-        env = TabletopEnv(args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps)
+        env = TabletopEnv(
+            args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic
+        )
         uses_verifier = args.policy != "open-loop"
         _check_compatible(env, info, verifier if uses_verifier else None)
         sinks = []

@@ -83,6 +83,7 @@ class EpisodeStats:
     wall_s: float = 0.0
     aborted: str | None = None
     deviations: list[float] = field(default_factory=list)
+    perturbations: list[dict[str, Any]] = field(default_factory=list)  # dynamic scenes: what the scene did
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -216,6 +217,9 @@ class EdgeRuntime:
             last_action = np.asarray(action, np.float32)
             obs, _, terminated, truncated, info = self.env.step(action)
             t += 1
+            if "perturbation" in info:
+                stats.perturbations.append(info["perturbation"])
+                self.emit("perturbation", t, perturbation=info["perturbation"])
             if terminated or truncated:
                 stats.success = bool(info.get("success", terminated))
                 break

@@ -31,6 +31,11 @@ class EvalConfig:
     verifiers: dict[str, Path | None] = field(default_factory=dict)  # variant -> folder; None: shipped/fresh
     plan_timeout: float = 10.0
     max_steps: int | None = None
+    dynamic: bool = False  # one seeded perturbation per episode (svvla.sim.dynamic)
+
+    @property
+    def scene(self) -> str:
+        return "dynamic" if self.dynamic else "static"
 
 
 def _verifier(variant: str, path: Path | None, context_dim: int):
@@ -62,9 +67,11 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
     cfg.out.mkdir(parents=True, exist_ok=True)
     results_path = cfg.out / "results.jsonl"
     rows = load_results(results_path)
-    done = {(r["suite"], r["method"], r["seed"]) for r in rows}
+    done = {(r.get("scene", "static"), r["suite"], r["method"], r["seed"]) for r in rows}
     seeds = range(cfg.first_seed, cfg.first_seed + cfg.episodes)
-    todo = [(s, m, seed) for s in cfg.suites for m in methods for seed in seeds if (s, m.name, seed) not in done]
+    todo = [
+        (s, m, seed) for s in cfg.suites for m in methods for seed in seeds if (cfg.scene, s, m.name, seed) not in done
+    ]
     total = len(cfg.suites) * len(methods) * len(seeds)
     if done:
         progress(f"resuming: {total - len(todo)} of {total} episodes already in {results_path}")
@@ -85,7 +92,7 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
                 with open(results_path, "a") as f:
                     for i, (suite, method, seed) in enumerate(todo, 1):
                         if suite not in envs:
-                            envs[suite] = TabletopEnv(suite, max_steps=cfg.max_steps)
+                            envs[suite] = TabletopEnv(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
                         verifier = None
                         if method.verifier is not None:
                             if method.verifier not in verifiers:
@@ -94,7 +101,7 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
                             verifier = verifiers[method.verifier]
                         runtime = EdgeRuntime(envs[suite], client, verifier, method.edge_config(cfg.plan_timeout), info)
                         stats = runtime.run_episode(seed)
-                        row = {"suite": suite, "method": method.name, **stats.to_json()}
+                        row = {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json()}
                         row["seed"] = seed
                         f.write(json.dumps(row) + "\n")
                         f.flush()
@@ -105,7 +112,7 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
                         w[1] += 1
                         left = (time.perf_counter() - start) / i * (len(todo) - i)
                         progress(
-                            f"[{i}/{len(todo)}] {suite} {method.name} seed {seed}: "
+                            f"[{i}/{len(todo)}] {cfg.scene} {suite} {method.name} seed {seed}: "
                             f"{'success' if stats.success else 'fail'} in {stats.steps} steps; "
                             f"{suite}/{method.name} so far {w[0]}/{w[1]}; ~{left / 60:.1f} min left"
                         )

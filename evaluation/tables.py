@@ -50,6 +50,8 @@ def summarize(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST
             "interval": wilson(wins, n),
             "planner_calls": mean("planner_calls"),
             "verifier_calls": mean("verifier_calls"),
+            "replans": mean("replans"),
+            "hold_steps": mean("hold_steps"),
             "steps": mean("steps"),
             "steps_per_call": sum(e["steps"] for e in eps) / max(sum(e["planner_calls"] for e in eps), 1),
             "inference_ms": mean("planner_ms") + mean("transport_ms") + mean("verifier_ms"),
@@ -69,18 +71,37 @@ def _fmt(x: float | None, spec: str = ".2f") -> str:
     return "—" if x is None else format(x, spec)
 
 
+def _scene(row: dict[str, Any]) -> str:
+    return row.get("scene", "static")
+
+
 def markdown(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST) -> str:
-    stats = summarize(rows, cost)
-    suites = sorted({s for s, _ in stats})
-    methods = list(dict.fromkeys(r["method"] for r in rows))
+    """Tables 1-3 for each kind of scene in `rows` (static, dynamic)."""
     lines = [
         "# Results",
         "",
         f"Projected speed-up: inference time per episode from call counts at {cost[0]} s per planner call and "
         f"{cost[1]} s per verifier call (paper Table 2), relative to base-k8 on the same suite; measured: this "
         "machine's planner + transport + verifier time.",
+    ]
+    for scene in dict.fromkeys(_scene(r) for r in rows):
+        lines += _tables([r for r in rows if _scene(r) == scene], cost, scene)
+    return "\n".join(lines) + "\n"
+
+
+def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -> list[str]:
+    from svvla.evaluation.methods import METHODS
+
+    stats = summarize(rows, cost)
+    suites = sorted({s for s, _ in stats})
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    averages: dict[str, float | None] = {}
+    speedups: dict[str, float | None] = {}
+    lines = [
         "",
-        "## Table 1: success (95% Wilson interval) and speed-up",
+        f"## {scene.capitalize()} scenes",
+        "",
+        f"### Table 1 ({scene}): success (95% Wilson interval) and speed-up",
         "",
         "| method | " + " | ".join(suites) + " | average | speed-up projected | speed-up measured |",
         "|---|" + "---|" * (len(suites) + 3),
@@ -100,24 +121,44 @@ def markdown(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST)
         avg = sum(rates) / len(rates) if rates else None
         p = [x for x in proj if x is not None]
         q = [x for x in meas if x is not None]
+        averages[m], speedups[m] = avg, (sum(p) / len(p) if p else None)
         lines.append(
             f"| {m} | " + " | ".join(cells) + f" | {_fmt(avg, '.1%')} | "
-            f"{_fmt(sum(p) / len(p) if p else None)}× | {_fmt(sum(q) / len(q) if q else None)}× |"
+            f"{_fmt(speedups[m])}× | {_fmt(sum(q) / len(q) if q else None)}× |"
         )
     lines += [
         "",
-        "## Table 2: calls and inference time per episode (all suites)",
+        f"### Table 2 ({scene}): calls and inference time per episode (all suites)",
         "",
-        "| method | planner calls | verifier calls | steps | steps per planner call | planner ms | transport ms "
-        "| verifier ms | projected s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| method | planner calls | verifier calls | steps | steps per planner call | hold steps | planner ms "
+        "| transport ms | verifier ms | projected s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    pooled: dict[str, dict] = {}
     for m in methods:
         eps = [r for r in rows if r["method"] == m]
-        st = summarize([{**r, "suite": "all"} for r in eps], cost)[("all", m)]
+        st = pooled[m] = summarize([{**r, "suite": "all"} for r in eps], cost)[("all", m)]
         lines.append(
             f"| {m} | {st['planner_calls']:.1f} | {st['verifier_calls']:.1f} | {st['steps']:.1f} | "
-            f"{st['steps_per_call']:.1f} | {st['planner_ms']:.0f} | {st['transport_ms']:.0f} | "
-            f"{st['verifier_ms']:.0f} | {st['projected_s']:.2f} |"
+            f"{st['steps_per_call']:.1f} | {st['hold_steps']:.1f} | {st['planner_ms']:.0f} | "
+            f"{st['transport_ms']:.0f} | {st['verifier_ms']:.0f} | {st['projected_s']:.2f} |"
         )
-    return "\n".join(lines) + "\n"
+    verified = [m for m in methods if m in METHODS and METHODS[m].verifier is not None]
+    if verified:
+        ref = averages.get("sv")
+        lines += [
+            "",
+            f"### Table 3 ({scene}): ablations and τ sensitivity",
+            "",
+            "| method | τ | verify every | average success | vs sv (points) | replans per episode "
+            "| executed steps per replan | speed-up projected |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for m in verified:
+            spec, st, avg = METHODS[m], pooled[m], averages[m]
+            delta = None if ref is None or avg is None else 100 * (avg - ref)
+            lines.append(
+                f"| {m} | {spec.tau if spec.policy == 'sv' else '—'} | {spec.verify_every} | {_fmt(avg, '.1%')} | "
+                f"{_fmt(delta, '+.1f')} | {st['replans']:.1f} | {st['steps_per_call']:.1f} | {_fmt(speedups[m])}× |"
+            )
+    return lines

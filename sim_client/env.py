@@ -13,6 +13,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
+from svvla.sim.dynamic import Perturbation, Perturber
 from svvla.sim.rotations import axis_angle_to_quat, quat_mul, quat_to_axis_angle, yaw_quat
 from svvla.sim.scene import FINGER_TRAVEL, PLATE_HALF_HEIGHT, build_mjcf, half_height
 from svvla.sim.tasks import Episode, make_suite
@@ -47,8 +48,11 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         image_size: int = 128,
         render_images: bool = True,
         max_steps: int | None = None,
+        dynamic: bool = False,
     ) -> None:
         self.suite = make_suite(suite)
+        self.dynamic = dynamic  # one seeded perturbation per episode (`svvla.sim.dynamic`)
+        self.perturber: Perturber | None = None
         if task is not None and task not in self.suite.tasks:
             raise ValueError(f"suite {suite!r} has no task {task!r}; tasks: {', '.join(self.suite.tasks)}")
         self.task = task  # None: each reset draws one of the suite's tasks
@@ -84,6 +88,7 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         super().reset(seed=seed)
         task = (options or {}).get("task", self.task)
         self.episode = self.suite.sample(self.np_random, task)
+        self.perturber = Perturber(Perturbation.draw(self.np_random)) if self.dynamic else None
         mujoco.mj_resetData(self.model, self.data)
         for p in self.episode.placements:
             body = self.model.body(p.name)
@@ -119,9 +124,13 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         for _ in range(self.n_substeps):
             mujoco.mj_step(self.model, self.data)
         self.steps += 1
+        event = self.perturber.after_step(self) if self.perturber is not None else None
         success = self.success()
         truncated = not success and self.steps >= self.max_steps
-        return self._observation(), float(success), success, truncated, self._info(success)
+        info = self._info(success)
+        if event is not None:
+            info["perturbation"] = event
+        return self._observation(), float(success), success, truncated, info
 
     def close(self) -> None:
         if getattr(self, "_renderer", None) is not None:  # (__init__ may have failed before it was set)
@@ -146,6 +155,18 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.data.mocap_quat[self._mocap] = quat / np.linalg.norm(quat)
         self._gripper_cmd = float(a[6])
         self.data.ctrl[0] = FINGER_TRAVEL * (1.0 - a[6]) / 2.0
+
+    def place(self, name: str, xy: np.ndarray) -> None:
+        """Put object `name` at rest on the table at `xy`, keeping its yaw (dynamic scenes)."""
+        body = self.model.body(name)
+        if body.jntnum[0] == 0:  # static fixture
+            self.model.body_pos[body.id][:2] = xy
+        else:
+            joint = self.model.joint(f"{name}_joint")
+            adr, vadr = joint.qposadr[0], joint.dofadr[0]
+            self.data.qpos[adr : adr + 3] = (xy[0], xy[1], half_height(self._shapes[name]) + 0.001)
+            self.data.qvel[vadr : vadr + 6] = 0.0
+        mujoco.mj_forward(self.model, self.data)
 
     # ---- state (privileged, for the expert and success checks) ---------------------------------
 

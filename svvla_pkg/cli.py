@@ -58,6 +58,7 @@ def _eval(args: argparse.Namespace) -> int:
                 "no-image": args.verifier_no_image,
             },
             max_steps=args.max_steps,
+            dynamic=args.dynamic,
         )
         from svvla.sim.tasks import SUITES
 
@@ -161,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--verifier-no-context", type=Path, default=None, help="for sv-no-context")
     ev.add_argument("--verifier-no-image", type=Path, default=None, help="for sv-no-image")
     ev.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
+    ev.add_argument("--dynamic", action="store_true", help="dynamic scenes: one seeded perturbation per episode")
     ev.set_defaults(run=_eval)
 
     ship = commands.add_parser("checkpoints", help="the shipped models and their manifest")

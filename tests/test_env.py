@@ -187,3 +187,56 @@ def test_closing_one_environment_does_not_spoil_another_ones_images() -> None:
     np.testing.assert_array_equal(after["images"]["agentview"], before["images"]["agentview"])
     np.testing.assert_array_equal(after["images"]["wrist"], before["images"]["wrist"])
     second.close()
+
+
+def _perturbed_episode(seed: int, suite: str = "goal") -> tuple[dict, np.ndarray, np.ndarray, TabletopEnv, bool]:
+    """Run the expert on a dynamic episode; return the event and the moved body's position around it."""
+    from svvla.sim.expert import ScriptedExpert
+
+    env = TabletopEnv(suite, render_images=False, dynamic=True)
+    env.reset(seed=seed)
+    expert = ScriptedExpert(env)
+    assert env.perturber is not None and env.episode is not None
+    names = {"displace": env.episode.object_name, "slip": env.episode.object_name, "target": env.episode.target_name}
+    name = names[env.perturber.p.kind]
+    event, before, after, success = None, None, None, False
+    for _ in range(env.max_steps):
+        pos = env.body_pos(name)
+        _, _, terminated, truncated, info = env.step(expert.act())
+        if "perturbation" in info:
+            event, before, after = info["perturbation"], pos, env.body_pos(name)
+        if terminated or truncated:
+            success = bool(info["success"])
+            break
+    assert event is not None, "the perturbation never happened"
+    return event, before, after, env, success
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_dynamic_scenes_move_the_named_body_and_the_expert_still_succeeds(seed: int) -> None:
+    event, before, after, env, success = _perturbed_episode(seed)
+    p = env.perturber.p
+    assert event["kind"] == p.kind and event["step"] >= p.step and "skipped" not in event
+    if p.kind == "slip":  # dropped from the carry height to the table, beside where it was
+        assert before[2] > 0.05 and after[2] < 0.03
+    shift = np.linalg.norm(after[:2] - before[:2])
+    assert abs(shift - p.distance) < 0.01
+    assert success  # the expert closes the loop on the new state
+    env.close()
+
+
+def test_dynamic_schedule_is_deterministic_per_seed_and_off_by_default() -> None:
+    a, _, after_a, env_a, _ = _perturbed_episode(11, "spatial")
+    b, _, after_b, env_b, _ = _perturbed_episode(11, "spatial")
+    assert a == b and env_a.perturber.p == env_b.perturber.p
+    np.testing.assert_allclose(after_a, after_b)
+    kinds = set()
+    for seed in range(30):
+        env_a.reset(seed=seed)
+        kinds.add(env_a.perturber.p.kind)
+    assert kinds == {"displace", "slip", "target"}
+    static = TabletopEnv("spatial", render_images=False)
+    static.reset(seed=11)
+    assert static.perturber is None
+    for env in (env_a, env_b, static):
+        env.close()

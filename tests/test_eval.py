@@ -55,3 +55,14 @@ def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
     run_eval(EvalConfig(**{**cfg.__dict__, "episodes": 3, "methods": ["base-k8"]}), progress=lines.append)
     rows = [json.loads(x) for x in (tmp_path / "results.jsonl").read_text().splitlines()]
     assert len(rows) == 5 and rows[-1]["seed"] == 10_002 and rows[-1]["method"] == "base-k8"
+    assert "Table 3 (static)" in tables.read_text() and "| sv | 0.2 | 1 |" in tables.read_text()
+
+    # dynamic scenes are their own rows (same seeds, not mistaken for done) and their own tables
+    dyn = EvalConfig(**{**cfg.__dict__, "methods": ["base-k8"], "dynamic": True})
+    text = run_eval(dyn, progress=lines.append).read_text()
+    rows = load_results(tmp_path / "results.jsonl")
+    assert [(r["scene"], r["seed"]) for r in rows if r.get("scene") == "dynamic"] == [
+        ("dynamic", 10_000), ("dynamic", 10_001)
+    ]  # fmt: skip
+    assert all(isinstance(r["perturbations"], list) for r in rows if r.get("scene") == "dynamic")
+    assert "## Static scenes" in text and "## Dynamic scenes" in text and "Table 1 (dynamic)" in text
