@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,8 +32,21 @@ class ReceivedPlan:
 class PlanSource(ABC):
     """A source of action chunks; `PlannerClient` is the real one, tests subclass it with scripts."""
 
+    _pool: ThreadPoolExecutor | None = None
+
     @abstractmethod
     def plan(self, obs: Any, *, timeout: float | None = None) -> ReceivedPlan: ...
 
     @abstractmethod
     def info(self) -> ServerInfo: ...
+
+    def plan_async(self, obs: Any, *, timeout: float | None = None) -> Future:
+        """`plan` on a background thread (the real-time runtime keeps stepping meanwhile)."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="svvla-plan-source")
+        return self._pool.submit(self.plan, obs, timeout=timeout)
+
+    def cancel(self, request: Future) -> bool:
+        """Give up on a request from `plan_async`; True when it was still in flight. Sources that can
+        tell their server to drop the work (`PlannerClient`) do so; the default only forgets it."""
+        return request.cancel() or not request.done()

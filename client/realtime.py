@@ -1,0 +1,195 @@
+"""`RealtimeRuntime`: the edge loop against the wall clock, with the planner's latency left in.
+
+The paper pauses the simulator while the planner computes. Here the environment steps at a fixed
+rate (20 Hz) whatever the planner does: a step with no valid action is a stall (the robot holds
+still, gripper as it was). Requests go out on a background thread, so the loop never blocks.
+
+With `prefetch`, the edge asks for the next chunk `lead` steps before the current one runs out
+(`lead` from the measured latency unless fixed) and keeps executing meanwhile. A chunk is planned
+for the observation it was asked with; when it arrives, the actions for the steps the robot has
+executed since then are skipped (it starts at index = moves since the request), and it replaces the
+rest of the current chunk. Cancel-on-deviation stays: when E_t > tau the chunk is dropped, an
+in-flight request (asked from an older observation) is cancelled, and a fresh one goes out.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from svvla.client.deviation import deviation
+from svvla.client.errors import PlannerCancelled, PlannerException
+from svvla.client.runtime import EdgeRuntime, EpisodeStats
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    """Wall-clock stepping and prefetching."""
+
+    hz: float = 20.0
+    prefetch: bool = False
+    lead_steps: int | None = None  # prefetch this many steps before the chunk's end (None: measured latency + 1)
+
+    def __post_init__(self) -> None:
+        if self.hz <= 0:
+            raise ValueError("hz must be positive")
+        if self.lead_steps is not None and self.lead_steps < 1:
+            raise ValueError("lead_steps must be >= 1")
+
+
+@dataclass
+class _Pending:
+    future: Future
+    asked_at: int  # step whose observation the request carries
+    moves_at_ask: int  # moves executed before it
+    reason: str
+    sent: float
+
+
+class RealtimeRuntime(EdgeRuntime):
+    """Algorithm 1 (policy `sv`) or BASE (`open-loop`) stepping at `realtime.hz` of wall time."""
+
+    def __init__(self, *args: Any, realtime: RealtimeConfig | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if self.config.policy == "verifier-action":
+            raise ValueError("the real-time runtime runs policies 'sv' and 'open-loop'")
+        self.realtime = realtime or RealtimeConfig()
+
+    def _lead(self, latency_s: float | None) -> int:
+        if self.realtime.lead_steps is not None:
+            return self.realtime.lead_steps
+        if latency_s is None:
+            return 1
+        return math.ceil(latency_s * self.realtime.hz) + 1
+
+    def run_episode(self, seed: int, on_frame: Callable[[Mapping[str, Any]], None] | None = None) -> EpisodeStats:
+        cfg, rt = self.config, self.realtime
+        self.events = []
+        self._t0 = time.perf_counter()
+        obs, info = self.env.reset(seed=seed)
+        stats = EpisodeStats(
+            seed=seed,
+            task=str(info.get("task", "")),
+            instruction=str(obs.get("instruction", "")),
+            suite=str(info.get("suite", "")),
+        )
+        limit = cfg.horizon if cfg.policy == "open-loop" else cfg.chunk
+        chunk: np.ndarray | None = None
+        context: np.ndarray | None = None
+        idx = first = 0
+        pending: _Pending | None = None
+        latency: float | None = None  # EMA of request-to-arrival seconds
+        moves = 0
+        last_action = np.zeros(self.info.action_dim, np.float32)
+        last_action[cfg.gripper_index] = -1.0
+        consecutive_faults = 0
+        start = time.perf_counter()
+        period = 1.0 / rt.hz
+        t = 0
+        try:
+            while True:
+                if on_frame is not None:
+                    on_frame(obs)
+                # 1. a reply that has arrived replaces what is left of the current chunk
+                if pending is not None and pending.future.done():
+                    done, pending = pending, None
+                    try:
+                        plan = done.future.result()
+                    except PlannerCancelled:
+                        pass
+                    except PlannerException as exc:
+                        stats.faults += 1
+                        consecutive_faults += 1
+                        self.emit("planner_fault", t, error=type(exc).__name__, message=str(exc))
+                    else:
+                        consecutive_faults = 0
+                        stats.planner_calls += 1
+                        st = plan.server_timing
+                        stats.planner_ms += st.inference_ms + st.queue_ms
+                        stats.transport_ms += plan.transport_ms
+                        waited = time.perf_counter() - done.sent
+                        latency = waited if latency is None else 0.7 * latency + 0.3 * waited
+                        offset = moves - done.moves_at_ask  # actions the robot has executed since its observation
+                        if offset >= limit:
+                            self.emit("chunk_stale", t, request_id=plan.request_id, skipped=offset)
+                        else:
+                            chunk, context, idx, first = plan.actions[: cfg.chunk], plan.context, offset, offset
+                            self.emit(
+                                "chunk_received",
+                                t,
+                                reason=done.reason,
+                                request_id=plan.request_id,
+                                server_id=plan.server_id,
+                                rtt_ms=round(plan.rtt_ms, 3),
+                                asked_at=done.asked_at,
+                                start_index=offset,
+                            )
+                if consecutive_faults >= cfg.max_consecutive_faults:
+                    stats.aborted = f"{consecutive_faults} planner faults in a row"
+                    break
+                # 2. the chunk runs out, or the verifier rejects its next action
+                reason: str | None = None
+                if chunk is not None and idx >= limit:
+                    chunk, reason = None, "exhausted"
+                if chunk is not None and cfg.policy == "sv" and idx > first and idx % cfg.verify_every == 0:
+                    assert self.verifier is not None and context is not None
+                    v0 = time.perf_counter()
+                    ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
+                    stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
+                    stats.verifier_calls += 1
+                    e_t = deviation(ref, chunk[idx], self._low, self._high)
+                    stats.deviations.append(e_t)
+                    if e_t > cfg.tau:
+                        stats.replans += 1
+                        self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=cfg.tau)
+                        chunk, reason = None, "deviation"
+                        if pending is not None:  # asked from an older observation than this one
+                            self.planner.cancel(pending.future)
+                            pending = None
+                    else:
+                        self.emit("step_accepted", t, index=idx, deviation=e_t)
+                # 3. ask: nothing to execute, or (prefetch) the chunk ends within the lead
+                if pending is None:
+                    if chunk is None:
+                        ask = reason or ("start" if stats.planner_calls == 0 and stats.faults == 0 else "retry")
+                    elif rt.prefetch and limit - idx <= self._lead(latency):
+                        ask = "prefetch"
+                    else:
+                        ask = None
+                    if ask is not None:
+                        future = self.planner.plan_async(obs, timeout=cfg.plan_timeout)
+                        pending = _Pending(future, t, moves, ask, time.perf_counter())
+                        self.emit("plan_requested", t, reason=ask)
+                # 4. act (or stall) and wait for the next tick
+                if chunk is None:
+                    action = np.zeros_like(last_action)
+                    action[cfg.gripper_index] = last_action[cfg.gripper_index]
+                    stats.hold_steps += 1
+                else:
+                    action = chunk[idx]
+                    idx += 1
+                    moves += 1
+                last_action = np.asarray(action, np.float32)
+                obs, _, terminated, truncated, info = self.env.step(action)
+                t += 1
+                if "perturbation" in info:
+                    stats.perturbations.append(info["perturbation"])
+                    self.emit("perturbation", t, perturbation=info["perturbation"])
+                if terminated or truncated:
+                    stats.success = bool(info.get("success", terminated))
+                    break
+                delay = start + t * period - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+        finally:
+            if pending is not None:
+                self.planner.cancel(pending.future)
+        stats.steps = t
+        stats.wall_s = time.perf_counter() - start
+        self.emit("episode_end", t, success=stats.success, aborted=stats.aborted, stall_steps=stats.hold_steps)
+        return stats

@@ -1,0 +1,111 @@
+"""The real-time runtime: stalls while the planner computes, prefetch aligned to executed steps."""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+from svvla.client.plan_source import ReceivedPlan
+from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
+from svvla.client.runtime import EdgeConfig
+
+from tests.test_runtime import ScriptedPlanner, ScriptedVerifier, StepEnv, tags
+
+HZ = 50.0
+DELAY = 0.2  # seconds per plan: 10 ticks at 50 Hz
+
+
+class SlowPlanner(ScriptedPlanner):
+    """Takes DELAY seconds per chunk, like a heavy model, and records which step each request saw."""
+
+    def __init__(self, delay: float = DELAY) -> None:
+        super().__init__()
+        self.delay = delay
+        self.lock = threading.Lock()
+
+    def plan(self, obs: Any, *, timeout: float | None = None) -> ReceivedPlan:
+        time.sleep(self.delay)
+        with self.lock:
+            return super().plan(obs, timeout=timeout)
+
+
+def moves_between(env: StepEnv, a: int, b: int) -> int:
+    """Non-hold actions executed in steps a .. b-1 (a hold carries no call tag)."""
+    return sum(1 for call, _ in tags(env)[a:b] if call > 0)
+
+
+def first_steps(env: StepEnv) -> dict[int, tuple[int, int]]:
+    """call -> (step of its first executed action, the chunk index executed there)."""
+    out: dict[int, tuple[int, int]] = {}
+    for step, (call, index) in enumerate(tags(env)):
+        if call > 0 and call not in out:
+            out[call] = (step, index)
+    return out
+
+
+def test_without_prefetch_the_robot_stalls_while_the_planner_computes() -> None:
+    env, planner = StepEnv(length=60), SlowPlanner()
+    rt = RealtimeRuntime(
+        env, planner, None, EdgeConfig(policy="open-loop", execute_horizon=8), realtime=RealtimeConfig(hz=HZ)
+    )
+    stats = rt.run_episode(0)
+    executed = tags(env)
+    assert executed[0] == (0, 0)  # the first step already holds: the planner is computing
+    # every chunk starts at its index 0 (the robot held still since it asked) and runs 8 actions
+    for call, (_step, index) in first_steps(env).items():
+        assert index == 0
+        assert [i for c, i in executed if c == call] == list(range(8)) or call == max(first_steps(env))
+    ticks_per_plan = DELAY * HZ
+    assert stats.hold_steps >= 0.7 * ticks_per_plan * stats.planner_calls  # ~10 stalls per chunk of 8
+    assert stats.wall_s >= 60 / HZ * 0.95  # it kept to the wall clock
+
+
+def test_prefetch_hides_the_latency_and_aligns_chunks_to_executed_steps() -> None:
+    env, planner = StepEnv(length=80), SlowPlanner()
+    cfg = EdgeConfig(policy="open-loop", execute_horizon=32)
+    stats = RealtimeRuntime(env, planner, None, cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True)).run_episode(0)
+    executed = tags(env)
+    firsts = first_steps(env)
+    assert len(firsts) >= 3
+    for call, (step, index) in firsts.items():
+        asked = planner.seen_steps[call - 1]  # the step whose observation the request carried
+        assert index == moves_between(env, asked, step)  # skips exactly the actions executed since then
+        assert call == 1 or index > 0  # later chunks arrive while the robot is still moving
+    assert all(index < 32 for _, index in executed)  # never past the execution horizon
+    after_first = executed[firsts[1][0] :]
+    assert sum(1 for c, _ in after_first if c == 0) <= 2  # (almost) no stalls once running
+    assert stats.hold_steps <= firsts[1][0] + 2
+
+
+def test_deviation_cancels_the_chunk_and_the_prefetch_and_asks_from_the_current_step() -> None:
+    env, planner = StepEnv(length=100), SlowPlanner()
+    cfg = EdgeConfig(policy="sv", tau=0.3)
+    rt = RealtimeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True))
+    rt.run_episode(0)
+    prefetch_step = planner.seen_steps[1]  # when the prefetch for the second chunk went out
+    # same episode again, now with the verifier rejecting the plan 2 steps after that prefetch went out
+    env, planner = StepEnv(length=100), SlowPlanner()
+    verifier = ScriptedVerifier(deviate_at={prefetch_step + 2})
+    rt = RealtimeRuntime(env, planner, verifier, cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True))
+    stats = rt.run_episode(0)
+    assert stats.replans >= 1
+    deviated = prefetch_step + 2
+    assert planner.seen_steps[1] <= deviated - 1 and deviated in planner.seen_steps
+    stale_call = 2  # the prefetch asked before the deviation: its chunk must never be executed
+    assert all(c != stale_call for c, _ in tags(env))
+    fresh_call = planner.seen_steps.index(deviated) + 1
+    step, index = first_steps(env)[fresh_call]
+    assert index == 0 and all(c == 0 for c, _ in tags(env)[deviated:step])  # held until it came
+
+
+def test_realtime_config_is_validated() -> None:
+    with pytest.raises(ValueError):
+        RealtimeConfig(hz=0)
+    with pytest.raises(ValueError):
+        RealtimeConfig(lead_steps=0)
+    with pytest.raises(ValueError, match="real-time"):
+        RealtimeRuntime(StepEnv(5), SlowPlanner(), ScriptedVerifier(set()), EdgeConfig(policy="verifier-action"))
+    np.testing.assert_equal(RealtimeConfig().hz, 20.0)
