@@ -19,6 +19,7 @@ import zenoh
 from svvla.client.errors import PlannerUnavailable
 from svvla.client.local_planner import LocalPlanner
 from svvla.client.planner_client import PlannerClient
+from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
 from svvla.client.runtime import EdgeConfig, EdgeRuntime, EpisodeStats, summarize
 from svvla.protocol.session import add_session_args, session_config_from_args
 from svvla.sim.tasks import SUITES
@@ -54,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
     p.add_argument("--dynamic", action="store_true", help="dynamic scene: one seeded perturbation per episode")
+    p.add_argument("--realtime", action="store_true", help="step at --hz of wall time while the planner computes")
+    p.add_argument("--hz", type=float, default=20.0, help="control rate of --realtime")
+    p.add_argument("--prefetch", action="store_true", help="--realtime: ask for the next chunk before this one ends")
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--plan-timeout", type=float, default=5.0, help="seconds to wait for one chunk")
     p.add_argument("--server-id", default=None, help="use this planner server only")
@@ -193,6 +197,10 @@ def main(argv: list[str] | None = None) -> int:
             verify_every=args.verify_every,
             plan_timeout=args.plan_timeout,
         )
+        if args.realtime and args.policy == "verifier-action":
+            raise ValueError("--realtime runs policies sv and open-loop")
+        if args.prefetch and not args.realtime:
+            raise ValueError("--prefetch needs --realtime")
     except ValueError as exc:
         print(f"svvla-edge: {exc}", file=sys.stderr)
         return 2
@@ -243,13 +251,25 @@ def main(argv: list[str] | None = None) -> int:
 
             publisher = client.session.declare_publisher(keys.edge_events_key(args.robot_id))
             sinks.append(lambda e: publisher.put(json.dumps(e)))
-        runtime = EdgeRuntime(env, client, verifier if uses_verifier else None, edge_config, info, tuple(sinks))
+        if args.realtime:
+            runtime: EdgeRuntime = RealtimeRuntime(
+                env,
+                client,
+                verifier if uses_verifier else None,
+                edge_config,
+                info,
+                tuple(sinks),
+                realtime=RealtimeConfig(hz=args.hz, prefetch=args.prefetch),
+            )
+        else:
+            runtime = EdgeRuntime(env, client, verifier if uses_verifier else None, edge_config, info, tuple(sinks))
         print(
             f"running {args.episodes} episode(s) of {args.suite!r}"
             + (f" task {args.task!r}" if args.task else "")
             + f", policy {args.policy}"
             + (f", tau {args.tau}" if args.policy == "sv" else f", horizon {edge_config.horizon}")
-            + f", chunk {args.chunk}",
+            + f", chunk {args.chunk}"
+            + (f", real time at {args.hz:g} Hz{' with prefetch' if args.prefetch else ''}" if args.realtime else ""),
             flush=True,
         )
         episodes: list[EpisodeStats] = []

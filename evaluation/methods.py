@@ -16,6 +16,7 @@ class Method:
     horizon: int | None = None
     tau: float = 0.2
     verify_every: int = 1
+    prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
     verifier: str | None = None  # "full", "no-context", "no-image"
     missing: str | None = None  # why the method cannot run yet
 
@@ -42,12 +43,15 @@ METHODS: dict[str, Method] = {
         Method("sv-no-context", "sv", tau=0.2, verifier="no-context"),
         Method("sv-no-image", "sv", tau=0.2, verifier="no-image"),
         Method("sv-no-replan", "verifier-action", verifier="full"),
+        Method("base-k8+prefetch", "open-loop", horizon=8, prefetch=True),
+        Method("base-k64+prefetch", "open-loop", horizon=64, prefetch=True),
+        Method("sv+prefetch", "sv", tau=0.2, verifier="full", prefetch=True),
         Method("spec-decoding", "sv", missing="needs an autoregressive planner variant (its own issue)"),
     )
 }
 
 
-def resolve(names: list[str]) -> list[Method]:
+def resolve(names: list[str], realtime: bool = False) -> list[Method]:
     """The methods named, in order; a clear error for unknown or not-yet-runnable ones."""
     out = []
     for name in names:
@@ -55,5 +59,9 @@ def resolve(names: list[str]) -> list[Method]:
             raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
         if METHODS[name].missing:
             raise ValueError(f"method {name!r} cannot run: {METHODS[name].missing}")
+        if METHODS[name].prefetch and not realtime:
+            raise ValueError(f"method {name!r} runs only with --realtime (prefetching hides real latency)")
+        if realtime and METHODS[name].policy == "verifier-action":
+            raise ValueError(f"method {name!r} has no real-time variant")
         out.append(METHODS[name])
     return out

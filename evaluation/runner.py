@@ -32,10 +32,16 @@ class EvalConfig:
     plan_timeout: float = 10.0
     max_steps: int | None = None
     dynamic: bool = False  # one seeded perturbation per episode (svvla.sim.dynamic)
+    realtime: bool = False  # the simulator steps at 20 Hz of wall time while the planner computes
+    planner_latency_ms: float = 0.0  # the server takes at least this long per pass (paper: 1373)
 
     @property
     def scene(self) -> str:
-        return "dynamic" if self.dynamic else "static"
+        """The label rows and tables are grouped by: static/dynamic, and -realtime at a latency."""
+        label = "dynamic" if self.dynamic else "static"
+        if self.realtime:
+            label += f"-realtime-{self.planner_latency_ms:g}ms"
+        return label
 
 
 def _verifier(variant: str, path: Path | None, context_dim: int):
@@ -60,10 +66,11 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
     """Run what is missing from `cfg.out/results.jsonl`, then write `tables.md`; returns the tables path."""
     from svvla.client import PlannerClient
     from svvla.client.local_planner import LocalPlanner
+    from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
     from svvla.client.runtime import EdgeRuntime
     from svvla.sim.env import TabletopEnv
 
-    methods: list[Method] = resolve(cfg.methods)
+    methods: list[Method] = resolve(cfg.methods, realtime=cfg.realtime)
     cfg.out.mkdir(parents=True, exist_ok=True)
     results_path = cfg.out / "results.jsonl"
     rows = load_results(results_path)
@@ -77,6 +84,8 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
         progress(f"resuming: {total - len(todo)} of {total} episodes already in {results_path}")
     if todo:
         extra = ["--checkpoint", str(cfg.planner)] if cfg.planner else []
+        if cfg.planner_latency_ms > 0:
+            extra += ["--min-latency-ms", str(cfg.planner_latency_ms)]
         with LocalPlanner(extra) as server:
             client = PlannerClient(connect=[server.endpoint], server_id=server.server_id, timeout=cfg.plan_timeout)
             try:
@@ -99,7 +108,18 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
                                 path = cfg.verifiers.get(method.verifier)
                                 verifiers[method.verifier] = _verifier(method.verifier, path, info.context_dim)
                             verifier = verifiers[method.verifier]
-                        runtime = EdgeRuntime(envs[suite], client, verifier, method.edge_config(cfg.plan_timeout), info)
+                        edge = method.edge_config(cfg.plan_timeout)
+                        if cfg.realtime:
+                            runtime: EdgeRuntime = RealtimeRuntime(
+                                envs[suite],
+                                client,
+                                verifier,
+                                edge,
+                                info,
+                                realtime=RealtimeConfig(prefetch=method.prefetch),
+                            )
+                        else:
+                            runtime = EdgeRuntime(envs[suite], client, verifier, edge, info)
                         stats = runtime.run_episode(seed)
                         row = {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json()}
                         row["seed"] = seed

@@ -59,6 +59,8 @@ def _eval(args: argparse.Namespace) -> int:
             },
             max_steps=args.max_steps,
             dynamic=args.dynamic,
+            realtime=args.realtime,
+            planner_latency_ms=args.planner_latency_ms,
         )
         from svvla.sim.tasks import SUITES
 
@@ -163,6 +165,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--verifier-no-image", type=Path, default=None, help="for sv-no-image")
     ev.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
     ev.add_argument("--dynamic", action="store_true", help="dynamic scenes: one seeded perturbation per episode")
+    ev.add_argument(
+        "--realtime", action="store_true", help="step at 20 Hz of wall time while the planner computes (stalls counted)"
+    )
+    ev.add_argument(
+        "--planner-latency-ms",
+        type=float,
+        default=0.0,
+        help="the server takes at least this long per pass (paper: 1373)",
+    )
     ev.set_defaults(run=_eval)
 
     ship = commands.add_parser("checkpoints", help="the shipped models and their manifest")

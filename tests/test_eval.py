@@ -25,6 +25,8 @@ def test_unknown_and_unbuilt_methods_are_refused_with_a_reason() -> None:
         resolve(["base-k9"])
     with pytest.raises(ValueError, match="autoregressive planner"):
         resolve(["spec-decoding"])
+    with pytest.raises(ValueError, match="only with --realtime"):
+        resolve(["sv+prefetch"])
 
 
 def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
@@ -66,3 +68,25 @@ def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
     ]  # fmt: skip
     assert all(isinstance(r["perturbations"], list) for r in rows if r.get("scene") == "dynamic")
     assert "## Static scenes" in text and "## Dynamic scenes" in text and "Table 1 (dynamic)" in text
+
+
+def test_realtime_eval_counts_stalls_that_prefetch_removes(tmp_path: Path) -> None:
+    """A planner padded to 150 ms per pass (3 ticks at 20 Hz): BASE-k8 stalls at every chunk, with
+    prefetch only while waiting for the first."""
+    cfg = EvalConfig(
+        out=tmp_path,
+        suites=["goal"],
+        methods=["base-k8", "base-k8+prefetch"],
+        episodes=1,
+        max_steps=40,
+        realtime=True,
+        planner_latency_ms=150.0,
+    )
+    text = run_eval(cfg, progress=lambda _: None).read_text()
+    rows = {r["method"]: r for r in load_results(tmp_path / "results.jsonl")}
+    assert {r["scene"] for r in rows.values()} == {"static-realtime-150ms"}
+    base, pre = rows["base-k8"], rows["base-k8+prefetch"]
+    assert base["steps"] == pre["steps"] == 40 and base["wall_s"] >= 40 / 20 * 0.95
+    assert base["hold_steps"] >= 2 * base["planner_calls"]  # >= 2 of every ~3 ticks of a pass are stalls
+    assert pre["hold_steps"] < base["hold_steps"] / 2
+    assert "## Static scenes, real time at 20 Hz (planner ≥ 150ms per pass)" in text
