@@ -119,6 +119,7 @@ class RealtimeRuntime(EdgeRuntime):
                             self.emit("chunk_stale", t, request_id=plan.request_id, skipped=offset)
                         else:
                             chunk, context, idx, first = plan.actions[: cfg.chunk], plan.context, offset, offset
+                            stats.chunk_steps.append(t)
                             self.emit(
                                 "chunk_received",
                                 t,
@@ -144,6 +145,7 @@ class RealtimeRuntime(EdgeRuntime):
                     stats.verifier_calls += 1
                     e_t = deviation(ref, chunk[idx], self._low, self._high)
                     stats.deviations.append(e_t)
+                    stats.verify_steps.append(t)
                     if e_t > cfg.tau:
                         stats.replans += 1
                         self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=cfg.tau)

@@ -83,6 +83,8 @@ class EpisodeStats:
     wall_s: float = 0.0
     aborted: str | None = None
     deviations: list[float] = field(default_factory=list)
+    verify_steps: list[int] = field(default_factory=list)  # the step of each entry of `deviations`
+    chunk_steps: list[int] = field(default_factory=list)  # steps at which a new chunk began
     perturbations: list[dict[str, Any]] = field(default_factory=list)  # dynamic scenes: what the scene did
 
     def to_json(self) -> dict[str, Any]:
@@ -172,6 +174,7 @@ class EdgeRuntime:
                 stats.verifier_calls += 1
                 e_t = deviation(ref, chunk[idx], self._low, self._high)
                 stats.deviations.append(e_t)
+                stats.verify_steps.append(t)
                 if e_t > cfg.tau:
                     stats.replans += 1
                     self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=cfg.tau)
@@ -194,6 +197,7 @@ class EdgeRuntime:
                     stats.planner_ms += st.inference_ms + st.queue_ms
                     stats.transport_ms += plan.transport_ms
                     chunk, context = plan.actions[: cfg.chunk], plan.context
+                    stats.chunk_steps.append(t)
                     self.emit(
                         "chunk_received",
                         t,

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from svvla.evaluation.methods import Method, resolve
+from svvla.evaluation.methods import METHODS, Method, resolve
 from svvla.evaluation.tables import load_results, markdown
 
 HELD_OUT_SEED = 10_000  # demonstrations are recorded from seed 0 up; evaluation starts far above
@@ -31,6 +31,7 @@ class EvalConfig:
     verifiers: dict[str, Path | None] = field(default_factory=dict)  # variant -> folder; None: shipped/fresh
     plan_timeout: float = 10.0
     max_steps: int | None = None
+    video: bool = True  # rerun one episode with frames: its timeline PNG and video
     dynamic: bool = False  # one seeded perturbation per episode (svvla.sim.dynamic)
     realtime: bool = False  # the simulator steps at 20 Hz of wall time while the planner computes
     planner_latency_ms: float = 0.0  # the server takes at least this long per pass (paper: 1373)
@@ -62,14 +63,69 @@ def _verifier(variant: str, path: Path | None, context_dim: int):
     return verifier
 
 
-def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
-    """Run what is missing from `cfg.out/results.jsonl`, then write `tables.md`; returns the tables path."""
-    from svvla.client import PlannerClient
-    from svvla.client.local_planner import LocalPlanner
-    from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
-    from svvla.client.runtime import EdgeRuntime
-    from svvla.sim.env import TabletopEnv
+class _Bench:
+    """The planner server (own process), a client, and the environments and verifiers episodes need."""
 
+    def __init__(self, cfg: EvalConfig, progress: Callable[[str], None]) -> None:
+        from svvla.client import PlannerClient
+        from svvla.client.local_planner import LocalPlanner
+
+        self.cfg = cfg
+        extra = ["--checkpoint", str(cfg.planner)] if cfg.planner else []
+        if cfg.planner_latency_ms > 0:
+            extra += ["--min-latency-ms", str(cfg.planner_latency_ms)]
+        self.server = LocalPlanner(extra).__enter__()
+        try:
+            self.client = PlannerClient(
+                connect=[self.server.endpoint], server_id=self.server.server_id, timeout=cfg.plan_timeout
+            )
+            self.client.wait_for_server(timeout=120.0)
+            self.info = self.client.info()
+        except BaseException:
+            self.server.__exit__(None, None, None)
+            raise
+        trained = "trained " + str(self.info.checkpoint) if self.info.trained else "UNTRAINED"
+        progress(f"planner {self.info.server_id}: {trained}")
+        self.verifiers: dict[str, Any] = {}
+        self.envs: dict[str, Any] = {}
+
+    def episode(self, suite: str, method: Method, seed: int, on_frame: Callable | None = None) -> dict[str, Any]:
+        """One episode through the real server; its results row."""
+        from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
+        from svvla.client.runtime import EdgeRuntime
+        from svvla.sim.env import TabletopEnv
+
+        cfg = self.cfg
+        if suite not in self.envs:
+            self.envs[suite] = TabletopEnv(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
+        verifier = None
+        if method.verifier is not None:
+            if method.verifier not in self.verifiers:
+                path = cfg.verifiers.get(method.verifier)
+                self.verifiers[method.verifier] = _verifier(method.verifier, path, self.info.context_dim)
+            verifier = self.verifiers[method.verifier]
+        edge = method.edge_config(cfg.plan_timeout)
+        env = self.envs[suite]
+        if cfg.realtime:
+            realtime = RealtimeConfig(prefetch=method.prefetch)
+            runtime: EdgeRuntime = RealtimeRuntime(env, self.client, verifier, edge, self.info, realtime=realtime)
+        else:
+            runtime = EdgeRuntime(env, self.client, verifier, edge, self.info)
+        stats = runtime.run_episode(seed, on_frame=on_frame)
+        return {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json(), "seed": seed}
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        try:
+            self.client.close()
+        finally:
+            self.server.__exit__(None, None, None)
+
+
+def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
+    """Run what is missing from `cfg.out/results.jsonl`, then write `tables.md`, the plots and one
+    episode's timeline and video; returns the tables path."""
     methods: list[Method] = resolve(cfg.methods, realtime=cfg.realtime)
     cfg.out.mkdir(parents=True, exist_ok=True)
     results_path = cfg.out / "results.jsonl"
@@ -82,65 +138,92 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
     total = len(cfg.suites) * len(methods) * len(seeds)
     if done:
         progress(f"resuming: {total - len(todo)} of {total} episodes already in {results_path}")
-    if todo:
-        extra = ["--checkpoint", str(cfg.planner)] if cfg.planner else []
-        if cfg.planner_latency_ms > 0:
-            extra += ["--min-latency-ms", str(cfg.planner_latency_ms)]
-        with LocalPlanner(extra) as server:
-            client = PlannerClient(connect=[server.endpoint], server_id=server.server_id, timeout=cfg.plan_timeout)
-            try:
-                client.wait_for_server(timeout=120.0)
-                info = client.info()
-                progress(
-                    f"planner {info.server_id}: {'trained ' + str(info.checkpoint) if info.trained else 'UNTRAINED'}"
-                )
-                verifiers: dict[str, Any] = {}
-                envs: dict[str, Any] = {}
-                wins: dict[tuple[str, str], list[int]] = {}
-                start = time.perf_counter()
-                with open(results_path, "a") as f:
-                    for i, (suite, method, seed) in enumerate(todo, 1):
-                        if suite not in envs:
-                            envs[suite] = TabletopEnv(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
-                        verifier = None
-                        if method.verifier is not None:
-                            if method.verifier not in verifiers:
-                                path = cfg.verifiers.get(method.verifier)
-                                verifiers[method.verifier] = _verifier(method.verifier, path, info.context_dim)
-                            verifier = verifiers[method.verifier]
-                        edge = method.edge_config(cfg.plan_timeout)
-                        if cfg.realtime:
-                            runtime: EdgeRuntime = RealtimeRuntime(
-                                envs[suite],
-                                client,
-                                verifier,
-                                edge,
-                                info,
-                                realtime=RealtimeConfig(prefetch=method.prefetch),
-                            )
-                        else:
-                            runtime = EdgeRuntime(envs[suite], client, verifier, edge, info)
-                        stats = runtime.run_episode(seed)
-                        row = {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json()}
-                        row["seed"] = seed
-                        f.write(json.dumps(row) + "\n")
-                        f.flush()
-                        os.fsync(f.fileno())
-                        rows.append(row)
-                        w = wins.setdefault((suite, method.name), [0, 0])
-                        w[0] += int(stats.success)
-                        w[1] += 1
-                        left = (time.perf_counter() - start) / i * (len(todo) - i)
-                        progress(
-                            f"[{i}/{len(todo)}] {cfg.scene} {suite} {method.name} seed {seed}: "
-                            f"{'success' if stats.success else 'fail'} in {stats.steps} steps; "
-                            f"{suite}/{method.name} so far {w[0]}/{w[1]}; ~{left / 60:.1f} min left"
-                        )
-                for env in envs.values():
-                    env.close()
-            finally:
-                client.close()
-    tables = cfg.out / "tables.md"
-    tables.write_text(markdown(rows))
-    progress(f"wrote {tables} ({len(rows)} episodes)")
+    bench = _Bench(cfg, progress) if todo or cfg.video else None
+    try:
+        if todo:
+            assert bench is not None
+            wins: dict[tuple[str, str], list[int]] = {}
+            start = time.perf_counter()
+            with open(results_path, "a") as f:
+                for i, (suite, method, seed) in enumerate(todo, 1):
+                    row = bench.episode(suite, method, seed)
+                    f.write(json.dumps(row) + "\n")
+                    f.flush()
+                    os.fsync(f.fileno())
+                    rows.append(row)
+                    w = wins.setdefault((suite, method.name), [0, 0])
+                    w[0] += int(row["success"])
+                    w[1] += 1
+                    left = (time.perf_counter() - start) / i * (len(todo) - i)
+                    progress(
+                        f"[{i}/{len(todo)}] {cfg.scene} {suite} {method.name} seed {seed}: "
+                        f"{'success' if row['success'] else 'fail'} in {row['steps']} steps; "
+                        f"{suite}/{method.name} so far {w[0]}/{w[1]}; ~{left / 60:.1f} min left"
+                    )
+        tables = cfg.out / "tables.md"
+        tables.write_text(markdown(rows))
+        progress(f"wrote {tables} ({len(rows)} episodes)")
+        for path in write_plots(rows, cfg.out):
+            progress(f"wrote {path}")
+        if bench is not None and cfg.video:
+            for path in _episode_figure(bench, rows, methods):
+                progress(f"wrote {path}")
+    finally:
+        if bench is not None:
+            bench.close()
     return tables
+
+
+def write_plots(rows: list[dict[str, Any]], out: Path) -> list[Path]:
+    """Success vs speed-up and the tau sweep, one of each per scene label."""
+    from svvla.evaluation.plots import success_vs_speedup, tau_sweep
+
+    paths = []
+    for scene in dict.fromkeys(r.get("scene", "static") for r in rows):
+        part = [r for r in rows if r.get("scene", "static") == scene]
+        paths.append(success_vs_speedup(part, out / f"success_vs_speedup-{scene}.png", f"{scene} scenes"))
+        sweep = tau_sweep(part, out / f"tau_sweep-{scene}.png", f"τ sweep, {scene} scenes")
+        if sweep is not None:
+            paths.append(sweep)
+    return paths
+
+
+def _episode_figure(bench: _Bench, rows: list[dict[str, Any]], methods: list[Method]) -> list[Path]:
+    """Rerun one episode of this scene with frames recorded: the sv episode with the most replans (else
+    the first episode run); its timeline PNG and its agentview video come from that same rerun."""
+    from svvla.evaluation.plots import timeline
+
+    cfg = bench.cfg
+    names = {m.name for m in methods}
+    mine = [r for r in rows if r.get("scene", "static") == cfg.scene and r["method"] in names]
+    if not mine:
+        return []
+    verified = [r for r in mine if METHODS[r["method"]].policy == "sv"]
+    pick = max(verified, key=lambda r: (r["replans"], -r["seed"])) if verified else mine[0]
+    frames: list[Any] = []
+    row = bench.episode(pick["suite"], METHODS[pick["method"]], pick["seed"], on_frame=lambda o: frames.append(o))
+    stem = f"episode-{cfg.scene}-{row['method']}-{row['suite']}-{row['seed']}"
+    paths = [timeline(row, cfg.out / f"{stem}.png")]
+    video = _write_video([o["images"]["agentview"] for o in frames], stem, cfg.out)
+    if video is not None:
+        paths.append(video)
+    return paths
+
+
+def _write_video(frames: list[Any], stem: str, out: Path) -> Path | None:
+    """MP4 when imageio-ffmpeg is installed, else an animated GIF; None without imageio."""
+    try:
+        import imageio.v2 as imageio
+    except ImportError:
+        return None
+    try:
+        import imageio_ffmpeg  # noqa: F401
+
+        path = out / f"{stem}.mp4"
+        with imageio.get_writer(str(path), fps=20, macro_block_size=1) as writer:
+            for frame in frames:
+                writer.append_data(frame)
+    except ImportError:
+        path = out / f"{stem}.gif"
+        imageio.mimsave(str(path), frames, duration=1 / 20)
+    return path

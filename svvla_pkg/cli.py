@@ -60,6 +60,7 @@ def _eval(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
             dynamic=args.dynamic,
             realtime=args.realtime,
+            video=not args.no_video,
             planner_latency_ms=args.planner_latency_ms,
         )
         from svvla.sim.tasks import SUITES
@@ -164,6 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--verifier-no-context", type=Path, default=None, help="for sv-no-context")
     ev.add_argument("--verifier-no-image", type=Path, default=None, help="for sv-no-image")
     ev.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
+    ev.add_argument(
+        "--no-video", action="store_true", help="skip the rerun of one episode for its timeline PNG and video"
+    )
     ev.add_argument("--dynamic", action="store_true", help="dynamic scenes: one seeded perturbation per episode")
     ev.add_argument(
         "--realtime", action="store_true", help="step at 20 Hz of wall time while the planner computes (stalls counted)"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import imageio.v2 as imageio
 import pytest
 from svvla.evaluation.methods import resolve
 from svvla.evaluation.runner import EvalConfig, run_eval
@@ -46,11 +47,17 @@ def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
             assert r["verifier_calls"] + r["planner_calls"] == 12
     text = tables.read_text()
     assert "| base-k8 |" in text and "| sv |" in text and "(n=2)" in text
+    # plots, and one sv episode rerun with its frames: timeline PNG and video of the same 12 steps
+    for name in ("success_vs_speedup-static.png", "episode-static-sv-goal-10000.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    video = next(p for p in tmp_path.iterdir() if p.name.startswith("episode-") and p.suffix in (".gif", ".mp4"))
+    assert len(imageio.mimread(video)) == 12
     stats = summarize(rows)
     assert stats[("goal", "base-k8")]["speedup_projected"] == pytest.approx(1.0)
 
     # a second run of the same command runs nothing new; a larger budget runs only the new seeds
     lines.clear()
+    cfg = EvalConfig(**{**cfg.__dict__, "video": False})
     run_eval(cfg, progress=lines.append)
     assert any("4 of 4 episodes already" in line for line in lines)
     assert len(load_results(tmp_path / "results.jsonl")) == 4
@@ -81,6 +88,7 @@ def test_realtime_eval_counts_stalls_that_prefetch_removes(tmp_path: Path) -> No
         max_steps=40,
         realtime=True,
         planner_latency_ms=150.0,
+        video=False,
     )
     text = run_eval(cfg, progress=lambda _: None).read_text()
     rows = {r["method"]: r for r in load_results(tmp_path / "results.jsonl")}

@@ -1,0 +1,100 @@
+"""PNG figures from `results.jsonl`: success vs speed-up, the tau sweep, one episode's timeline.
+
+matplotlib with the Agg backend (no display needed); one figure per scene label, as the tables.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+from svvla.evaluation.methods import METHODS
+from svvla.evaluation.tables import PAPER_COST, summarize
+
+TAU_SWEEP = ("sv-tau0.1", "sv", "sv-tau0.4")
+
+
+def _averages(rows: list[dict[str, Any]], cost: tuple[float, float]) -> dict[str, dict[str, float]]:
+    """Per method: success and projected speed-up averaged over suites, planner calls pooled."""
+    stats = summarize(rows, cost)
+    out: dict[str, dict[str, float]] = {}
+    for method in dict.fromkeys(r["method"] for r in rows):
+        per = [s for (_suite, m), s in stats.items() if m == method]
+        speed = [s["speedup_projected"] for s in per if s["speedup_projected"] is not None]
+        out[method] = {
+            "success": sum(s["success"] for s in per) / len(per),
+            "speedup": sum(speed) / len(speed) if speed else float("nan"),
+            "planner_calls": sum(s["planner_calls"] * s["n"] for s in per) / sum(s["n"] for s in per),
+        }
+    return out
+
+
+def success_vs_speedup(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST) -> Path:
+    avg = _averages(rows, cost)
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    for method, a in avg.items():
+        ax.scatter(a["speedup"], 100 * a["success"], s=40)
+        ax.annotate(method, (a["speedup"], 100 * a["success"]), textcoords="offset points", xytext=(5, 4), fontsize=8)
+    ax.set_xlabel(f"projected speed-up vs base-k8 ({cost[0]} s / planner call, {cost[1]} s / verifier call)")
+    ax.set_ylabel("success, average over suites (%)")
+    ax.set_ylim(-3, 103)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def tau_sweep(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST) -> Path | None:
+    """Success and planner calls against tau; None when fewer than two tau values were run."""
+    avg = _averages(rows, cost)
+    run = [m for m in TAU_SWEEP if m in avg]
+    if len(run) < 2:
+        return None
+    taus = [METHODS[m].tau for m in run]
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    ax.plot(taus, [100 * avg[m]["success"] for m in run], "o-", color="tab:blue", label="success")
+    ax.set_xlabel("τ")
+    ax.set_ylabel("success (%)", color="tab:blue")
+    calls = ax.twinx()
+    calls.plot(taus, [avg[m]["planner_calls"] for m in run], "s--", color="tab:red", label="planner calls")
+    calls.set_ylabel("planner calls per episode", color="tab:red")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def timeline(row: dict[str, Any], path: Path, tau: float | None = None) -> Path:
+    """E_t of one episode against tau, chunk starts (grey), replans (red) and perturbations (orange)."""
+    tau = tau if tau is not None else METHODS[row["method"]].tau
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    for i, step in enumerate(row.get("chunk_steps", [])):
+        ax.axvline(step, color="0.7", lw=0.8, label="new chunk" if i == 0 else None)
+    steps, devs = row.get("verify_steps", []), row.get("deviations", [])
+    ax.plot(steps, devs, ".-", lw=1, ms=3, label="$\\mathcal{E}_t$")
+    replans = [(s, d) for s, d in zip(steps, devs, strict=True) if d > tau]
+    if replans:
+        ax.scatter(*zip(*replans, strict=True), color="tab:red", zorder=3, s=18, label="replan")
+    for i, p in enumerate(row.get("perturbations", [])):
+        if "skipped" not in p:
+            ax.axvline(p["step"], color="tab:orange", lw=1.5, ls="--", label=p["kind"] if i == 0 else None)
+    ax.axhline(tau, color="k", ls=":", lw=1, label=f"τ = {tau}")
+    ax.set_xlim(0, max(row["steps"], 1))
+    ax.set_ylim(0, 1.25 * max([tau, *devs]))
+    ax.set_xlabel("step")
+    ax.set_ylabel("deviation $\\mathcal{E}_t$")
+    outcome = "success" if row["success"] else "failure"
+    ax.set_title(f"{row['method']} · {row['suite']} · seed {row['seed']} · {outcome} in {row['steps']} steps")
+    ax.legend(fontsize=7, loc="upper right", ncol=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
