@@ -45,21 +45,23 @@ class EvalConfig:
         return label
 
 
-def _verifier(variant: str, path: Path | None, context_dim: int):
+def _verifier(variant: str, path: Path | None, context_dim: int, progress: Callable[[str], None]):
+    """The verifier variant a method needs: the given folder, else the shipped one, else a fresh
+    (untrained) one, said out loud, so a smoke run works before any model is trained."""
     from svvla.client.verifier import TorchVerifier, VerifierConfig
     from svvla.server.defaults import default_verifier_checkpoint
 
-    if path is None and variant == "full":
-        path = default_verifier_checkpoint()
+    want = {"full": (True, True), "no-context": (True, False), "no-image": (False, True)}[variant]
+    path = path or default_verifier_checkpoint(variant)
     if path is None:
-        if variant != "full":
-            raise ValueError(f"method needs a verifier trained {variant} (--verifier-{variant} FOLDER)")
-        return TorchVerifier.fresh(VerifierConfig(context_dim=context_dim))
+        flag = "--verifier" if variant == "full" else f"--verifier-{variant}"
+        progress(f"verifier {variant}: UNTRAINED (no checkpoint; pass {flag})")
+        return TorchVerifier.fresh(VerifierConfig(context_dim=context_dim, use_image=want[0], use_context=want[1]))
     verifier = TorchVerifier.load(path)
     verifier.check_context(context_dim)
-    want = {"full": (True, True), "no-context": (True, False), "no-image": (False, True)}[variant]
     if (verifier.cfg.use_image, verifier.cfg.use_context) != want:
         raise ValueError(f"{path} is not a {variant} verifier")
+    progress(f"verifier {variant}: {path}")
     return verifier
 
 
@@ -70,7 +72,7 @@ class _Bench:
         from svvla.client import PlannerClient
         from svvla.client.local_planner import LocalPlanner
 
-        self.cfg = cfg
+        self.cfg, self.progress = cfg, progress
         extra = ["--checkpoint", str(cfg.planner)] if cfg.planner else []
         if cfg.planner_latency_ms > 0:
             extra += ["--min-latency-ms", str(cfg.planner_latency_ms)]
@@ -102,7 +104,7 @@ class _Bench:
         if method.verifier is not None:
             if method.verifier not in self.verifiers:
                 path = cfg.verifiers.get(method.verifier)
-                self.verifiers[method.verifier] = _verifier(method.verifier, path, self.info.context_dim)
+                self.verifiers[method.verifier] = _verifier(method.verifier, path, self.info.context_dim, self.progress)
             verifier = self.verifiers[method.verifier]
         edge = method.edge_config(cfg.plan_timeout)
         env = self.envs[suite]

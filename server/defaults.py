@@ -21,6 +21,7 @@ def default_planner_checkpoint() -> Path | None:
     return path if (path / "config.json").is_file() else None
 
 
-def default_verifier_checkpoint() -> Path | None:
-    path = checkpoint_root() / "verifier"
+def default_verifier_checkpoint(variant: str = "full") -> Path | None:
+    """The shipped verifier (`verifier/`), or an ablation's (`verifier-no-context/`, `verifier-no-image/`)."""
+    path = checkpoint_root() / ("verifier" if variant == "full" else f"verifier-{variant}")
     return path if (path / "verifier.json").is_file() else None

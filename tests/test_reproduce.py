@@ -1,0 +1,46 @@
+"""`scripts/reproduce.sh small`: the one command behind every table and figure, as CI's smoke run."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+METHODS = 10  # scripts/reproduce.sh: every static/dynamic method
+REALTIME_METHODS = 4
+
+
+def test_reproduce_small_writes_every_table_and_figure(tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    run = subprocess.run(
+        [str(ROOT / "scripts" / "reproduce.sh"), "small", str(out)], capture_output=True, text=True, timeout=1800
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    scenes = {}
+    for r in rows:
+        scenes.setdefault(r["scene"], set()).add((r["suite"], r["method"], r["seed"]))
+    assert {k: len(v) for k, v in scenes.items()} == {
+        "static": 3 * METHODS * 2,
+        "dynamic": 3 * METHODS * 2,
+        "static-realtime-1373ms": 3 * REALTIME_METHODS * 2,
+    }
+    assert all(r["steps"] <= 40 for r in rows)
+    tables = (out / "tables.md").read_text()
+    for title in ("Static scenes", "Dynamic scenes", "Static scenes, real time at 20 Hz (planner ≥ 1373ms per pass)"):
+        assert f"## {title}" in tables
+    assert tables.count("### Table 3") == 3 and tables.count("| sv-no-replan |") == 6  # Tables 1-3, twice
+    for scene in scenes:
+        assert (out / f"success_vs_speedup-{scene}.png").read_bytes()[:4] == b"\x89PNG"
+        assert any(p.name.startswith(f"episode-{scene}-") and p.suffix == ".png" for p in out.iterdir())
+    assert (out / "tau_sweep-static.png").exists() and (out / "tau_sweep-dynamic.png").exists()
+    # rerunning resumes: nothing new is run
+    again = subprocess.run(
+        [str(ROOT / "scripts" / "reproduce.sh"), "small", str(out), "--no-video"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert again.returncode == 0 and len((out / "results.jsonl").read_text().splitlines()) == len(rows)
+    assert again.stdout.count("already in") == 3
