@@ -92,7 +92,8 @@ def timeline(row: dict[str, Any], path: Path, tau: float | None = None) -> Path:
     ax.set_xlabel("step")
     ax.set_ylabel("deviation $\\mathcal{E}_t$")
     outcome = "success" if row["success"] else "failure"
-    ax.set_title(f"{row['method']} · {row['suite']} · seed {row['seed']} · {outcome} in {row['steps']} steps")
+    scene = row.get("scene", "static")
+    ax.set_title(f"{scene} · {row['method']} · {row['suite']} · seed {row['seed']} · {outcome} in {row['steps']} steps")
     ax.legend(fontsize=7, loc="upper right", ncol=3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
