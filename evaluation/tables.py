@@ -42,7 +42,7 @@ def summarize(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST
         wins = sum(bool(e["success"]) for e in eps)
 
         def mean(key: str, e: list[dict] = eps) -> float:
-            return sum(float(x[key]) for x in e) / max(len(e), 1)
+            return sum(float(x.get(key, 0.0)) for x in e) / max(len(e), 1)  # (older rows lack newer keys)
 
         out[(suite, method)] = {
             "n": n,

@@ -68,6 +68,9 @@ def _eval(args: argparse.Namespace) -> int:
         unknown = [s for s in cfg.suites if s not in SUITES]
         if unknown or cfg.episodes < 1:
             raise ValueError(f"unknown suites {unknown}" if unknown else "--episodes must be >= 1")
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        with open(cfg.out / "commands.txt", "a") as f:  # what produced the results, for the manifest
+            f.write(" ".join(["svvla", *args.argv]) + "\n")
         tables = run_eval(cfg, progress=lambda line: print(line, flush=True))
     except ValueError as exc:
         print(f"svvla eval: {exc}", file=sys.stderr)
@@ -84,9 +87,11 @@ def _checkpoints(args: argparse.Namespace) -> int:
 
     try:
         if args.action == "pack":
-            reports = dict(item.split("=", 1) for item in args.report)
-            manifest = pack(args.root, args.planner, args.verifier, {k: Path(v) for k, v in reports.items()})
-            print(f"packed into {args.root}: {manifest['total_bytes'] / 2**20:.2f} MiB, results {sorted(reports)}")
+            reports = {k: Path(v) for k, v in (item.split("=", 1) for item in args.report)}
+            evaluations = {k: Path(v) for k, v in (item.split("=", 1) for item in args.eval)}
+            manifest = pack(args.root, args.planner, args.verifier, reports, evaluations)
+            size = manifest["total_bytes"] / 2**20
+            print(f"packed into {args.root}: {size:.2f} MiB, results {sorted(manifest['results'])}")
         else:
             manifest = verify(args.root)
             print(f"{args.root}: every file matches its manifest; both models load")
@@ -192,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
             sub.add_argument("--verifier", type=Path, required=True, help="exported verifier folder")
             sub.add_argument(
                 "--report", action="append", default=[], metavar="NAME=FILE", help="svvla-edge --report JSON"
+            )
+            sub.add_argument(
+                "--eval", action="append", default=[], metavar="NAME=DIR", help="an svvla eval folder (results.jsonl)"
             )
         sub.set_defaults(run=_checkpoints)
 

@@ -213,9 +213,20 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
     )
     report = tmp_path / "k8.json"
     report.write_text(json.dumps({"config": {"policy": "open-loop"}, "episodes": [], "summary": {"success_rate": 0.5}}))
+    evaluation = tmp_path / "eval"
+    evaluation.mkdir()
+    timing = {"planner_ms": 1.0, "transport_ms": 1.0, "verifier_ms": 0.0}
+    rows = [{"suite": "goal", "method": "base-k8", "seed": s, "success": s < 3, "steps": 30, "planner_calls": 4,
+             "verifier_calls": 0, **timing} for s in range(4)]  # fmt: skip
+    (evaluation / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (evaluation / "commands.txt").write_text("svvla eval --suites goal --methods base-k8 --episodes 4\n")
     root = tmp_path / "checkpoints"
-    manifest = pack(root, planner, verifier, {"base_k8": report})
+    manifest = pack(root, planner, verifier, {"base_k8": report}, {"main": evaluation})
     assert manifest["results"]["base_k8"]["summary"]["success_rate"] == 0.5
+    main = manifest["results"]["main"]
+    assert main["results"]["static"]["base-k8"]["goal"]["success"] == 0.75
+    assert main["results"]["static"]["base-k8"]["goal"]["episodes"] == 4
+    assert main["commands"] == ["svvla eval --suites goal --methods base-k8 --episodes 4"]
     record = manifest["models"]["planner"]["training"]
     assert record["seed"] == 0 and record["data_sha256"] == content_hash([data]) and "history" not in record
     assert manifest["models"]["verifier"]["training"]["planner_sha256"]

@@ -34,7 +34,31 @@ def _record(folder: Path, meta_file: str) -> dict[str, Any]:
     return training
 
 
-def pack(root: Path, planner: Path, verifier: Path, reports: dict[str, Path]) -> dict[str, Any]:
+def evaluation_record(folder: Path) -> dict[str, Any]:
+    """What an `svvla eval` folder measured: per scene, suite and method the episodes, success with
+    its 95% interval and the calls per episode, with the commands that ran them."""
+    from svvla.evaluation.tables import load_results, summarize
+
+    rows = load_results(folder / "results.jsonl")
+    if not rows:
+        raise ValueError(f"{folder} holds no evaluation results (results.jsonl)")
+    out: dict[str, Any] = {}
+    for scene in dict.fromkeys(r.get("scene", "static") for r in rows):
+        for (suite, method), st in summarize([r for r in rows if r.get("scene", "static") == scene]).items():
+            out.setdefault(scene, {}).setdefault(method, {})[suite] = {
+                "episodes": st["n"],
+                "success": round(st["success"], 4),
+                "interval95": [round(x, 4) for x in st["interval"]],
+                "planner_calls": round(st["planner_calls"], 2),
+                "verifier_calls": round(st["verifier_calls"], 2),
+            }
+    commands = folder / "commands.txt"
+    return {"commands": commands.read_text().splitlines() if commands.exists() else [], "results": out}
+
+
+def pack(
+    root: Path, planner: Path, verifier: Path, reports: dict[str, Path], evaluations: dict[str, Path] | None = None
+) -> dict[str, Any]:
     """Copy both models under `root` and write the manifest; refuses more than `SIZE_LIMIT` bytes."""
     root.mkdir(parents=True, exist_ok=True)
     entries: dict[str, Any] = {}
@@ -55,6 +79,8 @@ def pack(root: Path, planner: Path, verifier: Path, reports: dict[str, Path]) ->
     for name, report in reports.items():
         data = json.loads(report.read_text())
         results[name] = {"summary": data["summary"], "config": data["config"]}
+    for name, folder in (evaluations or {}).items():
+        results[name] = evaluation_record(folder)
     manifest = {"total_bytes": total, "models": entries, "results": results}
     (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
