@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="svvla-edge", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--sim", choices=["mujoco"], default="mujoco", help="environment backend")
-    p.add_argument("--suite", default="pick_place", choices=sorted(SUITES), help="task suite")
+    p.add_argument("--suite", default="spatial", choices=sorted(SUITES), help="task suite")
     p.add_argument("--task", default=None, help="one task of the suite (default: each episode draws one)")
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i")

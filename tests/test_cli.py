@@ -14,6 +14,7 @@ from svvla.client import PlannerClient
 from svvla.client.local_planner import free_tcp_port
 from svvla.protocol import keys
 from svvla.protocol.session import SessionConfig
+from svvla.server.defaults import default_planner_checkpoint
 
 from .conftest import start_server
 
@@ -46,7 +47,10 @@ def test_embedded_default_starts_a_local_planner_and_reports(tmp_path: Path) -> 
     assert run.returncode == 0, run.stderr
     out = run.stdout
     assert "started a local planner on tcp/127.0.0.1:" in out
-    assert "UNTRAINED" in out  # no shipped checkpoint in this tree: it must say so
+    if default_planner_checkpoint() is None:
+        assert "UNTRAINED" in out  # no shipped checkpoint in this tree: it must say so
+    else:  # the shipped models: named, and nothing claims to be untrained
+        assert str(default_planner_checkpoint()) in out and "UNTRAINED" not in out and "untrained" not in out
     data = json.loads(report.read_text())
     assert set(data) == {"config", "episodes", "summary"}
     assert data["config"]["policy"] == "sv" and data["config"]["tau"] == 0.2
@@ -54,7 +58,7 @@ def test_embedded_default_starts_a_local_planner_and_reports(tmp_path: Path) -> 
     assert [e["seed"] for e in episodes] == [7, 8]
     for e in episodes:
         assert EPISODE_KEYS <= set(e)
-        assert e["steps"] == 25 and e["suite"] == "pick_place" and e["task"].endswith("_plate")
+        assert e["steps"] <= 25 and e["suite"] == "spatial" and e["task"] in ("left", "right", "near", "far")
         # every step but planning ones is verified; planning happens at start and after each replan/exhaustion
         assert e["verifier_calls"] + e["planner_calls"] == e["steps"]
         assert e["planner_ms"] > 0 and e["verifier_ms"] > 0
