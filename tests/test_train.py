@@ -229,6 +229,7 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
     assert main["commands"] == ["svvla eval --suites goal --methods base-k8 --episodes 4"]
     record = manifest["models"]["planner"]["training"]
     assert record["seed"] == 0 and record["data_sha256"] == content_hash([data]) and "history" not in record
+    assert manifest["models"]["planner"]["data_bytes"] == (data / "demo.hdf5").stat().st_size
     assert manifest["models"]["verifier"]["training"]["planner_sha256"]
     assert verify(root)["total_bytes"] == manifest["total_bytes"]
 

@@ -71,6 +71,11 @@ def pack(
             shutil.copytree(source, target)
         files = {p.name: {"sha256": _sha256(p), "bytes": p.stat().st_size} for p in sorted(target.iterdir())}
         entries[name] = {"path": name, "files": files, "training": _record(target, meta_file)}
+        data = [
+            Path(d) / "demo.hdf5" if Path(d).is_dir() else Path(d) for d in entries[name]["training"].get("data", [])
+        ]
+        if data and all(d.is_file() for d in data):  # the data is not shipped: say how big it was
+            entries[name]["data_bytes"] = sum(d.stat().st_size for d in data)
     total = sum(f["bytes"] for e in entries.values() for f in e["files"].values())
     if total > SIZE_LIMIT:
         limit = SIZE_LIMIT / 2**20
