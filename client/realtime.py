@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from svvla.client.deviation import deviation
 from svvla.client.errors import PlannerCancelled, PlannerException
 from svvla.client.runtime import EdgeRuntime, EpisodeStats
 
@@ -69,15 +68,7 @@ class RealtimeRuntime(EdgeRuntime):
 
     def run_episode(self, seed: int, on_frame: Callable[[Mapping[str, Any]], None] | None = None) -> EpisodeStats:
         cfg, rt = self.config, self.realtime
-        self.events = []
-        self._t0 = time.perf_counter()
-        obs, info = self.env.reset(seed=seed)
-        stats = EpisodeStats(
-            seed=seed,
-            task=str(info.get("task", "")),
-            instruction=str(obs.get("instruction", "")),
-            suite=str(info.get("suite", "")),
-        )
+        obs, stats = self.start_episode(seed)
         limit = cfg.horizon if cfg.policy == "open-loop" else cfg.chunk
         chunk: np.ndarray | None = None
         context: np.ndarray | None = None
@@ -108,18 +99,15 @@ class RealtimeRuntime(EdgeRuntime):
                         self.emit("planner_fault", t, error=type(exc).__name__, message=str(exc))
                     else:
                         consecutive_faults = 0
-                        stats.planner_calls += 1
-                        st = plan.server_timing
-                        stats.planner_ms += st.inference_ms + st.queue_ms
-                        stats.transport_ms += plan.transport_ms
                         waited = time.perf_counter() - done.sent
                         latency = waited if latency is None else 0.7 * latency + 0.3 * waited
                         offset = moves - done.moves_at_ask  # actions the robot has executed since its observation
                         if offset >= limit:
+                            self.count_plan(plan, t, stats, used=False)  # paid for, though too late to use
                             self.emit("chunk_stale", t, request_id=plan.request_id, skipped=offset)
                         else:
+                            self.count_plan(plan, t, stats)
                             chunk, context, idx, first = plan.actions[: cfg.chunk], plan.context, offset, offset
-                            stats.chunk_steps.append(t)
                             self.emit(
                                 "chunk_received",
                                 t,
@@ -138,23 +126,12 @@ class RealtimeRuntime(EdgeRuntime):
                 if chunk is not None and idx >= limit:
                     chunk, reason = None, "exhausted"
                 if chunk is not None and cfg.policy == "sv" and idx > first and idx % cfg.verify_every == 0:
-                    assert self.verifier is not None and context is not None
-                    v0 = time.perf_counter()
-                    ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
-                    stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
-                    stats.verifier_calls += 1
-                    e_t = deviation(ref, chunk[idx], self._low, self._high)
-                    stats.deviations.append(e_t)
-                    stats.verify_steps.append(t)
-                    if e_t > cfg.tau:
-                        stats.replans += 1
-                        self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=cfg.tau)
+                    assert context is not None
+                    if not self.verify(obs, chunk[idx], context, idx, t, stats):
                         chunk, reason = None, "deviation"
                         if pending is not None:  # asked from an older observation than this one
                             self.planner.cancel(pending.future)
                             pending = None
-                    else:
-                        self.emit("step_accepted", t, index=idx, deviation=e_t)
                 # 3. ask: nothing to execute, or (prefetch) the chunk ends within the lead
                 if pending is None:
                     if chunk is None:
@@ -179,9 +156,7 @@ class RealtimeRuntime(EdgeRuntime):
                 last_action = np.asarray(action, np.float32)
                 obs, _, terminated, truncated, info = self.env.step(action)
                 t += 1
-                if "perturbation" in info:
-                    stats.perturbations.append(info["perturbation"])
-                    self.emit("perturbation", t, perturbation=info["perturbation"])
+                self.note_perturbation(info, t, stats)
                 if terminated or truncated:
                     stats.success = bool(info.get("success", terminated))
                     break

@@ -23,7 +23,7 @@ from typing import Any, Literal
 import numpy as np
 from svvla.client.deviation import deviation
 from svvla.client.errors import PlannerException
-from svvla.client.plan_source import PlanSource
+from svvla.client.plan_source import PlanSource, ReceivedPlan
 from svvla.client.verifier import Verifier
 from svvla.protocol import ServerInfo
 
@@ -131,15 +131,7 @@ class EdgeRuntime:
 
     def run_episode(self, seed: int, on_frame: Callable[[Mapping[str, Any]], None] | None = None) -> EpisodeStats:
         cfg = self.config
-        self.events = []
-        self._t0 = time.perf_counter()
-        obs, info = self.env.reset(seed=seed)
-        stats = EpisodeStats(
-            seed=seed,
-            task=str(info.get("task", "")),
-            instruction=str(obs.get("instruction", "")),
-            suite=str(info.get("suite", "")),
-        )
+        obs, stats = self.start_episode(seed)
         chunk: np.ndarray | None = None
         context: np.ndarray | None = None
         idx = 0
@@ -167,20 +159,9 @@ class EdgeRuntime:
                     np.float32
                 )
             elif cfg.policy == "sv" and idx % cfg.verify_every == 0:
-                assert self.verifier is not None and context is not None
-                v0 = time.perf_counter()
-                ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
-                stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
-                stats.verifier_calls += 1
-                e_t = deviation(ref, chunk[idx], self._low, self._high)
-                stats.deviations.append(e_t)
-                stats.verify_steps.append(t)
-                if e_t > cfg.tau:
-                    stats.replans += 1
-                    self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=cfg.tau)
+                assert context is not None
+                if not self.verify(obs, chunk[idx], context, idx, t, stats):
                     need_plan = "deviation"
-                else:
-                    self.emit("step_accepted", t, index=idx, deviation=e_t)
 
             if need_plan is not None:
                 chunk, context, idx = None, None, 0
@@ -192,12 +173,8 @@ class EdgeRuntime:
                     self.emit("planner_fault", t, error=type(exc).__name__, message=str(exc))
                 else:
                     consecutive_faults = 0
-                    stats.planner_calls += 1
-                    st = plan.server_timing
-                    stats.planner_ms += st.inference_ms + st.queue_ms
-                    stats.transport_ms += plan.transport_ms
+                    self.count_plan(plan, t, stats)
                     chunk, context = plan.actions[: cfg.chunk], plan.context
-                    stats.chunk_steps.append(t)
                     self.emit(
                         "chunk_received",
                         t,
@@ -221,9 +198,7 @@ class EdgeRuntime:
             last_action = np.asarray(action, np.float32)
             obs, _, terminated, truncated, info = self.env.step(action)
             t += 1
-            if "perturbation" in info:
-                stats.perturbations.append(info["perturbation"])
-                self.emit("perturbation", t, perturbation=info["perturbation"])
+            self.note_perturbation(info, t, stats)
             if terminated or truncated:
                 stats.success = bool(info.get("success", terminated))
                 break
@@ -231,6 +206,52 @@ class EdgeRuntime:
         stats.wall_s = time.perf_counter() - start
         self.emit("episode_end", t, success=stats.success, aborted=stats.aborted)
         return stats
+
+    # ---- pieces the real-time runtime shares ---------------------------------------------------
+
+    def verify(self, obs: Mapping[str, Any], planned: np.ndarray, context: np.ndarray, idx: int, t: int,
+               stats: EpisodeStats) -> bool:  # fmt: skip
+        """Algorithm 1's check of the planned action at step t: True to execute it, False to replan."""
+        assert self.verifier is not None
+        v0 = time.perf_counter()
+        ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
+        stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
+        stats.verifier_calls += 1
+        e_t = deviation(ref, planned, self._low, self._high)
+        stats.deviations.append(e_t)
+        stats.verify_steps.append(t)
+        if e_t > self.config.tau:
+            stats.replans += 1
+            self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=self.config.tau)
+            return False
+        self.emit("step_accepted", t, index=idx, deviation=e_t)
+        return True
+
+    def count_plan(self, plan: ReceivedPlan, t: int, stats: EpisodeStats, used: bool = True) -> None:
+        """A chunk that arrived at step t: its call and its time (and, `used`, that it starts there)."""
+        stats.planner_calls += 1
+        stats.planner_ms += plan.server_timing.inference_ms + plan.server_timing.queue_ms
+        stats.transport_ms += plan.transport_ms
+        if used:
+            stats.chunk_steps.append(t)
+
+    def start_episode(self, seed: int) -> tuple[Any, EpisodeStats]:
+        """Reset the environment and the event log; the first observation and empty stats."""
+        self.events = []
+        self._t0 = time.perf_counter()
+        obs, info = self.env.reset(seed=seed)
+        stats = EpisodeStats(
+            seed=seed,
+            task=str(info.get("task", "")),
+            instruction=str(obs.get("instruction", "")),
+            suite=str(info.get("suite", "")),
+        )
+        return obs, stats
+
+    def note_perturbation(self, info: Mapping[str, Any], t: int, stats: EpisodeStats) -> None:
+        if "perturbation" in info:
+            stats.perturbations.append(info["perturbation"])
+            self.emit("perturbation", t, perturbation=info["perturbation"])
 
 
 def summarize(episodes: list[EpisodeStats]) -> dict[str, Any]:
