@@ -48,6 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--execute-horizon", type=int, default=None, help="open-loop: actions executed per chunk")
     p.add_argument("--verify-every", type=int, default=1, help="sv: check every N-th action of a chunk (default 1)")
     p.add_argument(
+        "--planner",
+        type=Path,
+        default=None,
+        help="start a local planner serving this checkpoint folder (instead of connecting to one)",
+    )
+    p.add_argument(
         "--verifier",
         type=Path,
         default=None,
@@ -89,17 +95,18 @@ def _connect(args: argparse.Namespace) -> tuple[PlannerClient, LocalPlanner | No
             client.close()
             raise SystemExit(f"svvla-edge: {exc} at {', '.join(args.connect) or args.config}") from None
         return client, None
-    probe = PlannerClient(connect=[DEFAULT_ENDPOINT], server_id=args.server_id, timeout=args.plan_timeout)
-    try:
-        sid = probe.wait_for_server(timeout=1.5)
-        print(f"using planner {sid!r} found at {DEFAULT_ENDPOINT}", flush=True)
-        return probe, None
-    except PlannerUnavailable:
-        probe.close()
-    local = LocalPlanner().start()
+    if args.planner is None:
+        probe = PlannerClient(connect=[DEFAULT_ENDPOINT], server_id=args.server_id, timeout=args.plan_timeout)
+        try:
+            sid = probe.wait_for_server(timeout=1.5)
+            print(f"using planner {sid!r} found at {DEFAULT_ENDPOINT}", flush=True)
+            return probe, None
+        except PlannerUnavailable:
+            probe.close()
+    local = LocalPlanner(["--checkpoint", str(args.planner)] if args.planner else []).start()
+    why = f"serving {args.planner}" if args.planner else f"no planner reachable at {DEFAULT_ENDPOINT}"
     print(
-        f"no planner reachable at {DEFAULT_ENDPOINT}: started a local planner on {local.endpoint} "
-        f"(pid {local.process.pid if local.process else '?'})",
+        f"{why}: started a local planner on {local.endpoint} (pid {local.process.pid if local.process else '?'})",
         flush=True,
     )
     client = PlannerClient(connect=[local.endpoint], server_id=local.server_id, timeout=args.plan_timeout)
@@ -201,6 +208,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--realtime runs policies sv and open-loop")
         if args.prefetch and not args.realtime:
             raise ValueError("--prefetch needs --realtime")
+        if args.planner is not None and (args.connect or args.config):
+            raise ValueError("--planner starts a local planner; it does not go with --connect/--config")
+        if args.planner is not None and not (args.planner / "config.json").is_file():
+            raise ValueError(f"--planner {args.planner}: not an exported planner (no config.json)")
     except ValueError as exc:
         print(f"svvla-edge: {exc}", file=sys.stderr)
         return 2

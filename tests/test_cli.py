@@ -158,3 +158,11 @@ def test_server_refuses_a_listen_endpoint_in_use(endpoint: str) -> None:
     finally:
         first.kill()
         first.wait()
+
+
+def test_planner_flag_refuses_a_folder_without_an_exported_planner_and_a_remote_planner(tmp_path: Path) -> None:
+    run = edge("--planner", str(tmp_path), timeout=60)
+    assert run.returncode == 2 and "not an exported planner" in run.stderr
+    (tmp_path / "config.json").write_text("{}")
+    run = edge("--planner", str(tmp_path), "--connect", "tcp/127.0.0.1:1", timeout=60)
+    assert run.returncode == 2 and "does not go with --connect" in run.stderr
