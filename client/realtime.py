@@ -146,19 +146,16 @@ class RealtimeRuntime(EdgeRuntime):
                         self.emit("plan_requested", t, reason=ask)
                 # 4. act (or stall) and wait for the next tick
                 if chunk is None:
-                    action = np.zeros_like(last_action)
-                    action[cfg.gripper_index] = last_action[cfg.gripper_index]
+                    action = self.hold_action(last_action)
                     stats.hold_steps += 1
                 else:
                     action = chunk[idx]
                     idx += 1
                     moves += 1
                 last_action = np.asarray(action, np.float32)
-                obs, _, terminated, truncated, info = self.env.step(action)
+                obs, ended = self.step_env(action, t, stats)
                 t += 1
-                self.note_perturbation(info, t, stats)
-                if terminated or truncated:
-                    stats.success = bool(info.get("success", terminated))
+                if ended:
                     break
                 delay = start + t * period - time.perf_counter()
                 if delay > 0:
@@ -166,7 +163,4 @@ class RealtimeRuntime(EdgeRuntime):
         finally:
             if pending is not None:
                 self.planner.cancel(pending.future)
-        stats.steps = t
-        stats.wall_s = time.perf_counter() - start
-        self.emit("episode_end", t, success=stats.success, aborted=stats.aborted, stall_steps=stats.hold_steps)
-        return stats
+        return self.finish_episode(stats, t, start, stall_steps=stats.hold_steps)

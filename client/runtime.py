@@ -188,24 +188,18 @@ class EdgeRuntime:
                 if consecutive_faults >= cfg.max_consecutive_faults:
                     stats.aborted = f"{consecutive_faults} planner faults in a row"
                     break
-                action = np.zeros_like(last_action)
-                action[cfg.gripper_index] = last_action[cfg.gripper_index]
+                action = self.hold_action(last_action)
                 stats.hold_steps += 1
                 self.emit("hold", t)
             else:
                 action = chunk[idx] if override is None else override
                 idx += 1
             last_action = np.asarray(action, np.float32)
-            obs, _, terminated, truncated, info = self.env.step(action)
+            obs, ended = self.step_env(action, t, stats)
             t += 1
-            self.note_perturbation(info, t, stats)
-            if terminated or truncated:
-                stats.success = bool(info.get("success", terminated))
+            if ended:
                 break
-        stats.steps = t
-        stats.wall_s = time.perf_counter() - start
-        self.emit("episode_end", t, success=stats.success, aborted=stats.aborted)
-        return stats
+        return self.finish_episode(stats, t, start)
 
     # ---- pieces the real-time runtime shares ---------------------------------------------------
 
@@ -248,10 +242,29 @@ class EdgeRuntime:
         )
         return obs, stats
 
-    def note_perturbation(self, info: Mapping[str, Any], t: int, stats: EpisodeStats) -> None:
+    def hold_action(self, last_action: np.ndarray) -> np.ndarray:
+        """Hold still: no motion, the gripper as it was."""
+        action = np.zeros_like(last_action)
+        action[self.config.gripper_index] = last_action[self.config.gripper_index]
+        return action
+
+    def finish_episode(self, stats: EpisodeStats, t: int, start: float, **fields: Any) -> EpisodeStats:
+        stats.steps = t
+        stats.wall_s = time.perf_counter() - start
+        self.emit("episode_end", t, success=stats.success, aborted=stats.aborted, **fields)
+        return stats
+
+    def step_env(self, action: np.ndarray, t: int, stats: EpisodeStats) -> tuple[Any, bool]:
+        """Execute the action of step t; the next observation and whether the episode ended (success
+        recorded), logging what a dynamic scene did meanwhile."""
+        obs, _, terminated, truncated, info = self.env.step(action)
         if "perturbation" in info:
             stats.perturbations.append(info["perturbation"])
-            self.emit("perturbation", t, perturbation=info["perturbation"])
+            self.emit("perturbation", t + 1, perturbation=info["perturbation"])
+        if terminated or truncated:
+            stats.success = bool(info.get("success", terminated))
+            return obs, True
+        return obs, False
 
 
 def summarize(episodes: list[EpisodeStats]) -> dict[str, Any]:
