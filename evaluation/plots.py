@@ -13,7 +13,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from svvla.evaluation.methods import METHODS
-from svvla.evaluation.tables import PAPER_COST, summarize
+from svvla.evaluation.tables import PAPER_COST, scene_of, summarize
 
 TAU_SWEEP = ("sv-tau0.1", "sv", "sv-tau0.4")
 
@@ -92,7 +92,7 @@ def timeline(row: dict[str, Any], path: Path, tau: float | None = None) -> Path:
     ax.set_xlabel("step")
     ax.set_ylabel("deviation $\\mathcal{E}_t$")
     outcome = "success" if row["success"] else "failure"
-    scene = row.get("scene", "static")
+    scene = scene_of(row)
     ax.set_title(f"{scene} · {row['method']} · {row['suite']} · seed {row['seed']} · {outcome} in {row['steps']} steps")
     ax.legend(fontsize=7, loc="upper right", ncol=3)
     fig.tight_layout()

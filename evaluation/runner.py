@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from svvla.evaluation.methods import METHODS, Method, resolve
-from svvla.evaluation.tables import load_results, markdown
+from svvla.evaluation.tables import by_scene, load_results, markdown, scene_of
 
 HELD_OUT_SEED = 10_000  # demonstrations are recorded from seed 0 up; evaluation starts far above
 
@@ -32,6 +32,7 @@ class EvalConfig:
     plan_timeout: float = 10.0
     max_steps: int | None = None
     video: bool = True  # rerun one episode with frames: its timeline PNG and video
+    command: str | None = None  # appended to `out/commands.txt` (what produced the results, for the manifest)
     dynamic: bool = False  # one seeded perturbation per episode (svvla.sim.dynamic)
     realtime: bool = False  # the simulator steps at 20 Hz of wall time while the planner computes
     planner_latency_ms: float = 0.0  # the server takes at least this long per pass (paper: 1373)
@@ -76,7 +77,7 @@ class _Bench:
         extra = ["--checkpoint", str(cfg.planner)] if cfg.planner else []
         if cfg.planner_latency_ms > 0:
             extra += ["--min-latency-ms", str(cfg.planner_latency_ms)]
-        self.server = LocalPlanner(extra).__enter__()
+        self.server = LocalPlanner(extra).start()
         try:
             self.client = PlannerClient(
                 connect=[self.server.endpoint], server_id=self.server.server_id, timeout=cfg.plan_timeout
@@ -84,7 +85,7 @@ class _Bench:
             self.client.wait_for_server(timeout=120.0)
             self.info = self.client.info()
         except BaseException:
-            self.server.__exit__(None, None, None)
+            self.server.stop()
             raise
         trained = "trained " + str(self.info.checkpoint) if self.info.trained else "UNTRAINED"
         progress(f"planner {self.info.server_id}: {trained}")
@@ -122,7 +123,7 @@ class _Bench:
         try:
             self.client.close()
         finally:
-            self.server.__exit__(None, None, None)
+            self.server.stop()
 
 
 def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
@@ -130,9 +131,12 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
     episode's timeline and video; returns the tables path."""
     methods: list[Method] = resolve(cfg.methods, realtime=cfg.realtime)
     cfg.out.mkdir(parents=True, exist_ok=True)
+    if cfg.command:
+        with open(cfg.out / "commands.txt", "a") as f:
+            f.write(cfg.command + "\n")
     results_path = cfg.out / "results.jsonl"
     rows = load_results(results_path)
-    done = {(r.get("scene", "static"), r["suite"], r["method"], r["seed"]) for r in rows}
+    done = {(scene_of(r), r["suite"], r["method"], r["seed"]) for r in rows}
     seeds = range(cfg.first_seed, cfg.first_seed + cfg.episodes)
     todo = [
         (s, m, seed) for s in cfg.suites for m in methods for seed in seeds if (cfg.scene, s, m.name, seed) not in done
@@ -181,8 +185,7 @@ def write_plots(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     from svvla.evaluation.plots import success_vs_speedup, tau_sweep
 
     paths = []
-    for scene in dict.fromkeys(r.get("scene", "static") for r in rows):
-        part = [r for r in rows if r.get("scene", "static") == scene]
+    for scene, part in by_scene(rows).items():
         paths.append(success_vs_speedup(part, out / f"success_vs_speedup-{scene}.png", f"{scene} scenes"))
         sweep = tau_sweep(part, out / f"tau_sweep-{scene}.png", f"τ sweep, {scene} scenes")
         if sweep is not None:
@@ -197,7 +200,7 @@ def _episode_figure(bench: _Bench, rows: list[dict[str, Any]], methods: list[Met
 
     cfg = bench.cfg
     names = {m.name for m in methods}
-    mine = [r for r in rows if r.get("scene", "static") == cfg.scene and r["method"] in names]
+    mine = [r for r in by_scene(rows).get(cfg.scene, []) if r["method"] in names]
     if not mine:
         return []
     verified = [r for r in mine if METHODS[r["method"]].policy == "sv"]

@@ -71,8 +71,17 @@ def _fmt(x: float | None, spec: str = ".2f") -> str:
     return "—" if x is None else format(x, spec)
 
 
-def _scene(row: dict[str, Any]) -> str:
+def scene_of(row: dict[str, Any]) -> str:
+    """The scene label a results row belongs to (rows from before scenes existed are static)."""
     return row.get("scene", "static")
+
+
+def by_scene(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Rows grouped by scene label, in order of first appearance."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(scene_of(r), []).append(r)
+    return groups
 
 
 def markdown(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST) -> str:
@@ -84,8 +93,8 @@ def markdown(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST)
         f"{cost[1]} s per verifier call (paper Table 2), relative to base-k8 on the same suite; measured: this "
         "machine's planner + transport + verifier time.",
     ]
-    for scene in dict.fromkeys(_scene(r) for r in rows):
-        lines += _tables([r for r in rows if _scene(r) == scene], cost, scene)
+    for scene, part in by_scene(rows).items():
+        lines += _tables(part, cost, scene)
     return "\n".join(lines) + "\n"
 
 

@@ -47,12 +47,11 @@ class Perturber:
 
     def __init__(self, perturbation: Perturbation) -> None:
         self.p = perturbation
-        self.done = False
-        self.event: dict[str, Any] | None = None  # what happened, once it has
+        self.event: dict[str, Any] | None = None  # what happened (or why it was skipped), once it has
 
     def after_step(self, env: TabletopEnv) -> dict[str, Any] | None:
         """Called after each physics step; returns the event when the perturbation happened now."""
-        if self.done or env.steps < self.p.step:
+        if self.event is not None or env.steps < self.p.step:
             return None
         ep = env.episode
         assert ep is not None
@@ -60,7 +59,6 @@ class Perturber:
         held = env.grasped(ep.object_name)
         if self.p.kind == "displace":
             if held:  # too late: the robot already has it
-                self.done = True
                 self.event = {"kind": "displace", "step": env.steps, "skipped": "object already held"}
                 return self.event
             name = ep.object_name
@@ -72,7 +70,6 @@ class Perturber:
             if not obj[2] > LIFTED:
                 return None
             name = ep.target_name
-        self.done = True
         moved = _move(env, name, self.p.distance, self.p.angle)
         event: dict[str, Any] = {"kind": self.p.kind, "step": env.steps, "object": name}
         if moved is None:

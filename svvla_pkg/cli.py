@@ -59,6 +59,7 @@ def _eval(args: argparse.Namespace) -> int:
             },
             max_steps=args.max_steps,
             dynamic=args.dynamic,
+            command=" ".join(["svvla", *args.argv]),
             realtime=args.realtime,
             video=not args.no_video,
             planner_latency_ms=args.planner_latency_ms,
@@ -68,9 +69,6 @@ def _eval(args: argparse.Namespace) -> int:
         unknown = [s for s in cfg.suites if s not in SUITES]
         if unknown or cfg.episodes < 1:
             raise ValueError(f"unknown suites {unknown}" if unknown else "--episodes must be >= 1")
-        cfg.out.mkdir(parents=True, exist_ok=True)
-        with open(cfg.out / "commands.txt", "a") as f:  # what produced the results, for the manifest
-            f.write(" ".join(["svvla", *args.argv]) + "\n")
         tables = run_eval(cfg, progress=lambda line: print(line, flush=True))
     except ValueError as exc:
         print(f"svvla eval: {exc}", file=sys.stderr)

@@ -89,6 +89,7 @@ def test_realtime_eval_counts_stalls_that_prefetch_removes(tmp_path: Path) -> No
         realtime=True,
         planner_latency_ms=150.0,
         video=False,
+        command="svvla eval (realtime test)",
     )
     text = run_eval(cfg, progress=lambda _: None).read_text()
     rows = {r["method"]: r for r in load_results(tmp_path / "results.jsonl")}
@@ -98,3 +99,4 @@ def test_realtime_eval_counts_stalls_that_prefetch_removes(tmp_path: Path) -> No
     assert base["hold_steps"] >= 2 * base["planner_calls"]  # >= 2 of every ~3 ticks of a pass are stalls
     assert pre["hold_steps"] < base["hold_steps"] / 2
     assert "## Static scenes, real time at 20 Hz (planner ≥ 150ms per pass)" in text
+    assert (tmp_path / "commands.txt").read_text() == "svvla eval (realtime test)\n"

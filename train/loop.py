@@ -69,6 +69,23 @@ def _save_atomic(obj: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def training_record(
+    cfg: LoopConfig, command: str, step: int, history: list[dict[str, Any]], **fields: Any
+) -> dict[str, Any]:
+    """What an exported checkpoint says about the run that made it (both trainers' common part)."""
+    return {
+        "command": command,
+        "seed": cfg.seed,
+        "steps": cfg.steps,
+        "completed_steps": step,
+        "batch_size": cfg.batch_size,
+        "lr": cfg.lr,
+        **fields,
+        "final_train_l1": history[-1]["train_l1"] if history else None,
+        "history": history,
+    }
+
+
 def export_atomic(target: Path, write: Callable[[Path], None]) -> None:
     """Write a checkpoint folder with `write(folder)` so that `target` is always whole: either the
     previous export or the new one, never a mix (a reader may load it while training goes on)."""

@@ -25,7 +25,7 @@ from svvla.train.data import (
     normalize,
     split_by_demo,
 )
-from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop
+from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop, training_record
 
 
 class PlannerTrainConfig(LoopConfig):
@@ -128,24 +128,19 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
 
     def export(history: list[dict], step: int) -> None:
         vals = [h["val_l1"] for h in history if "val_l1" in h]
-        extra = {
-            "training": {
-                "command": command,
-                "seed": cfg.seed,
-                "steps": cfg.steps,
-                "completed_steps": step,
-                "batch_size": cfg.batch_size,
-                "lr": cfg.lr,
-                "data": [str(p) for p in cfg.data],
-                "data_sha256": data_sha256,
-                "demonstrations": len(demos),
-                "train_demonstrations": len(train),
-                "val_demonstrations": len(val),
-                "final_train_l1": history[-1]["train_l1"] if history else None,
-                "final_val_l1": vals[-1] if vals else None,
-                "history": history,
-            }
-        }
+        record = training_record(
+            cfg,
+            command,
+            step,
+            history,
+            data=[str(p) for p in cfg.data],
+            data_sha256=data_sha256,
+            demonstrations=len(demos),
+            train_demonstrations=len(train),
+            val_demonstrations=len(val),
+            final_val_l1=vals[-1] if vals else None,
+        )
+        extra = {"training": record}
         export_atomic(target, lambda folder: OFTPlanner(model, norm, trained=True).save(folder, extra=extra))
 
     data_sha256 = content_hash(cfg.data)

@@ -37,14 +37,14 @@ def _record(folder: Path, meta_file: str) -> dict[str, Any]:
 def evaluation_record(folder: Path) -> dict[str, Any]:
     """What an `svvla eval` folder measured: per scene, suite and method the episodes, success with
     its 95% interval and the calls per episode, with the commands that ran them."""
-    from svvla.evaluation.tables import load_results, summarize
+    from svvla.evaluation.tables import by_scene, load_results, summarize
 
     rows = load_results(folder / "results.jsonl")
     if not rows:
         raise ValueError(f"{folder} holds no evaluation results (results.jsonl)")
     out: dict[str, Any] = {}
-    for scene in dict.fromkeys(r.get("scene", "static") for r in rows):
-        for (suite, method), st in summarize([r for r in rows if r.get("scene", "static") == scene]).items():
+    for scene, part in by_scene(rows).items():
+        for (suite, method), st in summarize(part).items():
             out.setdefault(scene, {}).setdefault(method, {})[suite] = {
                 "episodes": st["n"],
                 "success": round(st["success"], 4),

@@ -22,7 +22,7 @@ from svvla.client.verifier import VIT_TINY, TorchVerifier, VerifierConfig, Verif
 from svvla.protocol import Observation
 from svvla.server.oft import OFTPlanner
 from svvla.train.data import Demo, SampleSet, content_hash, load_demos, normalize, split_by_demo
-from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop
+from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop, training_record
 
 T_BUCKETS = ((1, 8), (8, 16), (16, 32), (32, 64))
 
@@ -158,25 +158,20 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
 
     def export(history: list[dict], step: int) -> dict | None:
         last_eval = next((h for h in reversed(history) if "val_l1" in h), None)
-        extra = {
-            "training": {
-                "command": command,
-                "seed": cfg.seed,
-                "steps": cfg.steps,
-                "completed_steps": step,
-                "batch_size": cfg.batch_size,
-                "lr": cfg.lr,
-                "planner": str(cfg.planner),
-                "planner_sha256": planner_sha256,
-                "data": [str(p) for p in cfg.data],
-                "data_sha256": data_sha256,
-                "train_demonstrations": len(train),
-                "val_demonstrations": len(val),
-                "final_train_l1": history[-1]["train_l1"] if history else None,
-                "final_eval": last_eval,
-                "history": history,
-            }
-        }
+        record = training_record(
+            cfg,
+            command,
+            step,
+            history,
+            planner=str(cfg.planner),
+            planner_sha256=planner_sha256,
+            data=[str(p) for p in cfg.data],
+            data_sha256=data_sha256,
+            train_demonstrations=len(train),
+            val_demonstrations=len(val),
+            final_eval=last_eval,
+        )
+        extra = {"training": record}
         export_atomic(target, lambda folder: TorchVerifier(model, trained=True).save(folder, extra=extra))
         return last_eval
 
