@@ -50,6 +50,9 @@ class OFTConfig(BaseModel):
     chunk_size: int = Field(default=64, ge=1)
     num_queries: int = Field(default=16, ge=1)
     context_mode: str = Field(default="pooled", pattern="^(pooled|tokens)$")
+    # auxiliary head regressing privileged state from the action queries (training only; 0: none):
+    # the instructed object's and target's offsets from the gripper (`svvla.train.privileged`)
+    aux_dim: int = Field(default=6, ge=0)
     dropout: float = 0.0
 
     @model_validator(mode="after")
@@ -169,13 +172,16 @@ class OFTModel(nn.Module):
         self.norm = nn.LayerNorm(w)
         per_query = cfg.chunk_size // cfg.num_queries
         self.head = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, per_query * cfg.action_dim))
+        self.aux_head = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, cfg.aux_dim)) if cfg.aux_dim else None
 
     def forward(
         self,
         images: dict[str, torch.Tensor],
         words: torch.Tensor,
         proprio: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        with_aux: bool = False,
+    ) -> tuple[torch.Tensor, ...]:
+        """(actions (B, K, A), F0), and the auxiliary prediction (B, aux_dim) with `with_aux`."""
         cfg = self.cfg
         batch = proprio.shape[0]
         word_tokens = self.word_embed(words)
@@ -200,6 +206,10 @@ class OFTModel(nn.Module):
         if cfg.context_mode == "pooled":
             keep = (~pad).unsqueeze(-1).to(context.dtype)
             context = (context * keep).sum(1) / keep.sum(1)
+        if with_aux:
+            if self.aux_head is None:
+                raise ValueError("this model has no auxiliary head (aux_dim = 0)")
+            return actions, context, self.aux_head(q.mean(1))
         return actions, context
 
 

@@ -253,3 +253,46 @@ def test_the_shipped_checkpoints_load_and_match_their_manifest() -> None:
     assert manifest["total_bytes"] <= SIZE_LIMIT
     for model in manifest["models"].values():
         assert model["training"]["command"] and len(model["training"]["data_sha256"]) == 64
+
+
+@pytest.mark.parametrize("suite", ["spatial", "goal"])
+def test_auxiliary_offsets_replayed_from_states_match_the_live_episode(suite: str) -> None:
+    """The auxiliary targets come from replaying recorded states; they must be what the simulator
+    showed while the expert ran, including after the object was picked up and moved."""
+    from svvla.sim.env import TabletopEnv
+    from svvla.sim.expert import ExpertConfig, ScriptedExpert
+    from svvla.train.privileged import OFFSET_SCALE, goal_offsets
+
+    env = TabletopEnv(suite, render_images=False)
+    env.reset(seed=7)
+    ep = env.episode
+    assert ep is not None
+    expert = ScriptedExpert(env, ExpertConfig(noise=0.05), np.random.default_rng(1))
+    states, live = [], []
+    for _ in range(120):
+        states.append(np.concatenate([env.data.qpos, env.data.qvel]))
+        live.append(np.concatenate([env.body_pos(ep.object_name), env.body_pos(ep.target_name)]) - np.tile(env.eef_pos, 2))
+        *_, terminated, truncated, _ = env.step(expert.perturb(expert.act()))
+        if terminated or truncated:
+            break
+    assert terminated, "the expert should finish the episode"
+    offsets = goal_offsets(suite, ep.task, 7, np.stack(states))
+    # within a millimetre: after mj_step the live positions are those of the last substep's start,
+    # the replay computes them from the stored (integrated) state
+    np.testing.assert_allclose(offsets * OFFSET_SCALE, np.stack(live), atol=1e-3)
+    assert np.ptp(offsets[:, :3], axis=0).max() > 1.0  # the object moved relative to the gripper (> 10 cm)
+    with pytest.raises(ValueError, match="replays task"):
+        other = next(t for t in env.suite.tasks if t != ep.task)
+        goal_offsets(suite, other, 7, np.stack(states))
+
+
+def test_chunk_head_weighs_more_and_the_auxiliary_loss_is_optional(data: Path, tmp_path: Path) -> None:
+    from svvla.train.planner import chunk_weights
+
+    w = chunk_weights(64, 8, 3.0)
+    assert w.mean().item() == pytest.approx(1.0) and w[0] / w[8] == pytest.approx(3.0)
+    path = train_planner(config(data, tmp_path, 10, aux_weight=0.0), log=lambda _: None)
+    history = json.loads((path / "config.json").read_text())["training"]["history"]
+    assert "val_aux_l1" not in history[-1] and "val_l1_head" in history[-1]
+    with_aux = train_planner(config(data, tmp_path / "aux", 10), log=lambda _: None)
+    assert "val_aux_l1" in json.loads((with_aux / "config.json").read_text())["training"]["history"][-1]

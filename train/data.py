@@ -19,6 +19,9 @@ class Demo:
     actions: np.ndarray  # (N, 7) float32
     instruction: str
     seed: int
+    suite: str = ""
+    task: str = ""
+    states: np.ndarray | None = None  # (N, nq + nv) MuJoCo states, for privileged targets
 
 
 CAMERA_KEYS = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
@@ -40,6 +43,9 @@ def load_demos(paths: list[Path]) -> list[Demo]:
                         actions=g["actions"][:].astype(np.float32),
                         instruction=str(g.attrs["instruction"]),
                         seed=int(g.attrs["seed"]),
+                        suite=str(g.attrs.get("suite", "")),
+                        task=str(g.attrs.get("task", "")),
+                        states=g["states"][:] if "states" in g else None,
                     )
                 )
     if not demos:

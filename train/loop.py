@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 STATE_FILE = "train_state.pt"
 # Settings a resumed run may change without changing what it computes.
@@ -158,10 +159,13 @@ def run_loop(
     while step < cfg.steps:
         for group in opt.param_groups:
             group["lr"] = lr_at(step, cfg)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            loss = loss_fn(model, sample(rng))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
+        # plain matmul attention: for these short token sequences CPU flash attention's backward
+        # pass is 1.6x slower a whole training step (measured with bf16 autocast, 2 threads)
+        with sdpa_kernel(SDPBackend.MATH):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                loss = loss_fn(model, sample(rng))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         step += 1

@@ -3,6 +3,11 @@
 K-action chunks, L1 regression on actions normalised to [-1, 1] by the training data's q01/q99,
 AdamW with warm-up and cosine decay, bf16 autocast on CPU. Validation loss on held-out whole
 demonstrations; periodic checkpoints written atomically; rerunning the same command resumes.
+
+Two additions to the recipe, both for a small model trained from scratch on short episodes: the
+first `head_steps` actions of a chunk (what BASE-k8 executes, and what every method executes
+first) weigh `head_weight` times more in the loss, and an auxiliary L1 term regresses the
+instructed object's and target's offsets from the gripper (`svvla.train.privileged`).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from svvla.train.data import (
     split_by_demo,
 )
 from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop, training_record
+from svvla.train.privileged import OFFSET_DIM, goal_offsets
 
 
 class PlannerTrainConfig(LoopConfig):
@@ -36,14 +42,24 @@ class PlannerTrainConfig(LoopConfig):
     model: OFTConfig = Field(default_factory=OFTConfig)
     val_fraction: float = Field(default=0.1, ge=0, lt=1)
     threads: int | None = None
-    augment_shift: int = Field(default=0, ge=0)  # random shift of training images by up to this many pixels
+    augment_shift: int = Field(default=4, ge=0)  # random shift of training images by up to this many pixels
+    head_steps: int = Field(default=8, ge=0)  # the first actions of a chunk that weigh more
+    head_weight: float = Field(default=3.0, ge=1.0)
+    aux_weight: float = Field(default=0.5, ge=0.0)  # auxiliary offset loss (needs model.aux_dim and states)
 
 
 class Batches(SampleSet):
     """Random (demo, step) windows turned into model inputs and normalised chunk targets."""
 
-    def __init__(self, demos: list[Demo], cfg: OFTConfig, norm: Normalization, shift: int = 0) -> None:
-        self.demos, self.cfg, self.shift = demos, cfg, shift
+    def __init__(
+        self,
+        demos: list[Demo],
+        cfg: OFTConfig,
+        norm: Normalization,
+        shift: int = 0,
+        offsets: list[np.ndarray] | None = None,
+    ) -> None:
+        self.demos, self.cfg, self.shift, self.offsets = demos, cfg, shift, offsets
         self.rows = np.array([(d, t) for d, demo in enumerate(demos) for t in range(len(demo.actions))])
         self.low, self.high = np.asarray(norm.action_low, np.float32), np.asarray(norm.action_high, np.float32)
         self.pmean, self.pstd = np.asarray(norm.proprio_mean, np.float32), np.asarray(norm.proprio_std, np.float32)
@@ -55,7 +71,8 @@ class Batches(SampleSet):
 
     def make(
         self, rows: np.ndarray, rng: np.random.Generator | None = None
-    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(images, words, proprio, normalised chunk targets, auxiliary offsets or None)."""
         demos = [self.demos[d] for d, _ in rows]
         images = {
             cam: torch.from_numpy(np.stack([demo.images[cam][t] for demo, (_, t) in zip(demos, rows, strict=True)]))
@@ -76,7 +93,10 @@ class Batches(SampleSet):
                 for demo, (_, t) in zip(demos, rows, strict=True)
             ]
         )
-        return images, words, proprio.float(), torch.from_numpy(targets)
+        offsets = (
+            torch.from_numpy(np.stack([self.offsets[d][t] for d, t in rows])) if self.offsets is not None else None
+        )
+        return images, words, proprio.float(), torch.from_numpy(targets), offsets
 
 
 def random_shift(images: torch.Tensor, shift: int, rng: np.random.Generator) -> torch.Tensor:
@@ -88,16 +108,44 @@ def random_shift(images: torch.Tensor, shift: int, rng: np.random.Generator) -> 
     return torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b)])
 
 
-def _l1(model: torch.nn.Module, batch) -> torch.Tensor:
-    images, words, proprio, targets = batch
-    actions, _ = model(images, words, proprio)
-    return (actions.float() - targets).abs().mean()
+def chunk_weights(k: int, head_steps: int, head_weight: float) -> torch.Tensor:
+    """Per-step loss weights over a chunk, mean 1: the first `head_steps` weigh `head_weight` times
+    the rest."""
+    w = torch.ones(k)
+    w[: min(head_steps, k)] = head_weight
+    return w / w.mean()
 
 
-def evaluate(model: torch.nn.Module, batches: Batches) -> float:
-    """Mean L1 over `batches.fixed()` (the caller sets eval mode and autocast)."""
-    losses = [(_l1(model, batches.make(rows)).item(), len(rows)) for rows in batches.fixed(512)]
-    return sum(loss * n for loss, n in losses) / sum(n for _, n in losses)
+def planner_loss(
+    model: torch.nn.Module, batch, weights: torch.Tensor, aux_weight: float, head_steps: int = 8
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Weighted chunk L1 (+ `aux_weight` x offset L1); also the plain terms (the whole chunk's L1,
+    its first `head_steps` actions' L1, the offsets' L1), for logging."""
+    images, words, proprio, targets, offsets = batch
+    use_aux = aux_weight > 0 and offsets is not None
+    out = model(images, words, proprio, with_aux=use_aux)
+    err = (out[0].float() - targets).abs().mean(-1)  # (B, K)
+    terms = {"l1": err.mean(), "l1_head": err[:, : max(head_steps, 1)].mean()}
+    loss = (err * weights).mean()
+    if use_aux:
+        terms["aux_l1"] = (out[2].float() - offsets).abs().mean()
+        loss = loss + aux_weight * terms["aux_l1"]
+    return loss, terms
+
+
+def evaluate(
+    model: torch.nn.Module, batches: Batches, weights: torch.Tensor, aux_weight: float, head_steps: int = 8
+) -> dict[str, float]:
+    """Held-out plain chunk L1 (`val_l1`), L1 of the head of the chunk and of the auxiliary offsets,
+    over `batches.fixed()` (the caller sets eval mode and autocast)."""
+    sums: dict[str, float] = {}
+    total = 0
+    for rows in batches.fixed(512):
+        _, terms = planner_loss(model, batches.make(rows), weights, aux_weight, head_steps)
+        for name, value in terms.items():
+            sums[name] = sums.get(name, 0.0) + value.item() * len(rows)
+        total += len(rows)
+    return {f"val_{name}": value / total for name, value in sums.items()}
 
 
 def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str], None] = print) -> Path:
@@ -115,8 +163,15 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         proprio_mean=tuple(map(float, proprio.mean(0))),
         proprio_std=tuple(map(float, np.maximum(proprio.std(0), 1e-3))),
     )
-    train_b = Batches(train, cfg.model, norm, shift=cfg.augment_shift)
-    val_b = Batches(val, cfg.model, norm) if val else None
+    aux = cfg.aux_weight > 0 and cfg.model.aux_dim > 0
+    if aux:
+        if cfg.model.aux_dim != OFFSET_DIM:
+            raise ValueError(f"the auxiliary loss regresses {OFFSET_DIM} offsets; the model has aux_dim {cfg.model.aux_dim}")
+        log("recovering object and target positions from the recorded states (auxiliary targets)")
+    train_b = Batches(train, cfg.model, norm, shift=cfg.augment_shift, offsets=_offsets(train) if aux else None)
+    val_b = Batches(val, cfg.model, norm, offsets=_offsets(val) if aux else None) if val else None
+    weights = chunk_weights(cfg.model.chunk_size, cfg.head_steps, cfg.head_weight)
+    aux_weight = cfg.aux_weight if aux else 0.0
     torch.manual_seed(cfg.seed)
     model = OFTModel(cfg.model)
     n_params = sum(p.numel() for p in model.parameters())
@@ -150,8 +205,8 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         cfg,
         identity={"trainer": "planner"},
         sample=lambda rng: train_b.sample(rng, cfg.batch_size),
-        loss_fn=_l1,
-        evaluate=(lambda m: {"val_l1": evaluate(m, val_b)}) if val_b is not None else None,
+        loss_fn=lambda m, batch: planner_loss(m, batch, weights, aux_weight, cfg.head_steps)[0],
+        evaluate=(lambda m: evaluate(m, val_b, weights, aux_weight, cfg.head_steps)) if val_b is not None else None,
         log=log,
         on_checkpoint=lambda step, history: export(history, step),
     )
@@ -161,11 +216,34 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     return target
 
 
+def _offsets(demos: list[Demo]) -> list[np.ndarray]:
+    """Auxiliary targets of every demonstration (one replay environment per suite)."""
+    from svvla.sim.env import TabletopEnv
+
+    envs: dict[str, TabletopEnv] = {}
+    out = []
+    for demo in demos:
+        if demo.states is None or not demo.suite:
+            raise ValueError("the auxiliary loss needs recorded states and suite names; pass --aux-weight 0")
+        env = envs.setdefault(demo.suite, TabletopEnv(demo.suite, render_images=False))
+        out.append(goal_offsets(demo.suite, demo.task, demo.seed, demo.states, env))
+    for env in envs.values():
+        env.close()
+    return out
+
+
 def main_args(args, argv: list[str]) -> int:
     """Entry from `svvla train planner`."""
     try:
         model = OFTConfig.model_validate_json(args.model_config.read_text()) if args.model_config else OFTConfig()
-        cfg = PlannerTrainConfig(model=model, augment_shift=args.augment_shift, **run_args(args))
+        cfg = PlannerTrainConfig(
+            model=model,
+            augment_shift=args.augment_shift,
+            head_steps=args.head_steps,
+            head_weight=args.head_weight,
+            aux_weight=args.aux_weight,
+            **run_args(args),
+        )
         train_planner(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
     except (ValueError, OSError) as exc:
         print(f"svvla train planner: {exc}", file=sys.stderr)

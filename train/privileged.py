@@ -1,0 +1,38 @@
+"""Privileged targets for the planner's auxiliary loss: where the instructed object and its target
+are, relative to the gripper, at every recorded step.
+
+Why: an action chunk says *that* the arm should move, a position offset says *where the named thing
+is*. Regressing both from the same tokens teaches the encoder to localise the object the instruction
+names (the hard part of all three suites) with a dense signal, instead of waiting for it to emerge
+from hedged action regressions. The offsets are recovered from what collection already records:
+the episode's seed (which places the fixed plate) and the MuJoCo state of every step.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from svvla.sim.env import TabletopEnv
+
+OFFSET_SCALE = 0.1  # metres per unit of the auxiliary target (offsets on the table are within +-0.6 m)
+OFFSET_DIM = 6  # object - gripper (xyz), target - gripper (xyz)
+
+
+def goal_offsets(suite: str, task: str, seed: int, states: np.ndarray, env: TabletopEnv | None = None) -> np.ndarray:
+    """(N, 6) offsets of the instructed object and target from the gripper, in `OFFSET_SCALE` units,
+    for one demonstration recorded with `env.reset(seed=seed)` and MuJoCo states `states`."""
+    env = env or TabletopEnv(suite, render_images=False)
+    env.reset(seed=seed)
+    ep = env.episode
+    assert ep is not None
+    if ep.task != task:
+        raise ValueError(f"seed {seed} of suite {suite!r} replays task {ep.task!r}, the recording says {task!r}")
+    nq = env.model.nq
+    out = np.empty((len(states), OFFSET_DIM), np.float32)
+    for t, state in enumerate(states):
+        env.data.qpos[:] = state[:nq]
+        mujoco.mj_kinematics(env.model, env.data)
+        eef = env.eef_pos
+        out[t, :3] = env.body_pos(ep.object_name) - eef
+        out[t, 3:] = env.body_pos(ep.target_name) - eef
+    return out / OFFSET_SCALE
