@@ -144,9 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     planner.add_argument("--augment-shift", type=int, default=4, help="random image shift in pixels (0: none)")
     planner.add_argument("--head-steps", type=int, default=8, help="first actions of a chunk that weigh more")
     planner.add_argument("--head-weight", type=float, default=3.0, help="their loss weight relative to the rest")
-    planner.add_argument(
-        "--aux-weight", type=float, default=0.5, help="auxiliary object/target offset loss (0: none)"
-    )
+    planner.add_argument("--aux-weight", type=float, default=0.5, help="auxiliary object/target offset loss (0: none)")
     planner.set_defaults(run=_train_planner)
 
     verifier = train.add_parser("verifier", help="train the verifier against a frozen planner (paper Sec. 3.3)")

@@ -271,7 +271,9 @@ def test_auxiliary_offsets_replayed_from_states_match_the_live_episode(suite: st
     states, live = [], []
     for _ in range(120):
         states.append(np.concatenate([env.data.qpos, env.data.qvel]))
-        live.append(np.concatenate([env.body_pos(ep.object_name), env.body_pos(ep.target_name)]) - np.tile(env.eef_pos, 2))
+        live.append(
+            np.concatenate([env.body_pos(ep.object_name), env.body_pos(ep.target_name)]) - np.tile(env.eef_pos, 2)
+        )
         *_, terminated, truncated, _ = env.step(expert.perturb(expert.act()))
         if terminated or truncated:
             break

@@ -166,7 +166,9 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     aux = cfg.aux_weight > 0 and cfg.model.aux_dim > 0
     if aux:
         if cfg.model.aux_dim != OFFSET_DIM:
-            raise ValueError(f"the auxiliary loss regresses {OFFSET_DIM} offsets; the model has aux_dim {cfg.model.aux_dim}")
+            raise ValueError(
+                f"the auxiliary loss regresses {OFFSET_DIM} offsets; the model has aux_dim {cfg.model.aux_dim}"
+            )
         log("recovering object and target positions from the recorded states (auxiliary targets)")
     train_b = Batches(train, cfg.model, norm, shift=cfg.augment_shift, offsets=_offsets(train) if aux else None)
     val_b = Batches(val, cfg.model, norm, offsets=_offsets(val) if aux else None) if val else None
