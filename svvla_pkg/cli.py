@@ -155,6 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
     verifier.add_argument("--no-image", action="store_true", help="ablation: verifier without I_t")
     verifier.add_argument("--vit-tiny", action="store_true", help="the paper's encoder size (ViT-Tiny: 192 x 12)")
     verifier.add_argument(
+        "--camera", default="agentview", choices=("agentview", "wrist"), help="the camera I_t comes from"
+    )
+    verifier.add_argument(
         "--encoder-weights", type=Path, default=None, help="timm-format ViT weights (.safetensors/.pth) for the encoder"
     )
     verifier.add_argument("--freeze-encoder", action="store_true", help="keep the loaded encoder fixed (the paper's)")

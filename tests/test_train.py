@@ -162,12 +162,13 @@ def test_verifier_training_caches_f0_learns_and_records(data: Path, frozen_plann
     assert ref.shape == (7,) and np.all(np.isfinite(ref))
 
 
-@pytest.mark.parametrize("ablation", [{"use_context": False}, {"use_image": False}])
+@pytest.mark.parametrize("ablation", [{"use_context": False}, {"use_image": False}, {"camera": "wrist"}])
 def test_verifier_ablations_train(data: Path, frozen_planner: Path, tmp_path: Path, ablation: dict) -> None:
     vcfg = TINY_VERIFIER.model_copy(update=ablation)
     path = train_verifier(verifier_config(data, frozen_planner, tmp_path, 5, verifier=vcfg), log=lambda _: None)
     loaded = TorchVerifier.load(path)
     assert loaded.cfg.use_context == vcfg.use_context and loaded.cfg.use_image == vcfg.use_image
+    assert loaded.camera == vcfg.camera
 
 
 def test_verifier_trains_on_a_frozen_timm_format_encoder(data: Path, frozen_planner: Path, tmp_path: Path) -> None:

@@ -203,7 +203,8 @@ def main_args(args, argv: list[str]) -> int:
     try:
         spec = OFTPlanner.load(args.planner).spec()
         vcfg = VerifierConfig(
-            image_size=spec.image_shapes["agentview"][0],
+            image_size=spec.image_shapes[args.camera][0],
+            camera=args.camera,
             context_dim=spec.context_dim,
             use_context=not args.no_context,
             use_image=not args.no_image,
