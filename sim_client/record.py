@@ -43,22 +43,55 @@ class CollectConfig:
     first_seed: int = 0
     noise: float = 0.05
     image_size: int = 128
+    # DAgger: a planner checkpoint drives the arm (replanning every `horizon` actions) while the
+    # expert labels every state it visits; such episodes are kept whether or not they succeed
+    policy: Path | None = None
+    horizon: int = 8
+    max_steps: int | None = None  # episode step limit (default: the suite's)
 
     def __post_init__(self) -> None:
-        if self.episodes < 1 or self.noise < 0 or self.first_seed < 0:
-            raise ValueError("episodes must be >= 1, noise >= 0, first_seed >= 0")
+        if self.episodes < 1 or self.noise < 0 or self.first_seed < 0 or self.horizon < 1:
+            raise ValueError("episodes must be >= 1, noise >= 0, first_seed >= 0, horizon >= 1")
 
 
-def record_episode(env: TabletopEnv, seed: int, noise: float) -> tuple[dict[str, np.ndarray], dict]:
-    """One expert episode as arrays (every state with its label) and its attributes."""
+Policy = Callable[[dict], np.ndarray]
+"""An observation (the environment's dict) -> an action chunk (K, 7) in environment units."""
+
+
+def planner_policy(checkpoint: Path) -> Policy:
+    """A trained `oft` planner as a collection policy (torch is imported only here)."""
+    from svvla.protocol import Observation
+    from svvla.server.oft import OFTPlanner
+
+    planner = OFTPlanner.load(checkpoint)
+
+    def policy(obs: dict) -> np.ndarray:
+        observation = Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])
+        return planner.plan([observation]).actions[0]
+
+    return policy
+
+
+def record_episode(
+    env: TabletopEnv, seed: int, noise: float, policy: Policy | None = None, horizon: int = 8
+) -> tuple[dict[str, np.ndarray], dict]:
+    """One episode as arrays (every state with the expert's label) and its attributes. The expert
+    (plus `noise`) drives, or with `policy` the policy does, executing `horizon` actions per chunk."""
     obs, info = env.reset(seed=seed)
     expert = ScriptedExpert(env, ExpertConfig(noise=noise), np.random.default_rng(seed + 1_000_003))
     rows: dict[str, list[np.ndarray]] = {
         k: [] for k in ("actions", "executed", "rewards", "dones", "states", *OBS_KEYS)
     }
+    chunk: np.ndarray | None = None
     while True:
-        label = expert.act()
-        executed = expert.perturb(label)
+        label = expert.act()  # every step, so the expert's phase follows the real state
+        if policy is None:
+            executed = expert.perturb(label)
+        else:
+            i = env.steps % horizon
+            if i == 0 or chunk is None:
+                chunk = policy(obs)
+            executed = np.asarray(chunk[i], np.float32)
         rows["agentview_rgb"].append(obs["images"]["agentview"])
         rows["eye_in_hand_rgb"].append(obs["images"]["wrist"])
         rows["ee_pos"].append(obs["proprio"][:3])
@@ -87,6 +120,7 @@ def record_episode(env: TabletopEnv, seed: int, noise: float) -> tuple[dict[str,
         "instruction": info["instruction"],
         "success": bool(info["success"]),
         "num_samples": len(rows["actions"]),
+        "driver": "policy" if policy is not None else "expert",
     }
     return arrays, attrs
 
@@ -131,7 +165,8 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     meta = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()}
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
-        changed = {k for k in ("suite", "task", "noise", "image_size") if old.get(k) != meta[k]}
+        keys = ("suite", "task", "noise", "image_size", "policy", "horizon", "max_steps")
+        changed = {k for k in keys if old.get(k) != meta[k]}
         if changed:
             raise ValueError(f"{out} was collected with other {', '.join(sorted(changed))}; use a new --out")
     meta_path.write_text(json.dumps(meta, indent=2))
@@ -139,11 +174,12 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     todo = [s for s in seeds if not episode_path(out, s).exists()]
     if len(todo) < len(seeds):
         progress(f"resuming: {len(seeds) - len(todo)} of {len(seeds)} episodes already recorded")
-    env = TabletopEnv(config.suite, config.task, image_size=config.image_size)
+    env = TabletopEnv(config.suite, config.task, image_size=config.image_size, max_steps=config.max_steps)
+    policy = planner_policy(config.policy) if config.policy is not None else None
     start = time.perf_counter()
     try:
         for i, seed in enumerate(todo, 1):
-            arrays, attrs = record_episode(env, seed, config.noise)
+            arrays, attrs = record_episode(env, seed, config.noise, policy, config.horizon)
             _atomic_h5(episode_path(out, seed), lambda f, a=arrays, t=attrs: _write_group(f, a, t))
             rate = (time.perf_counter() - start) / i
             progress(
@@ -153,11 +189,14 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     finally:
         env.close()
     env_args = {"suite": config.suite, "task": config.task, "image_size": config.image_size}
-    return merge(out, seeds, env_args=env_args, progress=progress)
+    return merge(out, seeds, env_args=env_args, progress=progress, keep_failed=policy is not None)
 
 
-def merge(out: Path, seeds: range, env_args: dict, progress: Callable[[str], None] = print) -> Path:
-    """Rebuild `demo.hdf5` from the successful episodes of `seeds`, in seed order."""
+def merge(
+    out: Path, seeds: range, env_args: dict, progress: Callable[[str], None] = print, keep_failed: bool = False
+) -> Path:
+    """Rebuild `demo.hdf5` from the episodes of `seeds` in seed order: the successful ones, or all
+    of them with `keep_failed` (policy-driven episodes: every visited state has its expert label)."""
     target = out / "demo.hdf5"
     kept, failed = [], []
 
@@ -166,7 +205,7 @@ def merge(out: Path, seeds: range, env_args: dict, progress: Callable[[str], Non
         total = 0
         for seed in seeds:
             with h5py.File(episode_path(out, seed), "r") as ep:
-                if not ep.attrs["success"]:
+                if not ep.attrs["success"] and not keep_failed:
                     failed.append(seed)
                     continue
                 ep.copy(ep["/"], data, name=f"demo_{len(kept)}")

@@ -21,6 +21,9 @@ def _data_collect(args: argparse.Namespace) -> int:
             first_seed=args.first_seed,
             noise=args.noise,
             image_size=args.image_size,
+            policy=args.policy,
+            horizon=args.horizon,
+            max_steps=args.max_steps,
         )
         collect(config, progress=lambda line: print(line, flush=True))
     except ValueError as exc:
@@ -134,6 +137,14 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--first-seed", type=int, default=0)
     collect.add_argument("--noise", type=float, default=0.05, help="std of action noise executed (labels stay clean)")
     collect.add_argument("--image-size", type=int, default=128)
+    collect.add_argument(
+        "--policy",
+        type=Path,
+        default=None,
+        help="DAgger: a planner checkpoint drives, the expert labels",
+    )
+    collect.add_argument("--horizon", type=int, default=8, help="with --policy: actions executed per chunk")
+    collect.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
     collect.add_argument("--out", type=Path, required=True, help="folder; rerunning resumes it")
     collect.set_defaults(run=_data_collect)
 
@@ -144,6 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     planner.add_argument("--augment-shift", type=int, default=4, help="random image shift in pixels (0: none)")
     planner.add_argument("--head-steps", type=int, default=8, help="first actions of a chunk that weigh more")
     planner.add_argument("--head-weight", type=float, default=3.0, help="their loss weight relative to the rest")
+    planner.add_argument("--init", type=Path, default=None, help="start from this planner checkpoint's weights")
     planner.add_argument("--aux-weight", type=float, default=0.5, help="auxiliary object/target offset loss (0: none)")
     planner.set_defaults(run=_train_planner)
 

@@ -97,3 +97,43 @@ def test_a_killed_collector_leaves_only_whole_episodes_and_resumes(tmp_path: Pat
     with h5py.File(tmp_path / "demo.hdf5", "r") as f:
         assert len(f["data"]) == len(finished) + 1
     assert not list((tmp_path / "episodes").glob(".*.tmp"))  # the killed run's partial file is gone
+
+
+def test_policy_driven_episodes_execute_the_policy_and_keep_expert_labels(tmp_path: Path) -> None:
+    """DAgger collection: the policy's chunk is what runs (replanned every `horizon` actions), the
+    expert labels every visited state, and failed episodes are kept (their states are the point)."""
+    from svvla.sim.env import TabletopEnv
+    from svvla.sim.record import record_episode
+
+    calls: list[int] = []
+
+    def drift(obs: dict) -> np.ndarray:  # a poor policy: drift sideways and never grasp
+        calls.append(len(calls))
+        chunk = np.zeros((64, 7), np.float32)
+        chunk[:, 1] = 0.3
+        chunk[:, 6] = -1.0
+        return chunk
+
+    env = TabletopEnv("goal", image_size=32, max_steps=20)
+    arrays, attrs = record_episode(env, seed=3, noise=0.0, policy=drift, horizon=5)
+    env.close()
+    assert attrs["driver"] == "policy" and not attrs["success"] and attrs["num_samples"] == 20
+    assert len(calls) == 4  # 20 steps, a new chunk every 5
+    np.testing.assert_allclose(arrays["executed"][:, 1], 0.3)
+    assert np.abs(arrays["actions"] - arrays["executed"]).max() > 0.1  # the labels are the expert's own
+    expert_only, _ = record_episode(TabletopEnv("goal", image_size=32, max_steps=20), seed=3, noise=0.0)
+    np.testing.assert_allclose(arrays["actions"][0], expert_only["actions"][0])  # same first state, same label
+
+    from svvla.server.oft import OFTConfig, OFTPlanner
+
+    checkpoint = tmp_path / "planner"
+    OFTPlanner.fresh(OFTConfig(image_size=32, grid=2, stem_channels=(8,), width=32, depth=2, heads=2)).save(checkpoint)
+    for policy, kept in ((None, 0), (checkpoint, 2)):  # nobody finishes in 10 steps
+        out = collect(
+            CollectConfig(
+                out=tmp_path / str(kept), suite="goal", episodes=2, image_size=32, max_steps=10, policy=policy
+            ),
+            progress=lambda _: None,
+        )
+        with h5py.File(out) as f:
+            assert len(f["data"]) == kept  # failed expert episodes are left out, policy-driven ones kept

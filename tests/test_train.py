@@ -82,15 +82,17 @@ def test_resume_continues_exactly_where_it_stopped(data: Path, tmp_path: Path) -
 
     cfg = config(data, tmp_path / "split", 20).model_copy(update={"log_every": 4})
     with pytest.raises(Interrupt):
-        train_planner(cfg, log=crash_at_step_12)
+        train_planner(cfg, command="first", log=crash_at_step_12)
     # the interrupted run left a whole, loadable export of its last checkpoint
     partial = json.loads((tmp_path / "split" / "planner" / "config.json").read_text())["training"]
     assert partial["completed_steps"] == 10 and partial["steps"] == 20
     assert OFTPlanner.load(tmp_path / "split" / "planner").spec().trained
     assert not any(p.name.endswith((".partial", ".old")) for p in (tmp_path / "split").iterdir())
     lines: list[str] = []
-    split = train_planner(cfg, log=lines.append)
+    split = train_planner(cfg, command="second", log=lines.append)
     assert "resuming from step 10 of 20" in lines
+    invocations = json.loads((split / "config.json").read_text())["training"]["invocations"]
+    assert [(i["command"], i["from_step"]) for i in invocations] == [("first", 0), ("second", 10)]
     a, b = OFTPlanner.load(whole), OFTPlanner.load(split)
     for (name, x), (_, y) in zip(a.model.state_dict().items(), b.model.state_dict().items(), strict=True):
         torch.testing.assert_close(x, y, rtol=0, atol=0, msg=name)

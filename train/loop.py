@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 STATE_FILE = "train_state.pt"
+INVOCATIONS_FILE = "invocations.json"  # every command that ran this run folder, and from which step
 # Settings a resumed run may change without changing what it computes.
 BOOKKEEPING = {"steps", "eval_every", "save_every", "log_every", "threads", "out"}
 
@@ -81,10 +82,28 @@ def training_record(
         "completed_steps": step,
         "batch_size": cfg.batch_size,
         "lr": cfg.lr,
+        "invocations": read_invocations(Path(cfg.out)) if hasattr(cfg, "out") else [],
         **fields,
         "final_train_l1": history[-1]["train_l1"] if history else None,
         "history": history,
     }
+
+
+def read_invocations(out: Path) -> list[dict[str, Any]]:
+    path = out / INVOCATIONS_FILE
+    return json.loads(path.read_text()) if path.exists() else []
+
+
+def record_invocation(out: Path, command: str, step: int, steps: int) -> None:
+    """Append this command to the run folder's invocations: a run resumed with another `--steps`
+    (or other bookkeeping) computes what the sequence of its commands computes, so all are kept."""
+    runs = read_invocations(out)
+    if step > 0 and not runs:
+        runs.append({"command": None, "from_step": 0, "steps": None, "note": "not recorded (an older svvla)"})
+    runs.append({"command": command, "from_step": step, "steps": steps})
+    tmp = out / (INVOCATIONS_FILE + ".tmp")
+    tmp.write_text(json.dumps(runs, indent=2))
+    os.replace(tmp, out / INVOCATIONS_FILE)
 
 
 def export_atomic(target: Path, write: Callable[[Path], None]) -> None:
@@ -113,6 +132,7 @@ def run_loop(
     evaluate: Callable[[torch.nn.Module], dict[str, float]] | None,
     log: Callable[[str], None],
     on_checkpoint: Callable[[int, list[dict[str, Any]]], None] | None = None,
+    command: str = "",
 ) -> list[dict[str, Any]]:
     """Optimise `model` for `cfg.steps` steps and return the logged history.
 
@@ -139,6 +159,7 @@ def run_loop(
         torch.set_rng_state(state["torch_rng"])
         step, history = int(state["step"]), json.loads(state["history"])
         log(f"resuming from step {step} of {cfg.steps}")
+    record_invocation(out, command, step, cfg.steps)
 
     def checkpoint() -> None:
         _save_atomic(

@@ -46,6 +46,7 @@ class PlannerTrainConfig(LoopConfig):
     head_steps: int = Field(default=8, ge=0)  # the first actions of a chunk that weigh more
     head_weight: float = Field(default=3.0, ge=1.0)
     aux_weight: float = Field(default=0.5, ge=0.0)  # auxiliary offset loss (needs model.aux_dim and states)
+    init: Path | None = None  # start from this exported planner (its architecture and normalisation)
 
 
 class Batches(SampleSet):
@@ -155,14 +156,20 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     cfg.out.mkdir(parents=True, exist_ok=True)
     demos = load_demos(cfg.data)
     train, val = split_by_demo(demos, cfg.val_fraction, cfg.seed)
-    low, high = action_bounds(train)
-    proprio = np.concatenate([d.proprio for d in train])
-    norm = Normalization(
-        action_low=tuple(map(float, low)),
-        action_high=tuple(map(float, high)),
-        proprio_mean=tuple(map(float, proprio.mean(0))),
-        proprio_std=tuple(map(float, np.maximum(proprio.std(0), 1e-3))),
-    )
+    init = OFTPlanner.load(cfg.init) if cfg.init is not None else None
+    if init is not None:  # fine-tuning (e.g. on DAgger data) keeps the space the model was trained in
+        if init.cfg != cfg.model:
+            raise ValueError(f"--init {cfg.init} has another architecture than --model-config")
+        norm = init.norm
+    else:
+        low, high = action_bounds(train)
+        proprio = np.concatenate([d.proprio for d in train])
+        norm = Normalization(
+            action_low=tuple(map(float, low)),
+            action_high=tuple(map(float, high)),
+            proprio_mean=tuple(map(float, proprio.mean(0))),
+            proprio_std=tuple(map(float, np.maximum(proprio.std(0), 1e-3))),
+        )
     aux = cfg.aux_weight > 0 and cfg.model.aux_dim > 0
     if aux:
         if cfg.model.aux_dim != OFFSET_DIM:
@@ -176,6 +183,9 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     aux_weight = cfg.aux_weight if aux else 0.0
     torch.manual_seed(cfg.seed)
     model = OFTModel(cfg.model)
+    if init is not None:
+        model.load_state_dict(init.model.state_dict())
+        log(f"weights initialised from {cfg.init}")
     n_params = sum(p.numel() for p in model.parameters())
     log(
         f"planner {n_params / 1e6:.2f} M parameters; {len(train)} train / {len(val)} val demonstrations, "
@@ -211,6 +221,7 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         evaluate=(lambda m: evaluate(m, val_b, weights, aux_weight, cfg.head_steps)) if val_b is not None else None,
         log=log,
         on_checkpoint=lambda step, history: export(history, step),
+        command=command,
     )
     export(history, cfg.steps)
     vals = [h["val_l1"] for h in history if "val_l1" in h]

@@ -185,6 +185,7 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
         evaluate=(lambda m: evaluate(m, val_w)) if val_w is not None else None,
         log=log,
         on_checkpoint=lambda step, history: export(history, step),
+        command=command,
     )
     last_eval = export(history, cfg.steps)
     log(
