@@ -294,6 +294,13 @@ def test_auxiliary_offsets_replayed_from_states_match_the_live_episode(suite: st
 def test_chunk_head_weighs_more_and_the_auxiliary_loss_is_optional(data: Path, tmp_path: Path) -> None:
     from svvla.train.planner import chunk_weights
 
+    from svvla.train.planner import Batches
+
+    demos = load_demos([data])
+    demos[1].driver = "policy"  # a DAgger episode: only the head of its chunks is supervised
+    planner = OFTPlanner.fresh(TINY)
+    mask = Batches(demos, TINY, planner.norm, head_steps=8).make(np.array([[0, 2], [1, 2]]))[-1]
+    assert mask[0].sum() == 64 and mask[1, :8].sum() == 8 and mask[1, 8:].sum() == 0
     w = chunk_weights(64, 8, 3.0)
     assert w.mean().item() == pytest.approx(1.0) and w[0] / w[8] == pytest.approx(3.0)
     path = train_planner(config(data, tmp_path, 10, aux_weight=0.0), log=lambda _: None)

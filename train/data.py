@@ -22,6 +22,7 @@ class Demo:
     suite: str = ""
     task: str = ""
     states: np.ndarray | None = None  # (N, nq + nv) MuJoCo states, for privileged targets
+    driver: str = "expert"  # "policy": a DAgger episode (the policy acted, the expert only labelled)
 
 
 CAMERA_KEYS = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
@@ -46,6 +47,7 @@ def load_demos(paths: list[Path]) -> list[Demo]:
                         suite=str(g.attrs.get("suite", "")),
                         task=str(g.attrs.get("task", "")),
                         states=g["states"][:] if "states" in g else None,
+                        driver=str(g.attrs.get("driver", "expert")),
                     )
                 )
     if not demos:

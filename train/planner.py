@@ -8,6 +8,10 @@ Two additions to the recipe, both for a small model trained from scratch on shor
 first `head_steps` actions of a chunk (what BASE-k8 executes, and what every method executes
 first) weigh `head_weight` times more in the loss, and an auxiliary L1 term regresses the
 instructed object's and target's offsets from the gripper (`svvla.train.privileged`).
+
+DAgger episodes (`svvla data collect --policy`) supervise only the first `head_steps` actions of a
+chunk: further along, the expert's labels belong to the states the policy went on to visit, not to
+the ones the expert would have led to, so they are no chunk the expert would have executed.
 """
 
 from __future__ import annotations
@@ -59,12 +63,14 @@ class Batches(SampleSet):
         norm: Normalization,
         shift: int = 0,
         offsets: list[np.ndarray] | None = None,
+        head_steps: int = 8,
     ) -> None:
         self.demos, self.cfg, self.shift, self.offsets = demos, cfg, shift, offsets
         self.rows = np.array([(d, t) for d, demo in enumerate(demos) for t in range(len(demo.actions))])
         self.low, self.high = np.asarray(norm.action_low, np.float32), np.asarray(norm.action_high, np.float32)
         self.pmean, self.pstd = np.asarray(norm.proprio_mean, np.float32), np.asarray(norm.proprio_std, np.float32)
         self.words = [tokenize(d.instruction, cfg.vocab_size, cfg.max_words) for d in demos]
+        self.label_steps = head_steps if head_steps > 0 else cfg.chunk_size  # for DAgger episodes
 
     def sample(self, rng: np.random.Generator, batch_size: int):
         """A random batch; training images are shifted with the same generator (so a resume is exact)."""
@@ -72,8 +78,9 @@ class Batches(SampleSet):
 
     def make(
         self, rows: np.ndarray, rng: np.random.Generator | None = None
-    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """(images, words, proprio, normalised chunk targets, auxiliary offsets or None)."""
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """(images, words, proprio, normalised chunk targets, auxiliary offsets or None, the (B, K)
+        mask of supervised chunk steps)."""
         demos = [self.demos[d] for d, _ in rows]
         images = {
             cam: torch.from_numpy(np.stack([demo.images[cam][t] for demo, (_, t) in zip(demos, rows, strict=True)]))
@@ -97,7 +104,11 @@ class Batches(SampleSet):
         offsets = (
             torch.from_numpy(np.stack([self.offsets[d][t] for d, t in rows])) if self.offsets is not None else None
         )
-        return images, words, proprio.float(), torch.from_numpy(targets), offsets
+        mask = torch.ones(len(rows), self.cfg.chunk_size)
+        for i, demo in enumerate(demos):
+            if demo.driver == "policy":
+                mask[i, self.label_steps :] = 0.0
+        return images, words, proprio.float(), torch.from_numpy(targets), offsets, mask
 
 
 def random_shift(images: torch.Tensor, shift: int, rng: np.random.Generator) -> torch.Tensor:
@@ -122,12 +133,16 @@ def planner_loss(
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Weighted chunk L1 (+ `aux_weight` x offset L1); also the plain terms (the whole chunk's L1,
     its first `head_steps` actions' L1, the offsets' L1), for logging."""
-    images, words, proprio, targets, offsets = batch
+    images, words, proprio, targets, offsets, mask = batch
     use_aux = aux_weight > 0 and offsets is not None
     out = model(images, words, proprio, with_aux=use_aux)
     err = (out[0].float() - targets).abs().mean(-1)  # (B, K)
-    terms = {"l1": err.mean(), "l1_head": err[:, : max(head_steps, 1)].mean()}
-    loss = (err * weights).mean()
+    head = max(head_steps, 1)
+    terms = {
+        "l1": (err * mask).sum() / mask.sum(),
+        "l1_head": (err * mask)[:, :head].sum() / mask[:, :head].sum().clamp(min=1.0),
+    }
+    loss = (err * weights * mask).sum() / (weights * mask).sum()
     if use_aux:
         terms["aux_l1"] = (out[2].float() - offsets).abs().mean()
         loss = loss + aux_weight * terms["aux_l1"]
@@ -177,8 +192,10 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
                 f"the auxiliary loss regresses {OFFSET_DIM} offsets; the model has aux_dim {cfg.model.aux_dim}"
             )
         log("recovering object and target positions from the recorded states (auxiliary targets)")
-    train_b = Batches(train, cfg.model, norm, shift=cfg.augment_shift, offsets=_offsets(train) if aux else None)
-    val_b = Batches(val, cfg.model, norm, offsets=_offsets(val) if aux else None) if val else None
+    train_b = Batches(
+        train, cfg.model, norm, cfg.augment_shift, _offsets(train) if aux else None, head_steps=cfg.head_steps
+    )
+    val_b = Batches(val, cfg.model, norm, 0, _offsets(val) if aux else None, head_steps=cfg.head_steps) if val else None
     weights = chunk_weights(cfg.model.chunk_size, cfg.head_steps, cfg.head_weight)
     aux_weight = cfg.aux_weight if aux else 0.0
     torch.manual_seed(cfg.seed)
@@ -188,7 +205,8 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         log(f"weights initialised from {cfg.init}")
     n_params = sum(p.numel() for p in model.parameters())
     log(
-        f"planner {n_params / 1e6:.2f} M parameters; {len(train)} train / {len(val)} val demonstrations, "
+        f"planner {n_params / 1e6:.2f} M parameters; {len(train)} train / {len(val)} val demonstrations "
+        f"({sum(d.driver == 'policy' for d in demos)} of them DAgger episodes), "
         f"{len(train_b.rows)} train windows; {cfg.steps} steps of batch {cfg.batch_size}"
     )
     target = cfg.out / "planner"
