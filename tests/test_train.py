@@ -292,9 +292,7 @@ def test_auxiliary_offsets_replayed_from_states_match_the_live_episode(suite: st
 
 
 def test_chunk_head_weighs_more_and_the_auxiliary_loss_is_optional(data: Path, tmp_path: Path) -> None:
-    from svvla.train.planner import chunk_weights
-
-    from svvla.train.planner import Batches
+    from svvla.train.planner import Batches, chunk_weights
 
     demos = load_demos([data])
     demos[1].driver = "policy"  # a DAgger episode: only the head of its chunks is supervised
@@ -306,5 +304,11 @@ def test_chunk_head_weighs_more_and_the_auxiliary_loss_is_optional(data: Path, t
     path = train_planner(config(data, tmp_path, 10, aux_weight=0.0), log=lambda _: None)
     history = json.loads((path / "config.json").read_text())["training"]["history"]
     assert "val_aux_l1" not in history[-1] and "val_l1_head" in history[-1]
-    with_aux = train_planner(config(data, tmp_path / "aux", 10), log=lambda _: None)
-    assert "val_aux_l1" in json.loads((with_aux / "config.json").read_text())["training"]["history"][-1]
+    lines: list[str] = []
+    with_aux = train_planner(config(data, tmp_path / "aux", 10, init=path), command="fine-tune", log=lines.append)
+    record = json.loads((with_aux / "config.json").read_text())["training"]
+    assert "val_aux_l1" in record["history"][-1]
+    assert any("initialised from" in line for line in lines)
+    # the lineage: how the starting weights were trained travels with the new ones
+    assert record["init"] == str(path) and record["init_training"]["completed_steps"] == 10
+    assert "history" not in record["init_training"]

@@ -16,6 +16,7 @@ the ones the expert would have led to, so they are no chunk the expert would hav
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -200,9 +201,14 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     aux_weight = cfg.aux_weight if aux else 0.0
     torch.manual_seed(cfg.seed)
     model = OFTModel(cfg.model)
+    init_record = None
     if init is not None:
         model.load_state_dict(init.model.state_dict())
         log(f"weights initialised from {cfg.init}")
+        # the lineage travels with the weights: how the starting point was trained (minus its curve)
+        init_record = json.loads((cfg.init / "config.json").read_text()).get("training")
+        if init_record is not None:
+            init_record = {k: v for k, v in init_record.items() if k != "history"}
     n_params = sum(p.numel() for p in model.parameters())
     log(
         f"planner {n_params / 1e6:.2f} M parameters; {len(train)} train / {len(val)} val demonstrations "
@@ -224,6 +230,8 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
             train_demonstrations=len(train),
             val_demonstrations=len(val),
             final_val_l1=vals[-1] if vals else None,
+            init=str(cfg.init) if cfg.init is not None else None,
+            init_training=init_record,
         )
         extra = {"training": record}
         export_atomic(target, lambda folder: OFTPlanner(model, norm, trained=True).save(folder, extra=extra))
