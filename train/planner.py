@@ -281,6 +281,7 @@ def main_args(args, argv: list[str]) -> int:
             head_steps=args.head_steps,
             head_weight=args.head_weight,
             aux_weight=args.aux_weight,
+            init=args.init,
             **run_args(args),
         )
         train_planner(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
