@@ -312,3 +312,21 @@ def test_chunk_head_weighs_more_and_the_auxiliary_loss_is_optional(data: Path, t
     # the lineage: how the starting weights were trained travels with the new ones
     assert record["init"] == str(path) and record["init_training"]["completed_steps"] == 10
     assert "history" not in record["init_training"]
+
+
+def test_train_planner_command_line_passes_every_recipe_flag(data: Path, tmp_path: Path) -> None:
+    from svvla.cli import main
+
+    start = tmp_path / "start"
+    OFTPlanner.fresh(TINY).save(start)
+    (tmp_path / "tiny.json").write_text(TINY.model_dump_json())
+    argv = ["train", "planner", "--data", str(data), "--out", str(tmp_path / "run"), "--steps", "2"]
+    argv += ["--model-config", str(tmp_path / "tiny.json"), "--init", str(start), "--threads", "1"]
+    argv += ["--head-steps", "4", "--head-weight", "2", "--aux-weight", "0.25", "--augment-shift", "2"]
+    assert main(argv) == 0
+    record = json.loads((tmp_path / "run" / "planner" / "config.json").read_text())["training"]
+    assert record["init"] == str(start) and record["command"].startswith("svvla train planner")
+    s = record["settings"]
+    assert (s["head_steps"], s["head_weight"], s["aux_weight"], s["augment_shift"]) == (4, 2.0, 0.25, 2)
+    assert s["steps"] == 2 and s["threads"] == 1
+    assert record["invocations"][0]["command"] == record["command"]

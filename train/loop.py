@@ -83,6 +83,7 @@ def training_record(
         "batch_size": cfg.batch_size,
         "lr": cfg.lr,
         "invocations": read_invocations(Path(cfg.out)) if hasattr(cfg, "out") else [],
+        "settings": cfg.model_dump(mode="json", exclude={"model", "verifier"}),
         **fields,
         "final_train_l1": history[-1]["train_l1"] if history else None,
         "history": history,
