@@ -44,7 +44,8 @@ class LocalPlanner:
         self.process: subprocess.Popen[bytes] | None = None
 
     def start(self) -> LocalPlanner:
-        self.process = subprocess.Popen(self.args, stdin=subprocess.DEVNULL)
+        env = {**os.environ, "SVVLA_PARENT_PID": str(os.getpid())}  # it stops when this process dies
+        self.process = subprocess.Popen(self.args, stdin=subprocess.DEVNULL, env=env)
         return self
 
     def stop(self, timeout: float = 10.0) -> int | None:

@@ -76,7 +76,25 @@ def load_planner(model: str, checkpoint: Path | None, device: str, seed: int, mo
     return planner, f"UNTRAINED: freshly initialised {model} (seed {seed}); no checkpoint given or shipped"
 
 
+PARENT_ENV = "SVVLA_PARENT_PID"  # set by `LocalPlanner`: this server lives only as long as that process
+
+
+def _exit_with_parent() -> None:
+    """A server started for one process (an edge, `svvla eval`) must not outlive it, even when that
+    process is SIGKILLed and cannot stop it: Linux delivers SIGTERM (a graceful stop) on its death."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    if os.getppid() != int(parent):  # it died before the request took effect
+        sys.exit(0)
+
+
 def main(argv: list[str] | None = None) -> int:
+    _exit_with_parent()
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.threads:

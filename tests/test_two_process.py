@@ -155,3 +155,39 @@ def test_model_config_sizes_a_fresh_planner_and_bad_configs_fail_clearly(endpoin
     bad = start_server(f"tcp/127.0.0.1:{free_tcp_port()}", "srv-bad", "--model-config", str(cfg))
     out, _ = bad.communicate(timeout=60)
     assert bad.returncode == 2 and b"multiple of num_queries" in out
+
+
+def test_a_local_planner_does_not_outlive_a_killed_parent(tmp_path: Path) -> None:
+    """`svvla eval` or an edge SIGKILLed (no chance to stop its child): its planner server goes too."""
+    import subprocess
+    import sys
+
+    pid_file = tmp_path / "server.pid"
+    parent = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from svvla.client.local_planner import LocalPlanner; "
+            "p = LocalPlanner().start(); open(sys.argv[1], 'w').write(str(p.process.pid)); time.sleep(120)",
+            str(pid_file),
+        ]
+    )
+    deadline = time.monotonic() + 30
+    while not pid_file.exists() or not pid_file.read_text():
+        assert time.monotonic() < deadline, "the parent never started its planner"
+        time.sleep(0.1)
+    server = int(pid_file.read_text())
+    os.kill(server, 0)  # running
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.kill(server, 0)
+        except ProcessLookupError:
+            return  # gone (reaped by init once it exited)
+        if Path(f"/proc/{server}/stat").read_text().split()[2] == "Z":
+            return  # exited; a zombie until init reaps it
+        time.sleep(0.2)
+    os.kill(server, signal.SIGKILL)
+    pytest.fail("the planner server outlived its SIGKILLed parent")
