@@ -10,6 +10,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -161,6 +162,29 @@ def _write_report(path: Path, config: dict[str, Any], episodes: list[EpisodeStat
     tmp.replace(path)
 
 
+class _StopAfterEpisode:
+    """The first Ctrl-C (SIGINT) asks the run to stop after the episode in progress: an exception
+    raised at an arbitrary point could land inside the Zenoh client or a lock it holds and leave the
+    shutdown below waiting on it. A second Ctrl-C interrupts at once."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: Any = None
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\nstopping after this episode (Ctrl-C again to stop now)", flush=True)
+
+    def __enter__(self) -> _StopAfterEpisode:
+        self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        signal.signal(signal.SIGINT, self._previous)
+
+
 def _episode_line(i: int, s: EpisodeStats) -> str:
     return (
         f"episode {i:3d} seed {s.seed:5d}  {'SUCCESS' if s.success else 'fail   '}  steps {s.steps:4d}  "
@@ -291,13 +315,17 @@ def main(argv: list[str] | None = None) -> int:
             "verifier": verifier_what,
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
+        stop = _StopAfterEpisode()
         try:
-            for i in range(args.episodes):
-                stats = runtime.run_episode(args.seed + i, on_frame=on_frame)
-                episodes.append(stats)
-                print(_episode_line(i, stats), flush=True)
-                if args.report is not None:  # after every episode: an interrupted run keeps what it finished
-                    _write_report(args.report, config, episodes)
+            with stop:
+                for i in range(args.episodes):
+                    stats = runtime.run_episode(args.seed + i, on_frame=on_frame)
+                    episodes.append(stats)
+                    print(_episode_line(i, stats), flush=True)
+                    if args.report is not None:  # after every episode: an interrupted run keeps what it finished
+                        _write_report(args.report, config, episodes)
+                    if stop.requested:
+                        raise KeyboardInterrupt
         except KeyboardInterrupt:
             interrupted = True
             print(f"\ninterrupted: {len(episodes)} of {args.episodes} episodes finished", flush=True)
