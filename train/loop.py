@@ -91,6 +91,7 @@ def training_record(
 
 
 def read_invocations(out: Path) -> list[dict[str, Any]]:
+    """The commands recorded for a run folder, oldest first (empty when none were)."""
     path = out / INVOCATIONS_FILE
     return json.loads(path.read_text()) if path.exists() else []
 

@@ -11,7 +11,7 @@ instructed object's and target's offsets from the gripper (`svvla.train.privileg
 
 DAgger episodes (`svvla data collect --policy`) supervise only the first `head_steps` actions of a
 chunk: further along, the expert's labels belong to the states the policy went on to visit, not to
-the ones the expert would have led to, so they are no chunk the expert would have executed.
+the path the expert itself would have taken, so they do not form a chunk the expert would execute.
 """
 
 from __future__ import annotations
