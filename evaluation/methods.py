@@ -35,6 +35,7 @@ METHODS: dict[str, Method] = {
     for m in (
         Method("base-k8", "open-loop", horizon=8),
         Method("base-k64", "open-loop", horizon=64),
+        Method("base-k1", "open-loop", horizon=1),  # replan every step: what sv becomes when E_t > tau each step
         Method("sv", "sv", tau=0.2, verifier="full"),
         Method("sv-tau0.1", "sv", tau=0.1, verifier="full"),
         Method("sv-tau0.4", "sv", tau=0.4, verifier="full"),
