@@ -182,8 +182,8 @@ def run_loop(
     while step < cfg.steps:
         for group in opt.param_groups:
             group["lr"] = lr_at(step, cfg)
-        # plain matmul attention: for these short token sequences CPU flash attention's backward
-        # pass is 1.6x slower a whole training step (measured with bf16 autocast, 2 threads)
+        # plain matmul attention: for these short token sequences CPU flash attention makes a whole
+        # training step slower (`bench/attention.py` measures the ratio)
         with sdpa_kernel(SDPBackend.MATH):
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss = loss_fn(model, sample(rng))

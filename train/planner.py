@@ -264,8 +264,9 @@ def _offsets(demos: list[Demo]) -> list[np.ndarray]:
     for demo in demos:
         if demo.states is None or not demo.suite:
             raise ValueError("the auxiliary loss needs recorded states and suite names; pass --aux-weight 0")
-        env = envs.setdefault(demo.suite, TabletopEnv(demo.suite, render_images=False))
-        out.append(goal_offsets(demo.suite, demo.task, demo.seed, demo.states, env))
+        if demo.suite not in envs:
+            envs[demo.suite] = TabletopEnv(demo.suite, render_images=False)
+        out.append(goal_offsets(demo.suite, demo.task, demo.seed, demo.states, envs[demo.suite]))
     for env in envs.values():
         env.close()
     return out
