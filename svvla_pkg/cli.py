@@ -26,7 +26,7 @@ def _data_collect(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
         )
         collect(config, progress=lambda line: print(line, flush=True))
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:  # OSError: e.g. a --policy folder that holds no checkpoint
         print(f"svvla data collect: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -137,3 +137,14 @@ def test_policy_driven_episodes_execute_the_policy_and_keep_expert_labels(tmp_pa
         )
         with h5py.File(out) as f:
             assert len(f["data"]) == kept  # failed expert episodes are left out, policy-driven ones kept
+
+
+def test_a_missing_policy_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
+    argv = ["data", "collect", "--suite", "goal", "--episodes", "1", "--policy", str(tmp_path / "nothing")]
+    run = subprocess.run(
+        [sys.executable, "-m", "svvla.cli", *argv, "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 2 and "nothing" in run.stderr and "Traceback" not in run.stderr
