@@ -233,6 +233,9 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
     record = manifest["models"]["planner"]["training"]
     assert record["seed"] == 0 and record["data_sha256"] == content_hash([data]) and "history" not in record
     assert manifest["models"]["planner"]["data_bytes"] == (data / "demo.hdf5").stat().st_size
+    collected = json.loads((data / "collection.json").read_text())
+    assert manifest["models"]["planner"]["data_collection"] == {str(data): collected}
+    assert collected["episodes"] >= 1 and "suite" in collected
     assert manifest["models"]["verifier"]["training"]["planner_sha256"]
     assert verify(root)["total_bytes"] == manifest["total_bytes"]
 
@@ -256,6 +259,10 @@ def test_the_shipped_checkpoints_load_and_match_their_manifest() -> None:
     assert manifest["total_bytes"] <= SIZE_LIMIT
     for model in manifest["models"].values():
         assert model["training"]["command"] and len(model["training"]["data_sha256"]) == 64
+    # and what they were measured to do: success rates with the command that measured them
+    assert manifest["results"], "the manifest carries no evaluation of the shipped models"
+    for result in manifest["results"].values():
+        assert result.get("commands") or result.get("config")
 
 
 @pytest.mark.parametrize("suite", ["spatial", "goal"])

@@ -14,6 +14,7 @@ from svvla.client.errors import PlannerCancelled, PlannerError
 from svvla.client.local_planner import free_tcp_port
 from svvla.protocol import ErrorCode
 from svvla.protocol.session import SessionConfig
+from svvla.server.defaults import default_planner_checkpoint
 
 from .conftest import start_server
 
@@ -33,7 +34,9 @@ def test_plan_timeout_unavailable_and_liveliness(server_process) -> None:
         assert client.wait_for_server(timeout=90.0) == sid
         info = client.info()
         assert info.server_id == sid and info.model == "oft"
-        assert info.chunk_size == 64 and info.action_dim == 7 and not info.trained
+        # with no --checkpoint the server loads the shipped planner where there is one
+        assert info.chunk_size == 64 and info.action_dim == 7
+        assert info.trained == (default_planner_checkpoint() is not None)
 
         plan = client.plan(observation())
         assert plan.actions.shape == (64, 7) and plan.actions.dtype == np.float32

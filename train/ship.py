@@ -1,10 +1,11 @@
 """`svvla checkpoints pack|verify`: the shipped default models and their manifest.
 
 `pack` copies an exported planner and verifier into `checkpoints/` and writes `manifest.json` from
-their own training records (command, seed, data paths and content hash, validation losses) plus the
-sha256 of every file, and the evaluation reports given with `--report NAME=FILE` (success rates and
-calls, each with the command that produced it). `verify` recomputes every hash and checks each
-model loads and that its training record is the one the manifest states: what the tests run.
+their own training records (command, seed, data paths and content hash, validation losses), each
+dataset's collection settings (for DAgger data, the policy that drove), the sha256 of every file,
+and the evaluation reports given with `--report NAME=FILE` (success rates and calls, each with the
+command that produced it). `verify` recomputes every hash and checks each model loads and that its
+training record is the one the manifest states: what the tests run.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 MANIFEST = "manifest.json"
+COLLECTION = "collection.json"  # written by `svvla data collect` beside demo.hdf5
 SIZE_LIMIT = 30 * 1024 * 1024  # what may be committed, all files together
 
 
@@ -25,6 +27,11 @@ def _sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def _collection(folder: Path) -> dict[str, Any]:
+    """The settings `svvla data collect` recorded beside a dataset (suite, episodes, seeds, noise, policy)."""
+    return json.loads((folder / COLLECTION).read_text())
 
 
 def _record(folder: Path, meta_file: str) -> dict[str, Any]:
@@ -76,6 +83,9 @@ def pack(
         ]
         if data and all(d.is_file() for d in data):  # the data is not shipped: say how big it was
             entries[name]["data_bytes"] = sum(d.stat().st_size for d in data)
+        collections = {str(d.parent): _collection(d.parent) for d in data if (d.parent / COLLECTION).is_file()}
+        if collections:  # and how it was recorded (for DAgger data: which policy drove)
+            entries[name]["data_collection"] = collections
     total = sum(f["bytes"] for e in entries.values() for f in e["files"].values())
     if total > SIZE_LIMIT:
         limit = SIZE_LIMIT / 2**20
