@@ -17,6 +17,11 @@ APPROACH_Z = 0.12
 CARRY_Z = 0.14
 GRASP_Z = CUBE_HALF + 0.008  # finger tips clear the table: pressed on it, friction jams them open
 MAX_SPEED = 0.5  # fraction of the full action per step
+# how far off the object a gripper below the approach height may be and still re-centre at its
+# height (then go on down); further, it backs up to the approach height. Labels for a learner's own
+# drifted states (DAgger) follow the same rule: a straight "back up" for every small miss teaches an
+# imprecise policy to hover, not to grasp
+RECENTER_XY = 0.05
 
 
 @dataclass
@@ -70,13 +75,18 @@ class ScriptedExpert:
 
         if self.phase == "approach":
             goal = np.array([obj[0], obj[1], obj[2] + APPROACH_Z])
+            if np.linalg.norm(eef[:2] - obj[:2]) <= RECENTER_XY and eef[2] < goal[2]:
+                goal[2] = eef[2] + 0.005  # already low and close: re-centre here, not up and down again
             if self._reached(goal, eef, xy_only=True) and self._yaw_ok(yaw):
                 self.phase = "descend"
         if self.phase == "descend":
             goal = np.array([obj[0], obj[1], GRASP_Z])
-            if np.linalg.norm(eef[:2] - obj[:2]) > 0.02:  # drifted off (noise, pushed object): back up
+            off = np.linalg.norm(eef[:2] - obj[:2])
+            if off > RECENTER_XY:  # far off (pushed object, a policy's drift): back up and start over
                 self.phase = "approach"
                 goal = np.array([obj[0], obj[1], obj[2] + APPROACH_Z])
+            elif off > 0.02:  # a little off: re-centre at about this height, then go on down
+                goal = np.array([obj[0], obj[1], min(eef[2] + 0.005, obj[2] + APPROACH_Z)])
             elif self._reached(goal, eef):
                 self.phase, self._timer = "close", 0
         if self.phase == "close":

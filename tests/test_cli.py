@@ -59,8 +59,9 @@ def test_embedded_default_starts_a_local_planner_and_reports(tmp_path: Path) -> 
     for e in episodes:
         assert EPISODE_KEYS <= set(e)
         assert e["steps"] <= 25 and e["suite"] == "spatial" and e["task"] in ("left", "right", "near", "far")
-        # every step but planning ones is verified; planning happens at start and after each replan/exhaustion
-        assert e["verifier_calls"] + e["planner_calls"] == e["steps"]
+        # every step is verified except those that start a chunk without a check (the first one, and
+        # after a chunk ran out); a deviation step is verified, then replanned
+        assert e["verifier_calls"] + e["planner_calls"] - e["replans"] == e["steps"]
         assert e["planner_ms"] > 0 and e["verifier_ms"] > 0
     assert data["summary"]["episodes"] == 2
 

@@ -7,7 +7,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 from svvla.sim.env import POS_SCALE, ROT_SCALE, TabletopEnv
-from svvla.sim.expert import ExpertConfig, run_expert
+from svvla.sim.expert import ExpertConfig, ScriptedExpert, run_expert
 from svvla.sim.rotations import quat_error
 
 
@@ -135,6 +135,36 @@ def test_expert_solves_at_least_95_percent_of_seeds() -> None:
     env.close()
     assert sum(ok for ok, _ in results) / len(results) >= 0.95
     assert sum(ok for ok, _ in noisy) / len(noisy) >= 0.9
+
+
+@pytest.mark.parametrize(
+    ("phase", "off", "backs_up"), [("descend", 0.03, False), ("approach", 0.03, False), ("descend", 0.08, True)]
+)
+def test_a_slight_miss_low_down_recentres_and_a_wide_miss_backs_up(phase: str, off: float, backs_up: bool) -> None:
+    """The expert's labels for a learner's own drifted states: 3 cm off at grasp height it moves over
+    the object at about that height (a straight "back up" would teach an imprecise policy to hover);
+    8 cm off it backs up to the approach height and starts over."""
+    env = TabletopEnv("goal", render_images=False)
+    env.reset(seed=5)
+    ep = env.episode
+    assert ep is not None
+    obj = env.body_pos(ep.object_name)
+    away = obj[:2] - env.body_pos(ep.target_name)[:2]  # off on the side away from the other bodies
+    away /= np.linalg.norm(away)
+    goal = np.array([*(obj[:2] + off * away), 0.06])
+    for _ in range(40):  # drive the open gripper there
+        env.step(np.array([*np.clip((goal - env.eef_pos) / POS_SCALE, -1, 1), 0, 0, 0, -1.0]))
+    assert abs(env.eef_pos[2] - 0.06) < 0.01 and np.linalg.norm(env.eef_pos[:2] - obj[:2]) > off - 0.01
+    expert = ScriptedExpert(env, ExpertConfig(), np.random.default_rng(0))
+    expert.phase = phase
+    action = expert.act()
+    toward = -away @ action[:2]
+    assert toward > 0.3, action  # moving over the object either way
+    if backs_up:
+        assert expert.phase == "approach" and action[2] >= 0.49
+    else:
+        assert expert.phase == phase and abs(action[2]) <= 0.15
+    env.close()
 
 
 @pytest.mark.parametrize("suite", ["spatial", "object", "goal"])

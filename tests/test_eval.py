@@ -40,11 +40,12 @@ def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
     ]  # fmt: skip
     for r in rows:
         assert r["suite"] == "goal" and r["steps"] == 12
-        # base-k8 plans every 8 steps; sv verifies every step it does not plan
+        # base-k8 plans every 8 steps; sv verifies every step but those starting a chunk unchecked
+        # (a deviation step is verified, then replanned)
         if r["method"] == "base-k8":
             assert r["planner_calls"] == 2 and r["verifier_calls"] == 0
         else:
-            assert r["verifier_calls"] + r["planner_calls"] == 12
+            assert r["verifier_calls"] + r["planner_calls"] - r["replans"] == 12
     text = tables.read_text()
     assert "| base-k8 |" in text and "| sv |" in text and "(n=2)" in text
     # plots, and one sv episode rerun with its frames: timeline PNG and video of the same 12 steps

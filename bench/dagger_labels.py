@@ -1,0 +1,50 @@
+"""What the expert's labels say where a learner's own rollouts go and its demonstrations do not: the
+share of states with the open gripper low (below the approach height) and 2-5 cm off the object to
+pick, and how many of their labels move up (back towards the approach height) or down.
+
+    python bench/dagger_labels.py --data data/spatial data/object data/goal --data data/dagger1/spatial ...
+
+Each `--data` group is one row (e.g. the demonstrations, then each DAgger round). Object positions
+are replayed from the recorded MuJoCo states (`svvla.train.privileged`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, nargs="+", action="append", required=True, help="one group of datasets")
+    parser.add_argument("--low", type=float, default=0.11, help="gripper height (m) counted as low")
+    args = parser.parse_args()
+    from svvla.train.data import load_demos
+    from svvla.train.planner import _offsets
+    from svvla.train.privileged import OFFSET_SCALE
+
+    for group in args.data:
+        demos = load_demos(group)
+        near = up = down = total = far = 0
+        for demo, offsets in zip(demos, _offsets(demos), strict=True):
+            xy = np.linalg.norm(offsets[:, :2], axis=1) * OFFSET_SCALE  # object - gripper, metres
+            sel = (xy > 0.02) & (xy < 0.05) & (demo.proprio[:, 2] < args.low) & (demo.actions[:, 6] < 0)
+            near += int(sel.sum())
+            up += int((demo.actions[sel, 2] > 0.1).sum())
+            down += int((demo.actions[sel, 2] < -0.1).sum())
+            far += int((xy > 0.15).sum())
+            total += len(xy)
+        name = " ".join(str(p) for p in group)
+        share = f"labels up {up / near:.0%}, down {down / near:.0%}" if near else "no such states"
+        print(
+            f"{name}: {len(demos)} episodes, {total} states; low, open and 2-5 cm off the object: {near} "
+            f"({near / total:.1%}; {share}); object over 15 cm away: {far / total:.0%}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
