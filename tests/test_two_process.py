@@ -113,7 +113,9 @@ def test_sigterm_withdraws_the_token_and_exits_cleanly(endpoint: str) -> None:
             out, _ = proc.communicate(timeout=20)
         assert proc.returncode == 0
         text = out.decode()
-        assert "ready, listening on " + endpoint in text and "UNTRAINED" in text
+        assert "ready, listening on " + endpoint in text
+        shipped = default_planner_checkpoint()  # what a server given no --checkpoint says it serves
+        assert (f"trained checkpoint {shipped}" in text) if shipped else ("UNTRAINED" in text)
         assert "stopped: served 1" in text
     finally:
         if proc.poll() is None:
