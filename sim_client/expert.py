@@ -75,8 +75,10 @@ class ScriptedExpert:
 
         if self.phase == "approach":
             goal = np.array([obj[0], obj[1], obj[2] + APPROACH_Z])
-            if np.linalg.norm(eef[:2] - obj[:2]) <= RECENTER_XY and eef[2] < goal[2]:
-                goal[2] = eef[2] + 0.005  # already low and close: re-centre here, not up and down again
+            # already low and a little off: re-centre here, not up and down again (right over it, as
+            # after a failed grasp, it still backs up: the fingers need those steps to open)
+            if 0.02 < np.linalg.norm(eef[:2] - obj[:2]) <= RECENTER_XY and eef[2] < min(goal[2], APPROACH_Z):
+                goal[2] = eef[2] + 0.005
             if self._reached(goal, eef, xy_only=True) and self._yaw_ok(yaw):
                 self.phase = "descend"
         if self.phase == "descend":
