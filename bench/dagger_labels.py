@@ -23,13 +23,13 @@ def main() -> int:
     parser.add_argument("--low", type=float, default=0.11, help="gripper height (m) counted as low")
     args = parser.parse_args()
     from svvla.train.data import load_demos
-    from svvla.train.planner import _offsets
+    from svvla.train.planner import replayed_offsets
     from svvla.train.privileged import OFFSET_SCALE
 
     for group in args.data:
         demos = load_demos(group)
         near = up = down = total = far = 0
-        for demo, offsets in zip(demos, _offsets(demos), strict=True):
+        for demo, offsets in zip(demos, replayed_offsets(demos), strict=True):
             xy = np.linalg.norm(offsets[:, :2], axis=1) * OFFSET_SCALE  # object - gripper, metres
             sel = (xy > 0.02) & (xy < 0.05) & (demo.proprio[:, 2] < args.low) & (demo.actions[:, 6] < 0)
             near += int(sel.sum())

@@ -194,9 +194,11 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
             )
         log("recovering object and target positions from the recorded states (auxiliary targets)")
     train_b = Batches(
-        train, cfg.model, norm, cfg.augment_shift, _offsets(train) if aux else None, head_steps=cfg.head_steps
+        train, cfg.model, norm, cfg.augment_shift, replayed_offsets(train) if aux else None, head_steps=cfg.head_steps
     )
-    val_b = Batches(val, cfg.model, norm, 0, _offsets(val) if aux else None, head_steps=cfg.head_steps) if val else None
+    val_b: Batches | None = None
+    if val:
+        val_b = Batches(val, cfg.model, norm, 0, replayed_offsets(val) if aux else None, head_steps=cfg.head_steps)
     weights = chunk_weights(cfg.model.chunk_size, cfg.head_steps, cfg.head_weight)
     aux_weight = cfg.aux_weight if aux else 0.0
     torch.manual_seed(cfg.seed)
@@ -255,7 +257,7 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     return target
 
 
-def _offsets(demos: list[Demo]) -> list[np.ndarray]:
+def replayed_offsets(demos: list[Demo]) -> list[np.ndarray]:
     """Auxiliary targets of every demonstration (one replay environment per suite)."""
     from svvla.sim.env import TabletopEnv
 
