@@ -19,8 +19,7 @@ GRASP_Z = CUBE_HALF + 0.008  # finger tips clear the table: pressed on it, frict
 MAX_SPEED = 0.5  # fraction of the full action per step
 # how far off the object a gripper below the approach height may be and still re-centre at its
 # height (then go on down); further, it backs up to the approach height. Labels for a learner's own
-# drifted states (DAgger) follow the same rule: a straight "back up" for every small miss teaches an
-# imprecise policy to hover, not to grasp
+# drifted states (DAgger) follow the same rule: a correction towards the grasp, not away from it
 RECENTER_XY = 0.05
 
 

@@ -141,9 +141,9 @@ def test_expert_solves_at_least_95_percent_of_seeds() -> None:
     ("phase", "off", "backs_up"), [("descend", 0.03, False), ("approach", 0.03, False), ("descend", 0.08, True)]
 )
 def test_a_slight_miss_low_down_recentres_and_a_wide_miss_backs_up(phase: str, off: float, backs_up: bool) -> None:
-    """The expert's labels for a learner's own drifted states: 3 cm off at grasp height it moves over
-    the object at about that height (a straight "back up" would teach an imprecise policy to hover);
-    8 cm off it backs up to the approach height and starts over."""
+    """The expert's labels for a learner's own drifted states: 3 cm off, low down, it moves over the
+    object at about that height (towards the grasp, not away from it); 8 cm off it backs up to the
+    approach height and starts over."""
     env = TabletopEnv("goal", render_images=False)
     env.reset(seed=5)
     ep = env.episode
