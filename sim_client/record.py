@@ -30,6 +30,7 @@ from svvla.sim.env import TabletopEnv
 from svvla.sim.expert import ExpertConfig, ScriptedExpert
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_pos", "ee_ori", "gripper_states")
+COLLECTION_FILE = "collection.json"  # the settings a dataset was collected with, beside its demo.hdf5
 
 
 @dataclass(frozen=True)
@@ -161,7 +162,7 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     for stale in (out / "episodes").glob(".*.tmp"):  # left by a collector that was killed mid-write
         stale.unlink()
-    meta_path = out / "collection.json"
+    meta_path = out / COLLECTION_FILE
     meta = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()}
     if meta_path.exists():
         old = json.loads(meta_path.read_text())

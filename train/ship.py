@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 MANIFEST = "manifest.json"
-COLLECTION = "collection.json"  # written by `svvla data collect` beside demo.hdf5
 SIZE_LIMIT = 30 * 1024 * 1024  # what may be committed, all files together
 
 
@@ -27,11 +26,6 @@ def _sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def _collection(folder: Path) -> dict[str, Any]:
-    """The settings `svvla data collect` recorded beside a dataset (suite, episodes, seeds, noise, policy)."""
-    return json.loads((folder / COLLECTION).read_text())
 
 
 def _record(folder: Path, meta_file: str) -> dict[str, Any]:
@@ -67,6 +61,8 @@ def pack(
     root: Path, planner: Path, verifier: Path, reports: dict[str, Path], evaluations: dict[str, Path] | None = None
 ) -> dict[str, Any]:
     """Copy both models under `root` and write the manifest; refuses more than `SIZE_LIMIT` bytes."""
+    from svvla.sim.record import COLLECTION_FILE
+
     root.mkdir(parents=True, exist_ok=True)
     entries: dict[str, Any] = {}
     for name, source, meta_file in (("planner", planner, "config.json"), ("verifier", verifier, "verifier.json")):
@@ -83,8 +79,10 @@ def pack(
         ]
         if data and all(d.is_file() for d in data):  # the data is not shipped: say how big it was
             entries[name]["data_bytes"] = sum(d.stat().st_size for d in data)
-        collections = {str(d.parent): _collection(d.parent) for d in data if (d.parent / COLLECTION).is_file()}
-        if collections:  # and how it was recorded (for DAgger data: which policy drove)
+        # and how it was recorded (`svvla data collect`'s settings; for DAgger data, which policy drove)
+        settings = [d.parent / COLLECTION_FILE for d in data]
+        collections = {str(f.parent): json.loads(f.read_text()) for f in settings if f.is_file()}
+        if collections:
             entries[name]["data_collection"] = collections
     total = sum(f["bytes"] for e in entries.values() for f in e["files"].values())
     if total > SIZE_LIMIT:
