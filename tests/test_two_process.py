@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -164,9 +166,6 @@ def test_model_config_sizes_a_fresh_planner_and_bad_configs_fail_clearly(endpoin
 
 def test_a_local_planner_does_not_outlive_a_killed_parent(tmp_path: Path) -> None:
     """`svvla eval` or an edge SIGKILLed (no chance to stop its child): its planner server goes too."""
-    import subprocess
-    import sys
-
     pid_file = tmp_path / "server.pid"
     parent = subprocess.Popen(
         [
