@@ -30,7 +30,13 @@ from svvla.sim.env import TabletopEnv
 from svvla.sim.expert import ExpertConfig, ScriptedExpert
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_pos", "ee_ori", "gripper_states")
+DATASET_FILE = "demo.hdf5"  # a dataset folder's merged episodes
 COLLECTION_FILE = "collection.json"  # the settings a dataset was collected with, beside its demo.hdf5
+
+
+def dataset_file(path: Path) -> Path:
+    """The HDF5 file a `--data` argument names: the file itself, or a dataset folder's `demo.hdf5`."""
+    return path / DATASET_FILE if path.is_dir() else path
 
 
 @dataclass(frozen=True)
@@ -198,7 +204,7 @@ def merge(
 ) -> Path:
     """Rebuild `demo.hdf5` from the episodes of `seeds` in seed order: the successful ones, or all
     of them with `keep_failed` (policy-driven episodes: every visited state has its expert label)."""
-    target = out / "demo.hdf5"
+    target = out / DATASET_FILE
     kept, failed = [], []
 
     def write(f: h5py.File) -> None:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from svvla.sim.record import dataset_file
 
 
 @dataclass
@@ -32,8 +33,7 @@ def load_demos(paths: list[Path]) -> list[Demo]:
     """Every demo of every file (a `demo.hdf5` or a folder holding one), in file and demo order."""
     demos = []
     for path in paths:
-        path = path / "demo.hdf5" if path.is_dir() else path
-        with h5py.File(path, "r") as f:
+        with h5py.File(dataset_file(path), "r") as f:
             for name in sorted(f["data"], key=lambda n: int(n.split("_")[1])):
                 g = f["data"][name]
                 obs = g["obs"]
@@ -59,8 +59,7 @@ def content_hash(paths: list[Path]) -> str:
     """sha256 over the data files' bytes: names the exact data a checkpoint was trained on."""
     h = hashlib.sha256()
     for path in paths:
-        path = path / "demo.hdf5" if path.is_dir() else path
-        with open(path, "rb") as f:
+        with open(dataset_file(path), "rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
                 h.update(block)
     return h.hexdigest()

@@ -61,7 +61,7 @@ def pack(
     root: Path, planner: Path, verifier: Path, reports: dict[str, Path], evaluations: dict[str, Path] | None = None
 ) -> dict[str, Any]:
     """Copy both models under `root` and write the manifest; refuses more than `SIZE_LIMIT` bytes."""
-    from svvla.sim.record import COLLECTION_FILE
+    from svvla.sim.record import COLLECTION_FILE, dataset_file
 
     root.mkdir(parents=True, exist_ok=True)
     entries: dict[str, Any] = {}
@@ -74,9 +74,7 @@ def pack(
             shutil.copytree(source, target)
         files = {p.name: {"sha256": _sha256(p), "bytes": p.stat().st_size} for p in sorted(target.iterdir())}
         entries[name] = {"path": name, "files": files, "training": _record(target, meta_file)}
-        data = [
-            Path(d) / "demo.hdf5" if Path(d).is_dir() else Path(d) for d in entries[name]["training"].get("data", [])
-        ]
+        data = [dataset_file(Path(d)) for d in entries[name]["training"].get("data", [])]
         if data and all(d.is_file() for d in data):  # the data is not shipped: say how big it was
             entries[name]["data_bytes"] = sum(d.stat().st_size for d in data)
         # and how it was recorded (`svvla data collect`'s settings; for DAgger data, which policy drove)
