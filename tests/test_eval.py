@@ -96,8 +96,10 @@ def test_realtime_eval_counts_stalls_that_prefetch_removes(tmp_path: Path) -> No
     rows = {r["method"]: r for r in load_results(tmp_path / "results.jsonl")}
     assert {r["scene"] for r in rows.values()} == {"static-realtime-150ms"}
     base, pre = rows["base-k8"], rows["base-k8+prefetch"]
-    assert base["steps"] == pre["steps"] == 40 and base["wall_s"] >= 40 / 20 * 0.95
+    # a trained planner may succeed before the 40-tick cap: compare stalls per tick, not in total
+    for row in (base, pre):
+        assert 0 < row["steps"] <= 40 and row["wall_s"] >= row["steps"] / 20 * 0.95
     assert base["hold_steps"] >= 2 * base["planner_calls"]  # >= 2 of every ~3 ticks of a pass are stalls
-    assert pre["hold_steps"] < base["hold_steps"] / 2
+    assert pre["hold_steps"] / pre["steps"] < base["hold_steps"] / base["steps"] / 2
     assert "## Static scenes, real time at 20 Hz (planner ≥ 150ms per pass)" in text
     assert (tmp_path / "commands.txt").read_text() == "svvla eval (realtime test)\n"
