@@ -15,7 +15,6 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 
@@ -24,26 +23,21 @@ def main() -> int:
     parser.add_argument("--data", type=Path, nargs="+", required=True, help="policy-driven datasets")
     parser.add_argument("--low", type=float, default=0.11, help="gripper height (m) counted as low")
     args = parser.parse_args()
-    from svvla.sim.record import dataset_file
     from svvla.train.data import load_demos
     from svvla.train.planner import replayed_offsets
     from svvla.train.privileged import OFFSET_SCALE
 
     counts: dict[str, list[int]] = defaultdict(lambda: [0, 0, 0, 0])  # episodes, reached, lifted, succeeded
-    for path in args.data:
-        demos = load_demos([path])
-        with h5py.File(dataset_file(path), "r") as f:
-            names = sorted(f["data"], key=lambda n: int(n.split("_")[1]))
-            success = [bool(f["data"][n].attrs.get("success", False)) for n in names]
-        for demo, offsets, ok in zip(demos, replayed_offsets(demos), success, strict=True):
-            off = offsets * OFFSET_SCALE  # object - gripper, metres
-            xy = np.linalg.norm(off[:, :2], axis=1)
-            reached = bool(((xy < 0.02) & (demo.proprio[:, 2] < args.low)).any())
-            object_z = demo.proprio[:, 2] + off[:, 2]
-            lifted = bool((object_z - object_z[0] > 0.03).any())
-            row = counts[f"{demo.suite}/{demo.task}"]
-            for i, flag in enumerate((True, reached, lifted, ok)):
-                row[i] += int(flag)
+    demos = load_demos(args.data)
+    for demo, offsets in zip(demos, replayed_offsets(demos), strict=True):
+        off = offsets * OFFSET_SCALE  # object - gripper, metres
+        xy = np.linalg.norm(off[:, :2], axis=1)
+        reached = bool(((xy < 0.02) & (demo.proprio[:, 2] < args.low)).any())
+        object_z = demo.proprio[:, 2] + off[:, 2]
+        lifted = bool((object_z - object_z[0] > 0.03).any())
+        row = counts[f"{demo.suite}/{demo.task}"]
+        for i, flag in enumerate((True, reached, lifted, demo.success)):
+            row[i] += int(flag)
     print(f"{'task':<40} {'episodes':>8} {'reached':>8} {'lifted':>8} {'success':>8}")
     for task, (n, reached, lifted, ok) in sorted(counts.items()):
         print(f"{task:<40} {n:>8} {reached:>8} {lifted:>8} {ok:>8}")

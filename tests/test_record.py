@@ -137,6 +137,9 @@ def test_policy_driven_episodes_execute_the_policy_and_keep_expert_labels(tmp_pa
         )
         with h5py.File(out) as f:
             assert len(f["data"]) == kept  # failed expert episodes are left out, policy-driven ones kept
+    from svvla.train.data import load_demos
+
+    assert [d.success for d in load_demos([tmp_path / "2"])] == [False, False]  # the failures stay failures
 
 
 def test_a_missing_policy_checkpoint_is_a_clear_error(tmp_path: Path) -> None:

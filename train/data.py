@@ -24,6 +24,7 @@ class Demo:
     task: str = ""
     states: np.ndarray | None = None  # (N, nq + nv) MuJoCo states, for privileged targets
     driver: str = "expert"  # "policy": a DAgger episode (the policy acted, the expert only labelled)
+    success: bool = True  # whether the episode solved its task (policy-driven datasets keep failures)
 
 
 CAMERA_KEYS = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
@@ -48,6 +49,7 @@ def load_demos(paths: list[Path]) -> list[Demo]:
                         task=str(g.attrs.get("task", "")),
                         states=g["states"][:] if "states" in g else None,
                         driver=str(g.attrs.get("driver", "expert")),
+                        success=bool(g.attrs.get("success", True)),
                     )
                 )
     if not demos:
