@@ -125,9 +125,11 @@ class RealtimeRuntime(EdgeRuntime):
                 reason: str | None = None
                 if chunk is not None and idx >= limit:
                     chunk, reason = None, "exhausted"
+                override: np.ndarray | None = None
                 if chunk is not None and cfg.policy == "sv" and idx > first and idx % cfg.verify_every == 0:
                     assert context is not None
-                    if not self.verify(obs, chunk[idx], context, idx, t, stats):
+                    override = self.verify(obs, chunk[idx], context, idx, idx - first, t, stats)
+                    if override is None:
                         chunk, reason = None, "deviation"
                         if pending is not None:  # asked from an older observation than this one
                             self.planner.cancel(pending.future)
@@ -149,7 +151,7 @@ class RealtimeRuntime(EdgeRuntime):
                     action = self.hold_action(last_action)
                     stats.hold_steps += 1
                 else:
-                    action = chunk[idx]
+                    action = chunk[idx] if override is None else override
                     idx += 1
                     moves += 1
                 last_action = np.asarray(action, np.float32)

@@ -4,7 +4,9 @@ Per step: with no chunk, or the chunk used up, plan and execute its first action
 (policy `sv`) ask the verifier for a'_t from the current image and F0, compute E_t, and either
 execute the planned a_t (E_t <= tau) or drop the rest of the chunk, replan from the current
 observation and execute the new chunk's first action (`verify_every` N > 1 checks only every N-th
-action, as the paper's official code does with 8). Policy `open-loop` executes
+action, as the paper's official code does with 8; `min_replan_gap` G > 0 never replans a chunk
+younger than G actions: a rejected action of such a chunk is replaced by the verifier's a'_t, since
+a plan made from nearly the same observation would be the same plan). Policy `open-loop` executes
 `execute_horizon` actions of each chunk (BASE in the paper); `verifier-action` executes the
 verifier's a'_t instead of the planned action and replans only when the chunk is used up (the
 paper's "w/o replanning" ablation). When the planner fails, the robot
@@ -41,6 +43,7 @@ class EdgeConfig:
     chunk: int = 64  # at most this many actions of each plan are used
     execute_horizon: int | None = None  # open-loop: actions executed per chunk (default: chunk)
     verify_every: int = 1  # sv: check every N-th action of a chunk (the paper's official code: 8)
+    min_replan_gap: int = 0  # sv: a chunk younger than this many actions executes a'_t instead of replanning
     plan_timeout: float = 5.0
     max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
     gripper_index: int = 6
@@ -56,6 +59,8 @@ class EdgeConfig:
             raise ValueError("execute_horizon must lie in [1, chunk]")
         if not 1 <= self.verify_every <= self.chunk:
             raise ValueError("verify_every must lie in [1, chunk]")
+        if not 0 <= self.min_replan_gap <= self.chunk:
+            raise ValueError("min_replan_gap must lie in [0, chunk]")
 
     @property
     def horizon(self) -> int:
@@ -75,6 +80,7 @@ class EpisodeStats:
     planner_calls: int = 0
     verifier_calls: int = 0
     replans: int = 0
+    fallbacks: int = 0  # rejected actions of a chunk too young to replan, replaced by the verifier's
     hold_steps: int = 0
     faults: int = 0
     planner_ms: float = 0.0
@@ -155,12 +161,11 @@ class EdgeRuntime:
                 ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
                 stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
                 stats.verifier_calls += 1
-                override = (0.5 * (np.clip(ref, -1.0, 1.0) + 1.0) * (self._high - self._low) + self._low).astype(
-                    np.float32
-                )
+                override = self.to_action(ref)
             elif cfg.policy == "sv" and idx % cfg.verify_every == 0:
                 assert context is not None
-                if not self.verify(obs, chunk[idx], context, idx, t, stats):
+                override = self.verify(obs, chunk[idx], context, idx, idx, t, stats)
+                if override is None:
                     need_plan = "deviation"
 
             if need_plan is not None:
@@ -203,9 +208,11 @@ class EdgeRuntime:
 
     # ---- pieces the real-time runtime shares ---------------------------------------------------
 
-    def verify(self, obs: Mapping[str, Any], planned: np.ndarray, context: np.ndarray, idx: int, t: int,
-               stats: EpisodeStats) -> bool:  # fmt: skip
-        """Algorithm 1's check of the planned action at step t: True to execute it, False to replan."""
+    def verify(self, obs: Mapping[str, Any], planned: np.ndarray, context: np.ndarray, idx: int, age: int, t: int,
+               stats: EpisodeStats) -> np.ndarray | None:  # fmt: skip
+        """Algorithm 1's check of the planned action at step t (chunk index `idx`, `age` actions of the
+        chunk executed): the action to execute (planned, or a'_t for a chunk too young to replan), or
+        None to replan."""
         assert self.verifier is not None
         v0 = time.perf_counter()
         ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
@@ -214,12 +221,21 @@ class EdgeRuntime:
         e_t = deviation(ref, planned, self._low, self._high)
         stats.deviations.append(e_t)
         stats.verify_steps.append(t)
-        if e_t > self.config.tau:
-            stats.replans += 1
-            self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=self.config.tau)
-            return False
-        self.emit("step_accepted", t, index=idx, deviation=e_t)
-        return True
+        if e_t <= self.config.tau:
+            self.emit("step_accepted", t, index=idx, deviation=e_t)
+            return planned
+        if age < self.config.min_replan_gap:
+            stats.fallbacks += 1
+            self.emit("verifier_fallback", t, index=idx, deviation=e_t, tau=self.config.tau)
+            return self.to_action(ref)
+        stats.replans += 1
+        self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=self.config.tau)
+        return None
+
+    def to_action(self, reference: np.ndarray) -> np.ndarray:
+        """The verifier's normalised a'_t in the environment's action units."""
+        ref = np.clip(reference, -1.0, 1.0)
+        return (0.5 * (ref + 1.0) * (self._high - self._low) + self._low).astype(np.float32)
 
     def count_plan(self, plan: ReceivedPlan, t: int, stats: EpisodeStats, used: bool = True) -> None:
         """A chunk that arrived at step t: its call and its time (and, `used`, that it starts there)."""

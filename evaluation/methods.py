@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import re
+from dataclasses import dataclass, replace
 
 from svvla.client.runtime import EdgeConfig
 
@@ -16,6 +17,7 @@ class Method:
     horizon: int | None = None
     tau: float = 0.2
     verify_every: int = 1
+    min_replan_gap: int = 0  # a younger chunk executes the verifier's a'_t on rejection, no replan
     prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
     verifier: str | None = None  # "full", "no-context", "no-image"
     missing: str | None = None  # why the method cannot run yet
@@ -26,6 +28,7 @@ class Method:
             tau=self.tau,
             execute_horizon=self.horizon,
             verify_every=self.verify_every,
+            min_replan_gap=self.min_replan_gap,
             plan_timeout=plan_timeout,
         )
 
@@ -52,17 +55,39 @@ METHODS: dict[str, Method] = {
 }
 
 
+# Any other point of sv's grid by name, parts in this order: sv-tau0.3, sv-every8, sv-gap8,
+# sv-tau0.3-every8-gap16 (tau; verify every N-th action; no replan of a chunk younger than G actions).
+_SV_GRID = re.compile(r"sv(?:-tau(?P<tau>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?(?:-gap(?P<gap>\d+))?")
+
+
+def method_named(name: str) -> Method:
+    """The method a name stands for: a listed one, or a point of sv's tau x verify-every x gap grid."""
+    if name in METHODS:
+        return METHODS[name]
+    grid = _SV_GRID.fullmatch(name)
+    if grid is None:
+        known = ", ".join(METHODS)
+        raise ValueError(f"unknown method {name!r}; known: {known}, or sv-tau<X>-every<N>-gap<G> (any of the parts)")
+    tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
+    every = int(grid["every"]) if grid["every"] else 1
+    gap = int(grid["gap"]) if grid["gap"] else 0
+    if not 0.0 < tau < 1.0:
+        raise ValueError(f"method {name!r}: tau must lie in (0, 1)")
+    if gap > 64 or every > 64:
+        raise ValueError(f"method {name!r}: verify-every and gap must not exceed the chunk (64)")
+    return replace(METHODS["sv"], name=name, tau=tau, verify_every=every, min_replan_gap=gap)
+
+
 def resolve(names: list[str], realtime: bool = False) -> list[Method]:
     """The methods named, in order; a clear error for unknown or not-yet-runnable ones."""
     out = []
     for name in names:
-        if name not in METHODS:
-            raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
-        if METHODS[name].missing:
-            raise ValueError(f"method {name!r} cannot run: {METHODS[name].missing}")
-        if METHODS[name].prefetch and not realtime:
+        m = method_named(name)
+        if m.missing:
+            raise ValueError(f"method {name!r} cannot run: {m.missing}")
+        if m.prefetch and not realtime:
             raise ValueError(f"method {name!r} runs only with --realtime (prefetching hides real latency)")
-        if realtime and METHODS[name].policy == "verifier-action":
+        if realtime and m.policy == "verifier-action":
             raise ValueError(f"method {name!r} has no real-time variant")
-        out.append(METHODS[name])
+        out.append(m)
     return out

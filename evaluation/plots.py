@@ -12,10 +12,8 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
-from svvla.evaluation.methods import METHODS
+from svvla.evaluation.methods import method_named
 from svvla.evaluation.tables import PAPER_COST, scene_of, summarize
-
-TAU_SWEEP = ("sv-tau0.1", "sv", "sv-tau0.4")
 
 
 def _averages(rows: list[dict[str, Any]], cost: tuple[float, float]) -> dict[str, dict[str, float]]:
@@ -50,13 +48,22 @@ def success_vs_speedup(rows: list[dict[str, Any]], path: Path, title: str, cost=
     return path
 
 
+def _tau_point(name: str) -> bool:
+    """Whether a method is a point of the tau sweep: the full verifier checking every step."""
+    try:
+        m = method_named(name)
+    except ValueError:
+        return False
+    return m.policy == "sv" and m.verifier == "full" and m.verify_every == 1 and not m.prefetch
+
+
 def tau_sweep(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST) -> Path | None:
     """Success and planner calls against tau; None when fewer than two tau values were run."""
     avg = _averages(rows, cost)
-    run = [m for m in TAU_SWEEP if m in avg]
+    run = sorted((m for m in avg if _tau_point(m)), key=lambda m: method_named(m).tau)
     if len(run) < 2:
         return None
-    taus = [METHODS[m].tau for m in run]
+    taus = [method_named(m).tau for m in run]
     fig, ax = plt.subplots(figsize=(5.5, 4))
     ax.plot(taus, [100 * avg[m]["success"] for m in run], "o-", color="tab:blue", label="success")
     ax.set_xlabel("τ")
@@ -74,7 +81,7 @@ def tau_sweep(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COS
 
 def timeline(row: dict[str, Any], path: Path, tau: float | None = None) -> Path:
     """E_t of one episode against tau, chunk starts (grey), replans (red) and perturbations (orange)."""
-    tau = tau if tau is not None else METHODS[row["method"]].tau
+    tau = tau if tau is not None else method_named(row["method"]).tau
     fig, ax = plt.subplots(figsize=(8, 3.2))
     for i, step in enumerate(row.get("chunk_steps", [])):
         ax.axvline(step, color="0.7", lw=0.8, label="new chunk" if i == 0 else None)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from svvla.evaluation.methods import METHODS, Method, resolve
+from svvla.evaluation.methods import Method, method_named, resolve
 from svvla.evaluation.tables import by_scene, load_results, markdown, scene_of
 
 HELD_OUT_SEED = 10_000  # demonstrations are recorded from seed 0 up; evaluation starts far above
@@ -203,10 +203,10 @@ def _episode_figure(bench: _Bench, rows: list[dict[str, Any]], methods: list[Met
     mine = [r for r in by_scene(rows).get(cfg.scene, []) if r["method"] in names]
     if not mine:
         return []
-    verified = [r for r in mine if METHODS[r["method"]].policy == "sv"]
+    verified = [r for r in mine if method_named(r["method"]).policy == "sv"]
     pick = max(verified, key=lambda r: (r["replans"], -r["seed"])) if verified else mine[0]
     frames: list[Any] = []
-    row = bench.episode(pick["suite"], METHODS[pick["method"]], pick["seed"], on_frame=lambda o: frames.append(o))
+    row = bench.episode(pick["suite"], method_named(pick["method"]), pick["seed"], on_frame=lambda o: frames.append(o))
     stem = f"episode-{cfg.scene}-{row['method']}-{row['suite']}-{row['seed']}"
     paths = [timeline(row, cfg.out / f"{stem}.png")]
     video = _write_video([o["images"]["agentview"] for o in frames], stem, cfg.out)

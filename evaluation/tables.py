@@ -51,6 +51,7 @@ def summarize(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST
             "planner_calls": mean("planner_calls"),
             "verifier_calls": mean("verifier_calls"),
             "replans": mean("replans"),
+            "fallbacks": mean("fallbacks"),
             "hold_steps": mean("hold_steps"),
             "steps": mean("steps"),
             "steps_per_call": sum(e["steps"] for e in eps) / max(sum(e["planner_calls"] for e in eps), 1),
@@ -105,7 +106,7 @@ def _title(scene: str) -> str:
 
 
 def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -> list[str]:
-    from svvla.evaluation.methods import METHODS
+    from svvla.evaluation.methods import method_named
 
     stats = summarize(rows, cost)
     suites = sorted({s for s, _ in stats})
@@ -158,22 +159,23 @@ def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -
             f"{st['steps_per_call']:.1f} | {st['hold_steps']:.1f} | {st['planner_ms']:.0f} | "
             f"{st['transport_ms']:.0f} | {st['verifier_ms']:.0f} | {st['projected_s']:.2f} |"
         )
-    verified = [m for m in methods if m in METHODS and METHODS[m].verifier is not None]
+    verified = [m for m in methods if method_named(m).verifier is not None]
     if verified:
         ref = averages.get("sv")
         lines += [
             "",
             f"### Table 3 ({scene}): ablations and τ sensitivity",
             "",
-            "| method | τ | verify every | average success | vs sv (points) | replans per episode "
-            "| executed steps per replan | speed-up projected |",
-            "|---|---|---|---|---|---|---|---|",
+            "| method | τ | verify every | replan gap | average success | vs sv (points) | replans per episode "
+            "| verifier actions per episode | executed steps per replan | speed-up projected |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for m in verified:
-            spec, st, avg = METHODS[m], pooled[m], averages[m]
+            spec, st, avg = method_named(m), pooled[m], averages[m]
             delta = None if ref is None or avg is None else 100 * (avg - ref)
             lines.append(
-                f"| {m} | {spec.tau if spec.policy == 'sv' else '—'} | {spec.verify_every} | {_fmt(avg, '.1%')} | "
-                f"{_fmt(delta, '+.1f')} | {st['replans']:.1f} | {st['steps_per_call']:.1f} | {_fmt(speedups[m])}× |"
+                f"| {m} | {spec.tau if spec.policy == 'sv' else '—'} | {spec.verify_every} | {spec.min_replan_gap} | "
+                f"{_fmt(avg, '.1%')} | {_fmt(delta, '+.1f')} | {st['replans']:.1f} | {st['fallbacks']:.1f} | "
+                f"{st['steps_per_call']:.1f} | {_fmt(speedups[m])}× |"
             )
     return lines

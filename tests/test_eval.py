@@ -7,7 +7,7 @@ from pathlib import Path
 
 import imageio.v2 as imageio
 import pytest
-from svvla.evaluation.methods import resolve
+from svvla.evaluation.methods import method_named, resolve
 from svvla.evaluation.runner import EvalConfig, run_eval
 from svvla.evaluation.tables import load_results, summarize, wilson
 
@@ -28,6 +28,20 @@ def test_unknown_and_unbuilt_methods_are_refused_with_a_reason() -> None:
         resolve(["spec-decoding"])
     with pytest.raises(ValueError, match="only with --realtime"):
         resolve(["sv+prefetch"])
+
+
+def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
+    m = method_named("sv-tau0.3-every8")
+    assert (m.policy, m.verifier, m.tau, m.verify_every) == ("sv", "full", 0.3, 8)
+    assert (method_named("sv-every4").tau, method_named("sv-every4").verify_every) == (0.2, 4)
+    m = method_named("sv-tau0.25-every2-gap16")
+    assert (m.tau, m.verify_every, m.min_replan_gap) == (0.25, 2, 16)
+    assert m.edge_config(plan_timeout=1.0).min_replan_gap == 16
+    assert (method_named("sv-tau.35").tau, method_named("sv-tau.35").verify_every) == (0.35, 1)
+    assert method_named("sv-tau0.4") is method_named("sv-tau0.4")  # listed names stay the listed methods
+    for bad in ("sv-tau1.5", "sv-every0", "sv-every8-tau0.3", "sv-tau0.3x", "sv-gap65"):
+        with pytest.raises(ValueError):
+            method_named(bad)
 
 
 def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:

@@ -116,6 +116,24 @@ def tags(env: StepEnv) -> list[tuple[int, int]]:
     return [divmod(round(a[0] * 1000), 100) for a in env.executed]
 
 
+def test_a_chunk_younger_than_the_replan_gap_executes_the_verifier_action_instead_of_replanning() -> None:
+    env = StepEnv(length=20)
+    planner = ScriptedPlanner()
+    verifier = ScriptedVerifier(deviate_at={2, 3, 9, 14})
+    rt = EdgeRuntime(env, planner, verifier, EdgeConfig(policy="sv", tau=0.3, min_replan_gap=5))
+    stats = rt.run_episode(seed=0)
+    # steps 2 and 3 are indices 2, 3 of chunk 1 (younger than 5): the verifier's action, chunk 1 goes on;
+    # step 9 (index 9) replans; step 14 is index 5 of chunk 2, old enough: replan again
+    assert planner.seen_steps == [0, 9, 14]
+    assert stats.replans == 2 and stats.fallbacks == 2 and stats.planner_calls == 3
+    for step in (2, 3):
+        assert np.allclose(env.executed[step][:6], 0.9) and env.executed[step][6] == 0.0
+    kept = [tag for step, tag in enumerate(tags(env)) if step not in (2, 3)]
+    expected = [(1, i) for i in (0, 1, 4, 5, 6, 7, 8)] + [(2, i) for i in range(5)] + [(3, i) for i in range(6)]
+    assert kept == expected
+    assert [e["step"] for e in rt.events if e["kind"] == "verifier_fallback"] == [2, 3]
+
+
 def test_sv_accepts_then_replans_and_executes_the_new_chunk_first_action() -> None:
     env = StepEnv(length=20)
     planner = ScriptedPlanner()
