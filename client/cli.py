@@ -49,6 +49,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--execute-horizon", type=int, default=None, help="open-loop: actions executed per chunk")
     p.add_argument("--verify-every", type=int, default=1, help="sv: check every N-th action of a chunk (default 1)")
     p.add_argument(
+        "--min-replan-gap",
+        type=int,
+        default=0,
+        help="sv: never replan a chunk younger than G actions; a rejected action executes the verifier's a'_t "
+        "(default 0: every rejection replans, as in the paper)",
+    )
+    p.add_argument(
         "--planner",
         type=Path,
         default=None,
@@ -189,7 +196,8 @@ def _episode_line(i: int, s: EpisodeStats) -> str:
     return (
         f"episode {i:3d} seed {s.seed:5d}  {'SUCCESS' if s.success else 'fail   '}  steps {s.steps:4d}  "
         f"planner {s.planner_calls:3d}  verifier {s.verifier_calls:4d}  replans {s.replans:3d}  "
-        f"holds {s.hold_steps:3d}  planner {s.planner_ms:8.1f} ms  transport {s.transport_ms:6.1f} ms  "
+        + (f"verifier actions {s.fallbacks:3d}  " if s.fallbacks else "")
+        + f"holds {s.hold_steps:3d}  planner {s.planner_ms:8.1f} ms  transport {s.transport_ms:6.1f} ms  "
         f"verifier {s.verifier_ms:7.1f} ms  ({s.wall_s:.1f} s)"
     )
 
@@ -203,7 +211,8 @@ def _print_summary(
     print(f"success : {summary['success_rate'] * 100:.1f}% of {summary['episodes']} episodes")
     print(
         f"per episode: planner calls {summary['mean_planner_calls']}, verifier calls "
-        f"{summary['mean_verifier_calls']}, replans {summary['mean_replans']}, hold steps "
+        f"{summary['mean_verifier_calls']}, replans {summary['mean_replans']}, verifier actions "
+        f"{summary['mean_fallbacks']}, hold steps "
         f"{summary['mean_hold_steps']}, steps {summary['mean_steps']}"
     )
     print(
@@ -226,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
             chunk=args.chunk,
             execute_horizon=args.execute_horizon,
             verify_every=args.verify_every,
+            min_replan_gap=args.min_replan_gap,
             plan_timeout=args.plan_timeout,
         )
         if args.realtime and args.policy == "verifier-action":

@@ -300,6 +300,7 @@ def summarize(episodes: list[EpisodeStats]) -> dict[str, Any]:
                 "planner_calls",
                 "verifier_calls",
                 "replans",
+                "fallbacks",
                 "hold_steps",
                 "faults",
                 "planner_ms",
