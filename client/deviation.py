@@ -11,8 +11,12 @@ def normalize_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> n
     return np.clip(2.0 * (np.asarray(action, np.float64) - low) / span - 1.0, -1.0, 1.0)
 
 
-def deviation(reference: np.ndarray, planned: np.ndarray, low: np.ndarray, high: np.ndarray) -> float:
-    """E_t in [0, 1]: `reference` is the verifier's normalised action, `planned` is in env units."""
-    ref = np.clip(np.asarray(reference, np.float64), -1.0, 1.0)
-    plan = normalize_action(planned, low, high)
-    return float(np.abs(ref - plan).sum() / (2.0 * ref.shape[-1]))
+def deviation(
+    reference: np.ndarray, planned: np.ndarray, low: np.ndarray, high: np.ndarray, skip: int | None = None
+) -> float:
+    """E_t in [0, 1]: `reference` is the verifier's normalised action, `planned` is in env units;
+    `skip` leaves one dimension out (and out of the mean)."""
+    diff = np.abs(np.clip(np.asarray(reference, np.float64), -1.0, 1.0) - normalize_action(planned, low, high))
+    if skip is not None:
+        diff = np.delete(diff, skip, axis=-1)
+    return float(diff.sum() / (2.0 * diff.shape[-1]))

@@ -152,6 +152,9 @@ class RealtimeRuntime(EdgeRuntime):
                     stats.hold_steps += 1
                 else:
                     action = chunk[idx] if override is None else override
+                    if cfg.verifier_gripper:
+                        assert context is not None
+                        action = self.with_verifier_gripper(action, obs, context, t, stats)
                     idx += 1
                     moves += 1
                 last_action = np.asarray(action, np.float32)

@@ -6,7 +6,9 @@ execute the planned a_t (E_t <= tau) or drop the rest of the chunk, replan from 
 observation and execute the new chunk's first action (`verify_every` N > 1 checks only every N-th
 action, as the paper's official code does with 8; `min_replan_gap` G > 0 never replans a chunk
 younger than G actions: a rejected action of such a chunk is replaced by the verifier's a'_t, since
-a plan made from nearly the same observation would be the same plan). Policy `open-loop` executes
+a plan made from nearly the same observation would be the same plan). With `verifier_gripper` the
+gripper command of every executed action is the verifier's (its wrist-camera view of the fingers
+is closer to now than the plan), and E_t compares the other dimensions. Policy `open-loop` executes
 `execute_horizon` actions of each chunk (BASE in the paper); `verifier-action` executes the
 verifier's a'_t instead of the planned action and replans only when the chunk is used up (the
 paper's "w/o replanning" ablation). When the planner fails, the robot
@@ -44,6 +46,7 @@ class EdgeConfig:
     execute_horizon: int | None = None  # open-loop: actions executed per chunk (default: chunk)
     verify_every: int = 1  # sv: check every N-th action of a chunk (the paper's official code: 8)
     min_replan_gap: int = 0  # sv: a chunk younger than this many actions executes a'_t instead of replanning
+    verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
     plan_timeout: float = 5.0
     max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
     gripper_index: int = 6
@@ -116,6 +119,8 @@ class EdgeRuntime:
     ) -> None:
         if config.policy in ("sv", "verifier-action") and verifier is None:
             raise ValueError(f"policy {config.policy!r} needs a verifier")
+        if config.verifier_gripper and verifier is None:
+            raise ValueError("verifier_gripper needs a verifier")
         self.env = env
         self.planner = planner
         self.verifier = verifier
@@ -128,6 +133,7 @@ class EdgeRuntime:
         self.sinks = sinks
         self.events: list[dict[str, Any]] = []
         self._t0 = time.perf_counter()  # events carry seconds since the episode began
+        self._reference: tuple[int, np.ndarray, np.ndarray] | None = None  # (step, F0, a'_t): one call per step
 
     def emit(self, kind: str, step: int, **fields: Any) -> None:
         event = {"kind": kind, "step": step, "t_s": round(time.perf_counter() - self._t0, 4), **fields}
@@ -156,12 +162,8 @@ class EdgeRuntime:
             elif idx >= (cfg.horizon if cfg.policy == "open-loop" else cfg.chunk):
                 need_plan = "exhausted"
             elif cfg.policy == "verifier-action":  # ablation: the verifier's own action, never a replan
-                assert self.verifier is not None and context is not None
-                v0 = time.perf_counter()
-                ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
-                stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
-                stats.verifier_calls += 1
-                override = self.to_action(ref)
+                assert context is not None
+                override = self.to_action(self.reference(obs, context, t, stats))
             elif cfg.policy == "sv" and idx % cfg.verify_every == 0:
                 assert context is not None
                 override = self.verify(obs, chunk[idx], context, idx, idx, t, stats)
@@ -198,6 +200,9 @@ class EdgeRuntime:
                 self.emit("hold", t)
             else:
                 action = chunk[idx] if override is None else override
+                if cfg.verifier_gripper:
+                    assert context is not None
+                    action = self.with_verifier_gripper(action, obs, context, t, stats)
                 idx += 1
             last_action = np.asarray(action, np.float32)
             obs, ended = self.step_env(action, t, stats)
@@ -213,12 +218,9 @@ class EdgeRuntime:
         """Algorithm 1's check of the planned action at step t (chunk index `idx`, `age` actions of the
         chunk executed): the action to execute (planned, or a'_t for a chunk too young to replan), or
         None to replan."""
-        assert self.verifier is not None
-        v0 = time.perf_counter()
-        ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
-        stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
-        stats.verifier_calls += 1
-        e_t = deviation(ref, planned, self._low, self._high)
+        ref = self.reference(obs, context, t, stats)
+        skip = self.config.gripper_index if self.config.verifier_gripper else None
+        e_t = deviation(ref, planned, self._low, self._high, skip=skip)
         stats.deviations.append(e_t)
         stats.verify_steps.append(t)
         if e_t <= self.config.tau:
@@ -231,6 +233,27 @@ class EdgeRuntime:
         stats.replans += 1
         self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=self.config.tau)
         return None
+
+    def reference(self, obs: Mapping[str, Any], context: np.ndarray, t: int, stats: EpisodeStats) -> np.ndarray:
+        """The verifier's normalised a'_t for step t and this F0: one call however many uses it has."""
+        assert self.verifier is not None
+        if self._reference is not None and self._reference[0] == t and self._reference[1] is context:
+            return self._reference[2]
+        v0 = time.perf_counter()
+        ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
+        stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
+        stats.verifier_calls += 1
+        self._reference = (t, context, ref)
+        return ref
+
+    def with_verifier_gripper(
+        self, action: np.ndarray, obs: Mapping[str, Any], context: np.ndarray, t: int, stats: EpisodeStats
+    ) -> np.ndarray:
+        """`action` with the gripper command the verifier gives for step t."""
+        g = self.config.gripper_index
+        out = np.array(action, np.float32)
+        out[g] = self.to_action(self.reference(obs, context, t, stats))[g]
+        return out
 
     def to_action(self, reference: np.ndarray) -> np.ndarray:
         """The verifier's normalised a'_t in the environment's action units."""
@@ -249,6 +272,7 @@ class EdgeRuntime:
         """Reset the environment and the event log; the first observation and empty stats."""
         self.events = []
         self._t0 = time.perf_counter()
+        self._reference = None
         obs, info = self.env.reset(seed=seed)
         stats = EpisodeStats(
             seed=seed,

@@ -18,6 +18,7 @@ class Method:
     tau: float = 0.2
     verify_every: int = 1
     min_replan_gap: int = 0  # a younger chunk executes the verifier's a'_t on rejection, no replan
+    verifier_gripper: bool = False  # every executed action takes the verifier's gripper command
     prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
     verifier: str | None = None  # "full", "no-context", "no-image"
     missing: str | None = None  # why the method cannot run yet
@@ -29,6 +30,7 @@ class Method:
             execute_horizon=self.horizon,
             verify_every=self.verify_every,
             min_replan_gap=self.min_replan_gap,
+            verifier_gripper=self.verifier_gripper,
             plan_timeout=plan_timeout,
         )
 
@@ -60,14 +62,24 @@ METHODS: dict[str, Method] = {
 _SV_GRID = re.compile(r"sv(?:-tau(?P<tau>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?(?:-gap(?P<gap>\d+))?")
 
 
+VGRIP = "-vgrip"
+
+
 def method_named(name: str) -> Method:
-    """The method a name stands for: a listed one, or a point of sv's tau x verify-every x gap grid."""
+    """The method a name stands for: a listed one, or a point of sv's tau x verify-every x gap grid;
+    either with `-vgrip`: the gripper command of every executed action from the (full) verifier."""
+    if name.endswith(VGRIP) and len(name) > len(VGRIP):
+        base = method_named(name[: -len(VGRIP)])
+        return replace(base, name=name, verifier_gripper=True, verifier=base.verifier or "full")
     if name in METHODS:
         return METHODS[name]
     grid = _SV_GRID.fullmatch(name)
     if grid is None:
         known = ", ".join(METHODS)
-        raise ValueError(f"unknown method {name!r}; known: {known}, or sv-tau<X>-every<N>-gap<G> (any of the parts)")
+        raise ValueError(
+            f"unknown method {name!r}; known: {known}, or sv-tau<X>-every<N>-gap<G> (any of the parts), "
+            "any of them with -vgrip"
+        )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
     every = int(grid["every"]) if grid["every"] else 1
     gap = int(grid["gap"]) if grid["gap"] else 0

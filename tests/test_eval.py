@@ -39,7 +39,11 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
     assert m.edge_config(plan_timeout=1.0).min_replan_gap == 16
     assert (method_named("sv-tau.35").tau, method_named("sv-tau.35").verify_every) == (0.35, 1)
     assert method_named("sv-tau0.4") is method_named("sv-tau0.4")  # listed names stay the listed methods
-    for bad in ("sv-tau1.5", "sv-every0", "sv-every8-tau0.3", "sv-tau0.3x", "sv-gap65"):
+    g = method_named("base-k64-vgrip")
+    assert (g.policy, g.horizon, g.verifier, g.verifier_gripper) == ("open-loop", 64, "full", True)
+    assert method_named("sv-tau0.3-every8-vgrip").edge_config(plan_timeout=1.0).verifier_gripper
+    assert not method_named("sv-every8").verifier_gripper
+    for bad in ("sv-tau1.5", "sv-every0", "sv-every8-tau0.3", "sv-tau0.3x", "sv-gap65", "-vgrip", "base-k9-vgrip"):
         with pytest.raises(ValueError):
             method_named(bad)
 

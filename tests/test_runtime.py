@@ -134,6 +134,37 @@ def test_a_chunk_younger_than_the_replan_gap_executes_the_verifier_action_instea
     assert [e["step"] for e in rt.events if e["kind"] == "verifier_fallback"] == [2, 3]
 
 
+class GripperVerifier(ScriptedVerifier):
+    """ScriptedVerifier whose reference gripper is -1 on even steps and +1 on odd ones."""
+
+    def reference_action(self, image: np.ndarray, context: np.ndarray) -> np.ndarray:
+        ref = super().reference_action(image, context)
+        ref[6] = 1.0 if int(image[0, 0, 0]) % 2 else -1.0
+        return ref
+
+
+@pytest.mark.parametrize("policy", ["open-loop", "sv"])
+def test_verifier_gripper_commands_every_executed_action_and_leaves_e_t_to_the_arm(policy: str) -> None:
+    env = StepEnv(length=12)
+    planner = ScriptedPlanner()
+    verifier = GripperVerifier(deviate_at={6})
+    config = EdgeConfig(
+        policy=policy, tau=0.3, execute_horizon=8 if policy == "open-loop" else None, verifier_gripper=True
+    )
+    stats = EdgeRuntime(env, planner, verifier, config).run_episode(seed=0)
+    assert [a[6] for a in env.executed] == [1.0 if t % 2 else -1.0 for t in range(12)]
+    if policy == "sv":
+        # one call per step (check and gripper share it), and one more for the new chunk's F0 at the replan
+        assert verifier.steps == [*range(7), *range(6, 12)] and stats.verifier_calls == 13
+        # the plan's gripper (+1 on call 1) disagrees with the verifier's on half the steps, but only
+        # the arm counts: the one replan is the arm's deviation at step 6
+        assert stats.replans == 1 and planner.seen_steps == [0, 6]
+        assert max(stats.deviations) > 0.3 and sorted(stats.deviations)[-2] < 0.05  # a gripper miss alone: 1/7
+    else:
+        assert verifier.steps == list(range(12)) and stats.verifier_calls == 12
+        assert planner.seen_steps == [0, 8] and stats.replans == 0
+
+
 def test_sv_accepts_then_replans_and_executes_the_new_chunk_first_action() -> None:
     env = StepEnv(length=20)
     planner = ScriptedPlanner()
