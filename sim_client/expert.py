@@ -67,6 +67,10 @@ class ScriptedExpert:
         tgt = env.body_pos(ep.target_name)
         eef = env.eef_pos
         gripper = -1.0
+        if self.phase in ("approach", "descend") and env.grasped(ep.object_name):
+            # the object is already between the fingers (a learner grasped it while this expert, only
+            # labelling, still meant to reach it): carry on from there, never "open and reach again"
+            self.phase = "lift"
         if self.phase in ("approach", "descend"):
             self._yaw = self._goal_yaw()
         yaw = self._yaw if self._yaw is not None else quat_yaw(env.eef_quat)

@@ -167,6 +167,32 @@ def test_a_slight_miss_low_down_recentres_and_a_wide_miss_backs_up(phase: str, o
     env.close()
 
 
+def test_a_labelling_expert_that_finds_the_object_already_grasped_keeps_it_and_carries_on() -> None:
+    """A learner grasps and lifts the object while the expert, labelling only, has followed none of
+    it (still in "approach"): its label must keep the gripper closed and head for the target, not open
+    it to reach for the object again."""
+    env = TabletopEnv("goal", render_images=False)
+    env.reset(seed=5)
+    ep = env.episode
+    assert ep is not None
+    driver = ScriptedExpert(env, ExpertConfig(), np.random.default_rng(0))
+    for _ in range(200):  # the "learner": drive until the object is held above the table
+        env.step(driver.act())
+        if driver.phase == "carry":
+            break
+    assert env.grasped(ep.object_name) and env.body_pos(ep.object_name)[2] > 0.06
+    labeller = ScriptedExpert(env, ExpertConfig(), np.random.default_rng(1))  # starts in "approach"
+    labels = []
+    for _ in range(5):
+        labels.append(labeller.act())
+        env.step(labels[-1])
+    assert all(a[6] == 1.0 for a in labels), [a[6] for a in labels]
+    assert labeller.phase in ("lift", "carry")
+    target = env.body_pos(ep.target_name)[:2] - env.eef_pos[:2]
+    assert target @ labels[-1][:2] > 0  # towards the target
+    env.close()
+
+
 @pytest.mark.parametrize("suite", ["spatial", "object", "goal"])
 def test_every_task_of_every_suite_is_solved_by_the_expert(suite: str) -> None:
     env = TabletopEnv(suite, render_images=False)
