@@ -1,6 +1,8 @@
 """What the expert's labels say where a learner's own rollouts go and its demonstrations do not: the
 share of states with the open gripper low (below the approach height) and 2-5 cm off the object to
-pick, and how many of their labels move up (back towards the approach height) or down.
+pick, and how many of their labels move up (back towards the approach height) or down; and of the
+states with the object held between the fingers, how many are labelled "open the gripper" (in an
+expert's own demonstrations only its release does that).
 
     python bench/dagger_labels.py --data data/spatial data/object data/goal --data data/dagger1/spatial ...
 
@@ -17,6 +19,27 @@ from pathlib import Path
 import numpy as np
 
 
+def held_states(demo) -> np.ndarray:
+    """Per recorded step: whether both fingers touch the instructed object (MuJoCo state replayed)."""
+    import mujoco
+    from svvla.sim.env import TabletopEnv
+
+    if demo.states is None:
+        return np.zeros(len(demo.actions), bool)
+    env = _ENVS.get(demo.suite) or _ENVS.setdefault(demo.suite, TabletopEnv(demo.suite, render_images=False))
+    env.reset(seed=demo.seed)
+    assert env.episode is not None
+    out = np.zeros(len(demo.states), bool)
+    for t, state in enumerate(demo.states):
+        env.data.qpos[:] = state[: env.model.nq]
+        mujoco.mj_forward(env.model, env.data)
+        out[t] = env.grasped(env.episode.object_name)
+    return out
+
+
+_ENVS: dict = {}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, nargs="+", action="append", required=True, help="one group of datasets")
@@ -28,7 +51,7 @@ def main() -> int:
 
     for group in args.data:
         demos = load_demos(group)
-        near = up = down = total = far = 0
+        near = up = down = total = far = held = held_open = 0
         for demo, offsets in zip(demos, replayed_offsets(demos), strict=True):
             xy = np.linalg.norm(offsets[:, :2], axis=1) * OFFSET_SCALE  # object - gripper, metres
             sel = (xy > 0.02) & (xy < 0.05) & (demo.proprio[:, 2] < args.low) & (demo.actions[:, 6] < 0)
@@ -37,11 +60,15 @@ def main() -> int:
             down += int((demo.actions[sel, 2] < -0.1).sum())
             far += int((xy > 0.15).sum())
             total += len(xy)
+            grasped = held_states(demo)
+            held += int(grasped.sum())
+            held_open += int((grasped & (demo.actions[:, 6] < 0)).sum())
         name = " ".join(str(p) for p in group)
         share = f"labels up {up / near:.0%}, down {down / near:.0%}" if near else "no such states"
         print(
             f"{name}: {len(demos)} episodes, {total} states; low, open and 2-5 cm off the object: {near} "
-            f"({near / total:.1%}; {share}); object over 15 cm away: {far / total:.0%}"
+            f"({near / total:.1%}; {share}); object over 15 cm away: {far / total:.0%}; object held: {held}, "
+            f"labelled open: {held_open} ({held_open / max(held, 1):.1%})"
         )
     return 0
 
