@@ -173,9 +173,10 @@ def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -
         for m in verified:
             spec, st, avg = method_named(m), pooled[m], averages[m]
             delta = None if ref is None or avg is None else 100 * (avg - ref)
+            own = "every step" if spec.policy == "verifier-action" else f"{st['fallbacks']:.1f}"  # a'_t executed
             lines.append(
                 f"| {m} | {spec.tau if spec.policy == 'sv' else '—'} | {spec.verify_every} | {spec.min_replan_gap} | "
-                f"{_fmt(avg, '.1%')} | {_fmt(delta, '+.1f')} | {st['replans']:.1f} | {st['fallbacks']:.1f} | "
+                f"{_fmt(avg, '.1%')} | {_fmt(delta, '+.1f')} | {st['replans']:.1f} | {own} | "
                 f"{st['steps_per_call']:.1f} | {_fmt(speedups[m])}× |"
             )
     return lines
