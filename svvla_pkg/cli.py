@@ -90,12 +90,13 @@ def _checkpoints(args: argparse.Namespace) -> int:
         if args.action == "pack":
             reports = {k: Path(v) for k, v in (item.split("=", 1) for item in args.report)}
             evaluations = {k: Path(v) for k, v in (item.split("=", 1) for item in args.eval)}
-            manifest = pack(args.root, args.planner, args.verifier, reports, evaluations)
+            ablations = {k: Path(v) for k, v in (item.split("=", 1) for item in args.ablation)}
+            manifest = pack(args.root, args.planner, args.verifier, reports, evaluations, ablations)
             size = manifest["total_bytes"] / 2**20
             print(f"packed into {args.root}: {size:.2f} MiB, results {sorted(manifest['results'])}")
         else:
             manifest = verify(args.root)
-            print(f"{args.root}: every file matches its manifest; both models load")
+            print(f"{args.root}: every file matches its manifest; {', '.join(manifest['models'])} load")
     except (ValueError, OSError, KeyError) as exc:
         print(f"svvla checkpoints {args.action}: {exc}", file=sys.stderr)
         return 2
@@ -216,6 +217,13 @@ def build_parser() -> argparse.ArgumentParser:
             )
             sub.add_argument(
                 "--eval", action="append", default=[], metavar="NAME=DIR", help="an svvla eval folder (results.jsonl)"
+            )
+            sub.add_argument(
+                "--ablation",
+                action="append",
+                default=[],
+                metavar="VARIANT=DIR",
+                help="an ablation verifier to ship too (no-context=DIR, no-image=DIR): svvla eval's default for it",
             )
         sub.set_defaults(run=_checkpoints)
 

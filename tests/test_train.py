@@ -239,6 +239,20 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
     assert manifest["models"]["verifier"]["training"]["planner_sha256"]
     assert verify(root)["total_bytes"] == manifest["total_bytes"]
 
+    # an ablation verifier ships beside them, under the name svvla eval looks for; a mislabelled one
+    # is refused, and packing without it again leaves none behind unlisted
+    tiny_nc = TINY_VERIFIER.model_copy(update={"use_context": False})
+    no_context = train_verifier(
+        verifier_config(data, planner, tmp_path / "nc", 2, verifier=tiny_nc), log=lambda _: None
+    )
+    with pytest.raises(ValueError, match="not a no-image verifier"):
+        pack(root, planner, verifier, {}, ablations={"no-image": no_context})
+    pack(root, planner, verifier, {}, ablations={"no-context": no_context})
+    assert sorted(verify(root)["models"]) == ["planner", "verifier", "verifier-no-context"]
+    assert (root / "verifier-no-context" / "verifier.json").is_file()
+    pack(root, planner, verifier, {"base_k8": report}, {"main": evaluation})
+    assert not (root / "verifier-no-context").exists() and sorted(verify(root)["models"]) == ["planner", "verifier"]
+
     weights = root / "planner" / "model.safetensors"
     blob = bytearray(weights.read_bytes())
     blob[-1] ^= 0xFF

@@ -1,6 +1,7 @@
 """`svvla checkpoints pack|verify`: the shipped default models and their manifest.
 
-`pack` copies an exported planner and verifier into `checkpoints/` and writes `manifest.json` from
+`pack` copies an exported planner and verifier (and, optionally, the paper's ablation verifiers,
+as `verifier-no-context/` and `verifier-no-image/`) into `checkpoints/` and writes `manifest.json` from
 their own training records (command, seed, data paths and content hash, validation losses), each
 dataset's collection settings (for DAgger data, the policy that drove), the sha256 of every file,
 and the evaluation reports given with `--report NAME=FILE` (success rates and calls, each with the
@@ -57,15 +58,48 @@ def evaluation_record(folder: Path) -> dict[str, Any]:
     return {"commands": commands.read_text().splitlines() if commands.exists() else [], "results": out}
 
 
+ABLATIONS = {"no-context": (True, False), "no-image": (False, True)}  # variant -> (use_image, use_context)
+
+
+def _meta_file(name: str) -> str:
+    return "config.json" if name == "planner" else "verifier.json"
+
+
 def pack(
-    root: Path, planner: Path, verifier: Path, reports: dict[str, Path], evaluations: dict[str, Path] | None = None
+    root: Path,
+    planner: Path,
+    verifier: Path,
+    reports: dict[str, Path],
+    evaluations: dict[str, Path] | None = None,
+    ablations: dict[str, Path] | None = None,
 ) -> dict[str, Any]:
-    """Copy both models under `root` and write the manifest; refuses more than `SIZE_LIMIT` bytes."""
+    """Copy the models under `root` (an ablation verifier not given is removed there, so none is
+    left unlisted) and write the manifest; refuses more than `SIZE_LIMIT` bytes."""
     from svvla.sim.record import COLLECTION_FILE, dataset_file
 
+    ablations = ablations or {}
+    unknown = set(ablations) - set(ABLATIONS)
+    if unknown:
+        raise ValueError(f"unknown ablation {sorted(unknown)}; known: {', '.join(ABLATIONS)}")
+    for variant, source in ablations.items():
+        cfg = (
+            json.loads((source / "verifier.json").read_text()).get("config", {})
+            if (source / "verifier.json").is_file()
+            else {}
+        )
+        if (cfg.get("use_image", True), cfg.get("use_context", True)) != ABLATIONS[variant]:
+            raise ValueError(f"{source} is not a {variant} verifier")
     root.mkdir(parents=True, exist_ok=True)
+    for variant in set(ABLATIONS) - set(ablations):
+        shutil.rmtree(root / f"verifier-{variant}", ignore_errors=True)
+    models = [
+        ("planner", planner),
+        ("verifier", verifier),
+        *((f"verifier-{v}", p) for v, p in sorted(ablations.items())),
+    ]
     entries: dict[str, Any] = {}
-    for name, source, meta_file in (("planner", planner, "config.json"), ("verifier", verifier, "verifier.json")):
+    for name, source in models:
+        meta_file = _meta_file(name)
         if not (source / meta_file).is_file():
             raise ValueError(f"{source} is not an exported {name} (no {meta_file})")
         target = root / name
@@ -108,9 +142,14 @@ def verify(root: Path) -> dict[str, Any]:
         for file, info in entry["files"].items():
             if _sha256(folder / file) != info["sha256"]:
                 raise ValueError(f"{folder / file} does not match its sha256 in the manifest")
-        meta_file = "config.json" if name == "planner" else "verifier.json"
-        if _record(folder, meta_file) != entry["training"]:
+        if _record(folder, _meta_file(name)) != entry["training"]:
             raise ValueError(f"{name}'s training record differs from the manifest's")
     OFTPlanner.load(root / manifest["models"]["planner"]["path"])
-    TorchVerifier.load(root / manifest["models"]["verifier"]["path"])
+    for name, entry in manifest["models"].items():
+        if name == "planner":
+            continue
+        cfg = TorchVerifier.load(root / entry["path"]).cfg
+        want = ABLATIONS.get(name.removeprefix("verifier-"), (True, True))
+        if (cfg.use_image, cfg.use_context) != want:
+            raise ValueError(f"{name} is not the variant its name says")
     return manifest
