@@ -49,12 +49,14 @@ def success_vs_speedup(rows: list[dict[str, Any]], path: Path, title: str, cost=
 
 
 def _tau_point(name: str) -> bool:
-    """Whether a method is a point of the tau sweep: the full verifier checking every step."""
+    """Whether a method is a point of the tau sweep: Algorithm 1 as written (the full verifier checking
+    every step, any rejection replanning), only tau differing."""
     try:
         m = method_named(name)
     except ValueError:
         return False
-    return m.policy == "sv" and m.verifier == "full" and m.verify_every == 1 and not m.prefetch
+    plain = m.verify_every == 1 and m.min_replan_gap == 0 and not (m.prefetch or m.verifier_gripper)
+    return m.policy == "sv" and m.verifier == "full" and plain
 
 
 def tau_sweep(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST) -> Path | None:

@@ -48,6 +48,21 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
             method_named(bad)
 
 
+def test_the_tau_sweep_plots_only_plain_sv_points(tmp_path: Path) -> None:
+    from svvla.evaluation.plots import tau_sweep
+
+    def rows(method: str) -> list[dict]:
+        timing = {"planner_ms": 1.0, "transport_ms": 1.0, "verifier_ms": 1.0}
+        return [{"suite": "goal", "method": method, "seed": s, "success": s % 2 == 0, "steps": 40,
+                 "planner_calls": 5, "verifier_calls": 39, **timing} for s in range(4)]  # fmt: skip
+
+    base = rows("base-k8")
+    # sv-gap8 and sv-every8 share sv's tau but are other algorithms: no second tau point
+    assert tau_sweep(base + rows("sv") + rows("sv-gap8") + rows("sv-every8"), tmp_path / "a.png", "t") is None
+    assert tau_sweep(base + rows("sv") + rows("sv-tau0.35"), tmp_path / "b.png", "t") == tmp_path / "b.png"
+    assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
+
+
 def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
     cfg = EvalConfig(out=tmp_path, suites=["goal"], methods=["base-k8", "sv"], episodes=2, max_steps=12)
     lines: list[str] = []
