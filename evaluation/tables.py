@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -105,6 +106,14 @@ def _title(scene: str) -> str:
     return f"{kind.capitalize()} scenes" + (f", real time at 20 Hz (planner ≥ {latency} per pass)" if latency else "")
 
 
+def _known(name: str, lookup: Callable[[str], Any]) -> Any:
+    """The method a results row names, or None for a name this version does not know (old results)."""
+    try:
+        return lookup(name)
+    except ValueError:
+        return None
+
+
 def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -> list[str]:
     from svvla.evaluation.methods import method_named
 
@@ -159,7 +168,8 @@ def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -
             f"{st['steps_per_call']:.1f} | {st['hold_steps']:.1f} | {st['planner_ms']:.0f} | "
             f"{st['transport_ms']:.0f} | {st['verifier_ms']:.0f} | {st['projected_s']:.2f} |"
         )
-    verified = [m for m in methods if method_named(m).verifier is not None]
+    specs = {m: _known(m, method_named) for m in methods}
+    verified = [m for m in methods if specs[m] is not None and specs[m].verifier is not None]
     if verified:
         ref = averages.get("sv")
         lines += [
@@ -171,7 +181,8 @@ def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for m in verified:
-            spec, st, avg = method_named(m), pooled[m], averages[m]
+            spec, st, avg = specs[m], pooled[m], averages[m]
+            assert spec is not None
             delta = None if ref is None or avg is None else 100 * (avg - ref)
             own = "every step" if spec.policy == "verifier-action" else f"{st['fallbacks']:.1f}"  # a'_t executed
             lines.append(

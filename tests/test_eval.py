@@ -9,7 +9,7 @@ import imageio.v2 as imageio
 import pytest
 from svvla.evaluation.methods import method_named, resolve
 from svvla.evaluation.runner import EvalConfig, run_eval
-from svvla.evaluation.tables import load_results, summarize, wilson
+from svvla.evaluation.tables import load_results, markdown, summarize, wilson
 
 
 def test_wilson_interval_matches_the_published_values() -> None:
@@ -61,6 +61,10 @@ def test_the_tau_sweep_plots_only_plain_sv_points(tmp_path: Path) -> None:
     assert tau_sweep(base + rows("sv") + rows("sv-gap8") + rows("sv-every8"), tmp_path / "a.png", "t") is None
     assert tau_sweep(base + rows("sv") + rows("sv-tau0.35"), tmp_path / "b.png", "t") == tmp_path / "b.png"
     assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
+
+    # a results row whose method this version does not know (an older file) still tabulates
+    text = markdown(base + rows("sv") + rows("sv-retired-name"))
+    assert "| sv-retired-name |" in text and "| sv | 0.2 | 1 | 0 |" in text
 
 
 def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
