@@ -19,14 +19,17 @@ from pathlib import Path
 import numpy as np
 
 
-def held_states(demo) -> np.ndarray:
-    """Per recorded step: whether both fingers touch the instructed object (MuJoCo state replayed)."""
+def held_states(demo, envs: dict) -> np.ndarray:
+    """Per recorded step: whether both fingers touch the instructed object (MuJoCo state replayed;
+    `envs` keeps one environment per suite across calls)."""
     import mujoco
     from svvla.sim.env import TabletopEnv
 
     if demo.states is None:
         return np.zeros(len(demo.actions), bool)
-    env = _ENVS.get(demo.suite) or _ENVS.setdefault(demo.suite, TabletopEnv(demo.suite, render_images=False))
+    if demo.suite not in envs:
+        envs[demo.suite] = TabletopEnv(demo.suite, render_images=False)
+    env = envs[demo.suite]
     env.reset(seed=demo.seed)
     assert env.episode is not None
     out = np.zeros(len(demo.states), bool)
@@ -35,9 +38,6 @@ def held_states(demo) -> np.ndarray:
         mujoco.mj_forward(env.model, env.data)
         out[t] = env.grasped(env.episode.object_name)
     return out
-
-
-_ENVS: dict = {}
 
 
 def main() -> int:
@@ -49,6 +49,7 @@ def main() -> int:
     from svvla.train.planner import replayed_offsets
     from svvla.train.privileged import OFFSET_SCALE
 
+    envs: dict = {}
     for group in args.data:
         demos = load_demos(group)
         near = up = down = total = far = held = held_open = 0
@@ -60,7 +61,7 @@ def main() -> int:
             down += int((demo.actions[sel, 2] < -0.1).sum())
             far += int((xy > 0.15).sum())
             total += len(xy)
-            grasped = held_states(demo)
+            grasped = held_states(demo, envs)
             held += int(grasped.sum())
             held_open += int((grasped & (demo.actions[:, 6] < 0)).sum())
         name = " ".join(str(p) for p in group)

@@ -17,6 +17,8 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 WEIGHTS_FILE = "verifier.safetensors"
+VARIANTS: dict[str, tuple[bool, bool]] = {"full": (True, True), "no-context": (True, False), "no-image": (False, True)}
+"""Verifier variant name -> (use_image, use_context): the full verifier and the paper's two ablations."""
 CONFIG_FILE = "verifier.json"
 
 

@@ -13,7 +13,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from svvla.evaluation.methods import method_named
-from svvla.evaluation.tables import PAPER_COST, scene_of, summarize
+from svvla.evaluation.tables import PAPER_COST, known_method, scene_of, summarize
 
 
 def _averages(rows: list[dict[str, Any]], cost: tuple[float, float]) -> dict[str, dict[str, float]]:
@@ -51,9 +51,8 @@ def success_vs_speedup(rows: list[dict[str, Any]], path: Path, title: str, cost=
 def _tau_point(name: str) -> bool:
     """Whether a method is a point of the tau sweep: Algorithm 1 as written (the full verifier checking
     every step, any rejection replanning), only tau differing."""
-    try:
-        m = method_named(name)
-    except ValueError:
+    m = known_method(name)
+    if m is None:
         return False
     plain = m.verify_every == 1 and m.min_replan_gap == 0 and not (m.prefetch or m.verifier_gripper)
     return m.policy == "sv" and m.verifier == "full" and plain

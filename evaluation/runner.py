@@ -49,10 +49,10 @@ class EvalConfig:
 def _verifier(variant: str, path: Path | None, context_dim: int, progress: Callable[[str], None]):
     """The verifier variant a method needs: the given folder, else the shipped one, else a fresh
     (untrained) one, said out loud, so a smoke run works before any model is trained."""
-    from svvla.client.verifier import TorchVerifier, VerifierConfig
+    from svvla.client.verifier import VARIANTS, TorchVerifier, VerifierConfig
     from svvla.server.defaults import default_verifier_checkpoint
 
-    want = {"full": (True, True), "no-context": (True, False), "no-image": (False, True)}[variant]
+    want = VARIANTS[variant]
     path = path or default_verifier_checkpoint(variant)
     if path is None:
         flag = "--verifier" if variant == "full" else f"--verifier-{variant}"

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -106,17 +105,17 @@ def _title(scene: str) -> str:
     return f"{kind.capitalize()} scenes" + (f", real time at 20 Hz (planner ≥ {latency} per pass)" if latency else "")
 
 
-def _known(name: str, lookup: Callable[[str], Any]) -> Any:
-    """The method a results row names, or None for a name this version does not know (old results)."""
+def known_method(name: str) -> Any:
+    """The `Method` a results row names, or None for a name this version does not know (old results)."""
+    from svvla.evaluation.methods import method_named  # here, not at the top: methods imports the edge runtime
+
     try:
-        return lookup(name)
+        return method_named(name)
     except ValueError:
         return None
 
 
 def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -> list[str]:
-    from svvla.evaluation.methods import method_named
-
     stats = summarize(rows, cost)
     suites = sorted({s for s, _ in stats})
     methods = list(dict.fromkeys(r["method"] for r in rows))
@@ -168,7 +167,7 @@ def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -
             f"{st['steps_per_call']:.1f} | {st['hold_steps']:.1f} | {st['planner_ms']:.0f} | "
             f"{st['transport_ms']:.0f} | {st['verifier_ms']:.0f} | {st['projected_s']:.2f} |"
         )
-    specs = {m: _known(m, method_named) for m in methods}
+    specs = {m: known_method(m) for m in methods}
     verified = [m for m in methods if specs[m] is not None and specs[m].verifier is not None]
     if verified:
         ref = averages.get("sv")

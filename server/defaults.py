@@ -21,7 +21,12 @@ def default_planner_checkpoint() -> Path | None:
     return path if (path / "config.json").is_file() else None
 
 
+def verifier_folder(variant: str = "full") -> str:
+    """The folder a verifier variant ships in: `verifier/`, or `verifier-no-context/`, `verifier-no-image/`."""
+    return "verifier" if variant == "full" else f"verifier-{variant}"
+
+
 def default_verifier_checkpoint(variant: str = "full") -> Path | None:
-    """The shipped verifier (`verifier/`), or an ablation's (`verifier-no-context/`, `verifier-no-image/`)."""
-    path = checkpoint_root() / ("verifier" if variant == "full" else f"verifier-{variant}")
+    """The shipped verifier of this variant, if there is one."""
+    path = checkpoint_root() / verifier_folder(variant)
     return path if (path / "verifier.json").is_file() else None

@@ -58,9 +58,6 @@ def evaluation_record(folder: Path) -> dict[str, Any]:
     return {"commands": commands.read_text().splitlines() if commands.exists() else [], "results": out}
 
 
-ABLATIONS = {"no-context": (True, False), "no-image": (False, True)}  # variant -> (use_image, use_context)
-
-
 def _meta_file(name: str) -> str:
     return "config.json" if name == "planner" else "verifier.json"
 
@@ -75,28 +72,25 @@ def pack(
 ) -> dict[str, Any]:
     """Copy the models under `root` (an ablation verifier not given is removed there, so none is
     left unlisted) and write the manifest; refuses more than `SIZE_LIMIT` bytes."""
+    from svvla.client.verifier import VARIANTS
+    from svvla.server.defaults import verifier_folder
     from svvla.sim.record import COLLECTION_FILE, dataset_file
 
     ablations = ablations or {}
-    unknown = set(ablations) - set(ABLATIONS)
+    known = [v for v in VARIANTS if v != "full"]
+    unknown = set(ablations) - set(known)
     if unknown:
-        raise ValueError(f"unknown ablation {sorted(unknown)}; known: {', '.join(ABLATIONS)}")
-    for variant, source in ablations.items():
-        cfg = (
-            json.loads((source / "verifier.json").read_text()).get("config", {})
-            if (source / "verifier.json").is_file()
-            else {}
-        )
-        if (cfg.get("use_image", True), cfg.get("use_context", True)) != ABLATIONS[variant]:
+        raise ValueError(f"unknown ablation {sorted(unknown)}; known: {', '.join(known)}")
+    for variant, source in ablations.items():  # all checked before anything under root changes
+        meta = source / "verifier.json"
+        cfg = json.loads(meta.read_text()).get("config", {}) if meta.is_file() else {}
+        if (cfg.get("use_image", True), cfg.get("use_context", True)) != VARIANTS[variant]:
             raise ValueError(f"{source} is not a {variant} verifier")
     root.mkdir(parents=True, exist_ok=True)
-    for variant in set(ABLATIONS) - set(ablations):
-        shutil.rmtree(root / f"verifier-{variant}", ignore_errors=True)
-    models = [
-        ("planner", planner),
-        ("verifier", verifier),
-        *((f"verifier-{v}", p) for v, p in sorted(ablations.items())),
-    ]
+    for variant in set(known) - set(ablations):
+        shutil.rmtree(root / verifier_folder(variant), ignore_errors=True)
+    models = [("planner", planner), ("verifier", verifier)]
+    models += [(verifier_folder(v), source) for v, source in sorted(ablations.items())]
     entries: dict[str, Any] = {}
     for name, source in models:
         meta_file = _meta_file(name)
@@ -133,7 +127,8 @@ def pack(
 
 def verify(root: Path) -> dict[str, Any]:
     """Check `root` against its manifest; raises ValueError naming the first mismatch."""
-    from svvla.client.verifier import TorchVerifier
+    from svvla.client.verifier import VARIANTS, TorchVerifier
+    from svvla.server.defaults import verifier_folder
     from svvla.server.oft import OFTPlanner
 
     manifest = json.loads((root / MANIFEST).read_text())
@@ -145,11 +140,13 @@ def verify(root: Path) -> dict[str, Any]:
         if _record(folder, _meta_file(name)) != entry["training"]:
             raise ValueError(f"{name}'s training record differs from the manifest's")
     OFTPlanner.load(root / manifest["models"]["planner"]["path"])
+    variant_of = {verifier_folder(v): v for v in VARIANTS}
     for name, entry in manifest["models"].items():
         if name == "planner":
             continue
+        if name not in variant_of:
+            raise ValueError(f"the manifest lists an unknown model {name!r}")
         cfg = TorchVerifier.load(root / entry["path"]).cfg
-        want = ABLATIONS.get(name.removeprefix("verifier-"), (True, True))
-        if (cfg.use_image, cfg.use_context) != want:
+        if (cfg.use_image, cfg.use_context) != VARIANTS[variant_of[name]]:
             raise ValueError(f"{name} is not the variant its name says")
     return manifest
