@@ -1,7 +1,10 @@
 """Where a policy's own rollouts fail, per task: how many episodes brought the open gripper low and
-within 2 cm of the object to pick (reached), lifted that object at least 3 cm (lifted), and
-succeeded. Reads policy-driven datasets (`svvla data collect --policy P`), which keep failed
-episodes and their MuJoCo states.
+within 2 cm of the object to pick (reached), lifted that object at least 3 cm (lifted), dropped it
+back onto the table while the executed gripper command stayed "closed" (slipped: the grasp did not
+hold), and succeeded. Then, for lifts that slipped and lifts that held, how far off centre the
+object sat between the fingers when it left the table (x: along the finger pads, which the front
+camera sees as depth; y: the closing direction). Reads policy-driven datasets (`svvla data collect
+--policy P`), which keep failed episodes, their MuJoCo states and the executed actions.
 
     python bench/rollout_outcomes.py --data runs/check/spatial runs/check/object runs/check/goal
 
@@ -27,22 +30,37 @@ def main() -> int:
     from svvla.train.planner import replayed_offsets
     from svvla.train.privileged import OFFSET_SCALE
 
-    counts: dict[str, list[int]] = defaultdict(lambda: [0, 0, 0, 0])  # episodes, reached, lifted, succeeded
+    counts: dict[str, list[int]] = defaultdict(lambda: [0, 0, 0, 0, 0])  # episodes, reached, lifted, slipped, succeeded
+    lift_offsets: dict[str, list[np.ndarray]] = {"slipped": [], "held": []}
     demos = load_demos(args.data)
     for demo, offsets in zip(demos, replayed_offsets(demos), strict=True):
         off = offsets * OFFSET_SCALE  # object - gripper, metres
         xy = np.linalg.norm(off[:, :2], axis=1)
         reached = bool(((xy < 0.02) & (demo.proprio[:, 2] < args.low)).any())
         object_z = demo.proprio[:, 2] + off[:, 2]
-        lifted = bool((object_z - object_z[0] > 0.03).any())
+        above = object_z - object_z[0] > 0.03
+        lifted = bool(above.any())
+        slipped = False
+        if lifted:
+            lift = int(np.argmax(above))
+            back = np.nonzero(object_z[lift:] - object_z[0] < 0.01)[0]
+            executed = demo.executed if demo.executed is not None else demo.actions
+            slipped = bool(len(back)) and bool((executed[lift : lift + back[0] + 1, 6] > 0).all())
+            lift_offsets["slipped" if slipped else "held"].append(np.abs(off[lift, :2]))
         row = counts[f"{demo.suite}/{demo.task}"]
-        for i, flag in enumerate((True, reached, lifted, demo.success)):
+        for i, flag in enumerate((True, reached, lifted, slipped, demo.success)):
             row[i] += int(flag)
-    print(f"{'task':<40} {'episodes':>8} {'reached':>8} {'lifted':>8} {'success':>8}")
-    for task, (n, reached, lifted, ok) in sorted(counts.items()):
-        print(f"{task:<40} {n:>8} {reached:>8} {lifted:>8} {ok:>8}")
+    columns = ("episodes", "reached", "lifted", "slipped", "success")
+    print(f"{'task':<40}" + "".join(f" {c:>8}" for c in columns))
+    for task, row in sorted(counts.items()):
+        print(f"{task:<40}" + "".join(f" {v:>8}" for v in row))
     total = np.sum(list(counts.values()), axis=0)
-    print(f"{'all':<40} {total[0]:>8} {total[1]:>8} {total[2]:>8} {total[3]:>8}")
+    print(f"{'all':<40}" + "".join(f" {v:>8}" for v in total))
+    print("\nobject offset from the gripper when it left the table, median |x| / |y| (mm):")
+    for kind, rows in lift_offsets.items():
+        if rows:
+            med = np.median(np.array(rows), axis=0) * 1000
+            print(f"  {kind:<8} {len(rows):>4} lifts   {med[0]:5.1f} / {med[1]:4.1f}")
     return 0
 
 

@@ -1,7 +1,11 @@
 """Scripted expert with privileged state: a waypoint state machine emitting OSC_POSE delta actions.
 
 Optional action noise (`perturb`) perturbs the executed action while the expert keeps closing the loop
-on the real state, so recorded demonstrations include recoveries from states off the ideal path.
+on the real state, so recorded demonstrations include recoveries from states off the ideal path. An
+optional off-centre descent (`grasp_offset`) is a steady push on the executed action while the
+gripper goes down to the object, lifted for its last `OFFSET_FREE_Z` metres: the demonstrations then
+hold low, open, off-centre grippers and the expert's re-centring from there, the states a learned
+policy reaches before it closes on an object's edge and loses it (`bench/rollout_outcomes.py`).
 """
 
 from __future__ import annotations
@@ -21,11 +25,16 @@ MAX_SPEED = 0.5  # fraction of the full action per step
 # height (then go on down); further, it backs up to the approach height. Labels for a learner's own
 # drifted states (DAgger) follow the same rule: a correction towards the grasp, not away from it
 RECENTER_XY = 0.05
+OFFSET_FREE_Z = 0.03  # an off-centre descent's push stops this far above the grasp height
+MAX_GRASP_OFFSET = 0.018  # below the 2 cm at which a descending expert stops to re-centre
 
 
 @dataclass
 class ExpertConfig:
     noise: float = 0.0  # std of Gaussian action noise added to position/rotation dims
+    # off-centre descents: each episode draws a horizontal direction and a size up to this many
+    # metres; while descending, the executed action is pushed so the gripper settles that far off
+    grasp_offset: float = 0.0
     pos_tol: float = 0.008
     yaw_tol: float = 0.05
     close_steps: int = 6
@@ -49,6 +58,12 @@ class ScriptedExpert:
         self.phase = "approach"
         self._timer = 0
         self._yaw: float | None = None
+        self._push = np.zeros(2)
+        if self.config.grasp_offset > 0:
+            angle = self.rng.uniform(0.0, 2 * np.pi)
+            size = self.rng.uniform(0.3, 1.0) * self.config.grasp_offset
+            # executed = label + push settles where the label (goal - eef) / POS_SCALE equals -push
+            self._push = size / POS_SCALE * np.array([np.cos(angle), np.sin(angle)])
 
     def _goal_yaw(self) -> float:
         """Nearest gripper yaw aligned with a cube face (cubes are 90-degree symmetric)."""
@@ -135,17 +150,22 @@ class ScriptedExpert:
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
     def perturb(self, action: np.ndarray) -> np.ndarray:
-        """The action to execute: the expert's own plus Gaussian noise (none when `noise` is 0).
+        """The action to execute: the expert's own plus Gaussian noise (none when `noise` is 0) and,
+        while descending above `OFFSET_FREE_Z` over the grasp height, the episode's off-centre push.
 
         Demonstrations label each state with the clean action while executing the perturbed one, so
         learners see states off the ideal path together with the expert's correction from there.
         """
         noise = self.config.noise
-        if noise <= 0:
+        pushing = self.phase == "descend" and self.env.eef_pos[2] > GRASP_Z + OFFSET_FREE_Z and self._push.any()
+        if noise <= 0 and not pushing:
             return action
         out = action.astype(np.float64)
-        out[:3] += self.rng.normal(0.0, noise, 3)
-        out[3:6] += self.rng.normal(0.0, noise * 0.25, 3)  # yaw must still converge
+        if noise > 0:
+            out[:3] += self.rng.normal(0.0, noise, 3)
+            out[3:6] += self.rng.normal(0.0, noise * 0.25, 3)  # yaw must still converge
+        if pushing:
+            out[:2] += self._push
         return np.clip(out, -1.0, 1.0).astype(np.float32)
 
     def _reached(self, goal: np.ndarray, eef: np.ndarray, xy_only: bool = False, tol: float | None = None) -> bool:

@@ -27,7 +27,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 from svvla.sim.env import TabletopEnv
-from svvla.sim.expert import ExpertConfig, ScriptedExpert
+from svvla.sim.expert import MAX_GRASP_OFFSET, ExpertConfig, ScriptedExpert
 
 OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "ee_pos", "ee_ori", "gripper_states")
 DATASET_FILE = "demo.hdf5"  # a dataset folder's merged episodes
@@ -49,6 +49,7 @@ class CollectConfig:
     episodes: int = 50
     first_seed: int = 0
     noise: float = 0.05
+    grasp_offset: float = 0.0  # off-centre descents up to this many metres (`ExpertConfig.grasp_offset`)
     image_size: int = 128
     # DAgger: a planner checkpoint drives the arm (replanning every `horizon` actions) while the
     # expert labels every state it visits; such episodes are kept whether or not they succeed
@@ -59,6 +60,8 @@ class CollectConfig:
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.noise < 0 or self.first_seed < 0 or self.horizon < 1:
             raise ValueError("episodes must be >= 1, noise >= 0, first_seed >= 0, horizon >= 1")
+        if not 0.0 <= self.grasp_offset <= MAX_GRASP_OFFSET:
+            raise ValueError(f"grasp_offset must lie in [0, {MAX_GRASP_OFFSET}] m (further off, the expert backs up)")
 
 
 Policy = Callable[[dict], np.ndarray]
@@ -80,12 +83,19 @@ def planner_policy(checkpoint: Path) -> Policy:
 
 
 def record_episode(
-    env: TabletopEnv, seed: int, noise: float, policy: Policy | None = None, horizon: int = 8
+    env: TabletopEnv,
+    seed: int,
+    noise: float,
+    policy: Policy | None = None,
+    horizon: int = 8,
+    grasp_offset: float = 0.0,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """One episode as arrays (every state with the expert's label) and its attributes. The expert
-    (plus `noise`) drives, or with `policy` the policy does, executing `horizon` actions per chunk."""
+    (plus `noise` and off-centre descents up to `grasp_offset`) drives, or with `policy` the policy
+    does, executing `horizon` actions per chunk."""
     obs, info = env.reset(seed=seed)
-    expert = ScriptedExpert(env, ExpertConfig(noise=noise), np.random.default_rng(seed + 1_000_003))
+    config = ExpertConfig(noise=noise, grasp_offset=grasp_offset)
+    expert = ScriptedExpert(env, config, np.random.default_rng(seed + 1_000_003))
     rows: dict[str, list[np.ndarray]] = {
         k: [] for k in ("actions", "executed", "rewards", "dones", "states", *OBS_KEYS)
     }
@@ -172,8 +182,8 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     meta = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()}
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
-        keys = ("suite", "task", "noise", "image_size", "policy", "horizon", "max_steps")
-        changed = {k for k in keys if old.get(k) != meta[k]}
+        keys = ("suite", "task", "noise", "grasp_offset", "image_size", "policy", "horizon", "max_steps")
+        changed = {k for k in keys if old.get(k, 0.0 if k == "grasp_offset" else None) != meta[k]}
         if changed:
             raise ValueError(f"{out} was collected with other {', '.join(sorted(changed))}; use a new --out")
     meta_path.write_text(json.dumps(meta, indent=2))
@@ -186,7 +196,7 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     start = time.perf_counter()
     try:
         for i, seed in enumerate(todo, 1):
-            arrays, attrs = record_episode(env, seed, config.noise, policy, config.horizon)
+            arrays, attrs = record_episode(env, seed, config.noise, policy, config.horizon, config.grasp_offset)
             _atomic_h5(episode_path(out, seed), lambda f, a=arrays, t=attrs: _write_group(f, a, t))
             rate = (time.perf_counter() - start) / i
             progress(

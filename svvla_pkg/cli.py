@@ -20,6 +20,7 @@ def _data_collect(args: argparse.Namespace) -> int:
             episodes=args.episodes,
             first_seed=args.first_seed,
             noise=args.noise,
+            grasp_offset=args.grasp_offset,
             image_size=args.image_size,
             policy=args.policy,
             horizon=args.horizon,
@@ -137,6 +138,13 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--episodes", type=int, default=50)
     collect.add_argument("--first-seed", type=int, default=0)
     collect.add_argument("--noise", type=float, default=0.05, help="std of action noise executed (labels stay clean)")
+    collect.add_argument(
+        "--grasp-offset",
+        type=float,
+        default=0.0,
+        help="off-centre descents: the executed action pushes the descending gripper up to this many metres "
+        "off the object, the expert re-centres over the last 3 cm (labels stay clean)",
+    )
     collect.add_argument("--image-size", type=int, default=128)
     collect.add_argument(
         "--policy",

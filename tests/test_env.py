@@ -167,6 +167,39 @@ def test_a_slight_miss_low_down_recentres_and_a_wide_miss_backs_up(phase: str, o
     env.close()
 
 
+def _low_open_offsets(env: TabletopEnv, seed: int, config: ExpertConfig) -> tuple[bool, float, float]:
+    """One expert episode: (success, the largest horizontal offset of the open gripper from the object
+    while below 6 cm, that offset at the step the gripper closes)."""
+    env.reset(seed=seed)
+    ep = env.episode
+    assert ep is not None
+    expert = ScriptedExpert(env, config, np.random.default_rng(seed))
+    widest, at_close = 0.0, float("nan")
+    while True:
+        label = expert.act()
+        off = float(np.linalg.norm(env.eef_pos[:2] - env.body_pos(ep.object_name)[:2]))
+        if label[6] < 0 and env.eef_pos[2] < 0.06 and not env.grasped(ep.object_name):
+            widest = max(widest, off)
+        if label[6] > 0 and np.isnan(at_close):
+            at_close = off
+        _, _, terminated, truncated, info = env.step(expert.perturb(label))
+        if terminated or truncated:
+            return bool(info["success"]), widest, at_close
+
+
+def test_off_centre_descents_reach_low_off_centre_states_and_the_expert_recentres_before_closing() -> None:
+    """`grasp_offset` shows learners what their own failed grasps start from (a low, open gripper a
+    centimetre or more off the object) together with the expert's way out: it re-centres and closes
+    over the middle, and still succeeds."""
+    env = TabletopEnv("object", render_images=False)
+    plain = [_low_open_offsets(env, seed, ExpertConfig(noise=0.05)) for seed in range(300, 310)]
+    pushed = [_low_open_offsets(env, seed, ExpertConfig(noise=0.05, grasp_offset=0.018)) for seed in range(300, 310)]
+    env.close()
+    assert all(ok for ok, _, _ in pushed)
+    assert np.median([w for _, w, _ in pushed]) > 0.01 > np.median([w for _, w, _ in plain])
+    assert np.median([c for _, _, c in pushed]) < 0.006  # closes over the middle all the same
+
+
 def test_a_labelling_expert_that_finds_the_object_already_grasped_keeps_it_and_carries_on() -> None:
     """A learner grasps and lifts the object while the expert, labelling only, has followed none of
     it (still in "approach"): its label must keep the gripper closed and head for the target, not open

@@ -70,6 +70,10 @@ def test_resume_records_only_missing_seeds_and_refuses_other_settings(tmp_path: 
         assert [int(f[f"data/demo_{i}"].attrs["seed"]) for i in range(3)] == [0, 1, 2]
     with pytest.raises(ValueError, match="noise"):
         collect(CollectConfig(out=tmp_path, episodes=3, noise=0.3), progress=quiet)
+    with pytest.raises(ValueError, match="grasp_offset"):  # resuming with other off-centre descents
+        collect(CollectConfig(out=tmp_path, episodes=3, grasp_offset=0.01), progress=quiet)
+    with pytest.raises(ValueError, match="grasp_offset must lie"):  # so far off the expert would back up
+        CollectConfig(out=tmp_path, grasp_offset=0.03)
 
 
 def test_a_killed_collector_leaves_only_whole_episodes_and_resumes(tmp_path: Path) -> None:

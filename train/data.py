@@ -25,6 +25,7 @@ class Demo:
     states: np.ndarray | None = None  # (N, nq + nv) MuJoCo states, for privileged targets
     driver: str = "expert"  # "policy": a DAgger episode (the policy acted, the expert only labelled)
     success: bool = True  # whether the episode solved its task (policy-driven datasets keep failures)
+    executed: np.ndarray | None = None  # (N, 7) what ran: the label plus noise, or the policy's own action
 
 
 CAMERA_KEYS = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
@@ -50,6 +51,7 @@ def load_demos(paths: list[Path]) -> list[Demo]:
                         states=g["states"][:] if "states" in g else None,
                         driver=str(g.attrs.get("driver", "expert")),
                         success=bool(g.attrs.get("success", True)),
+                        executed=g["executed"][:].astype(np.float32) if "executed" in g else None,
                     )
                 )
     if not demos:
