@@ -40,8 +40,8 @@ def main() -> int:
     batches = Batches(demos, planner.cfg, planner.norm, 0, replayed_offsets(demos))
     truth, error = [], []
     for d, demo in enumerate(demos):
-        executed = demo.executed if demo.executed is not None else demo.actions
-        closes = np.nonzero((executed[1:, 6] > 0) & (executed[:-1, 6] <= 0))[0] + 1
+        ran = demo.ran
+        closes = np.nonzero((ran[1:, 6] > 0) & (ran[:-1, 6] <= 0))[0] + 1
         if not len(closes):
             continue
         rows = np.array([(d, t) for t in range(max(0, closes[0] - 3), closes[0] + 1)])

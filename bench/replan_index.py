@@ -62,7 +62,7 @@ def first_chunk_length(ep: dict) -> int:
 
 
 def main() -> None:
-    from svvla.evaluation.methods import method_named
+    from svvla.evaluation.tables import known_method
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--results", type=Path, required=True, help="an eval's results.jsonl")
@@ -78,11 +78,8 @@ def main() -> None:
                 if ep["scene"] == args.scene:
                     episodes[ep["method"]].append(ep)
     for name in sorted(episodes):
-        try:
-            method = method_named(name)
-        except ValueError:
-            continue
-        if method.policy != "sv" or not any(ep["verify_steps"] for ep in episodes[name]):
+        method = known_method(name)
+        if method is None or method.policy != "sv" or not any(ep["verify_steps"] for ep in episodes[name]):
             continue
         eps = episodes[name]
         total = sum(len(ep["verify_steps"]) for ep in eps)

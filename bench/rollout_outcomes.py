@@ -44,8 +44,7 @@ def main() -> int:
         if lifted:
             lift = int(np.argmax(above))
             back = np.nonzero(object_z[lift:] - object_z[0] < 0.01)[0]
-            executed = demo.executed if demo.executed is not None else demo.actions
-            slipped = bool(len(back)) and bool((executed[lift : lift + back[0] + 1, 6] > 0).all())
+            slipped = bool(len(back)) and bool((demo.ran[lift : lift + back[0] + 1, 6] > 0).all())
             lift_offsets["slipped" if slipped else "held"].append(np.abs(off[lift, :2]))
         row = counts[f"{demo.suite}/{demo.task}"]
         for i, flag in enumerate((True, reached, lifted, slipped, demo.success)):

@@ -27,6 +27,11 @@ class Demo:
     success: bool = True  # whether the episode solved its task (policy-driven datasets keep failures)
     executed: np.ndarray | None = None  # (N, 7) what ran: the label plus noise, or the policy's own action
 
+    @property
+    def ran(self) -> np.ndarray:
+        """The actions that ran: `executed` where the file records it, else the labels."""
+        return self.executed if self.executed is not None else self.actions
+
 
 CAMERA_KEYS = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
 
