@@ -21,7 +21,7 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import h5py
@@ -183,7 +183,8 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
         keys = ("suite", "task", "noise", "grasp_offset", "image_size", "policy", "horizon", "max_steps")
-        changed = {k for k in keys if old.get(k, 0.0 if k == "grasp_offset" else None) != meta[k]}
+        defaults = {f.name: f.default for f in fields(CollectConfig)}  # a key older files lack held its default
+        changed = {k for k in keys if old.get(k, defaults[k]) != meta[k]}
         if changed:
             raise ValueError(f"{out} was collected with other {', '.join(sorted(changed))}; use a new --out")
     meta_path.write_text(json.dumps(meta, indent=2))

@@ -76,6 +76,21 @@ def test_resume_records_only_missing_seeds_and_refuses_other_settings(tmp_path: 
         CollectConfig(out=tmp_path, grasp_offset=0.03)
 
 
+def test_a_collection_recorded_before_a_setting_existed_resumes_with_its_default(tmp_path: Path) -> None:
+    collect(CollectConfig(out=tmp_path, episodes=1), progress=quiet)
+    meta_path = tmp_path / "collection.json"
+    meta = json.loads(meta_path.read_text())
+    for key in ("grasp_offset", "policy", "horizon", "max_steps"):  # settings older files do not name
+        del meta[key]
+    meta_path.write_text(json.dumps(meta))
+    lines: list[str] = []
+    collect(CollectConfig(out=tmp_path, episodes=2), progress=lines.append)
+    assert lines[0] == "resuming: 1 of 2 episodes already recorded"
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="horizon"):  # a setting that differs from that default still refuses
+        collect(CollectConfig(out=tmp_path, episodes=2, horizon=4), progress=quiet)
+
+
 def test_a_killed_collector_leaves_only_whole_episodes_and_resumes(tmp_path: Path) -> None:
     args = [sys.executable, "-m", "svvla.cli", "data", "collect", "--episodes", "40", "--out", str(tmp_path)]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
