@@ -182,6 +182,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--encoder-weights", type=Path, default=None, help="timm-format ViT weights (.safetensors/.pth) for the encoder"
     )
     verifier.add_argument("--freeze-encoder", action="store_true", help="keep the loaded encoder fixed (the paper's)")
+    verifier.add_argument(
+        "--reference",
+        default="expert",
+        choices=("expert", "planner"),
+        help="the target a'_t learns: the demonstrated action (paper) or the planner's fresh first action there",
+    )
     verifier.set_defaults(run=_train_verifier)
 
     ev = commands.add_parser("eval", help="suites x methods x seeds through the real planner and edge; tables")

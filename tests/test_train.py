@@ -12,7 +12,7 @@ from svvla.client.verifier import TorchVerifier, VerifierConfig
 from svvla.protocol import Observation
 from svvla.server.oft import OFTConfig, OFTPlanner
 from svvla.sim.record import CollectConfig, collect
-from svvla.train.data import content_hash, load_demos, split_by_demo
+from svvla.train.data import content_hash, load_demos, normalize, split_by_demo
 from svvla.train.planner import PlannerTrainConfig, train_planner
 from svvla.train.verifier import VerifierTrainConfig, Windows, train_verifier
 
@@ -162,6 +162,32 @@ def test_verifier_training_caches_f0_learns_and_records(data: Path, frozen_plann
     verifier = TorchVerifier.load(path)
     ref = verifier.reference_action(demos[0].images["agentview"][5], windows.contexts[0])
     assert ref.shape == (7,) and np.all(np.isfinite(ref))
+
+
+def test_planner_reference_targets_a_fresh_plans_first_action(data: Path, frozen_planner: Path, tmp_path: Path) -> None:
+    planner = OFTPlanner.load(frozen_planner)
+    demos = load_demos([data])
+    expert = Windows(demos, planner, "agentview", stride=8)
+    fresh = Windows(demos, planner, "agentview", stride=8, reference="planner")
+    rows = fresh.rows[[0, len(fresh.rows) // 2, -1]]
+    _, _, target, planned, _ = fresh.make(rows)
+    for (w, t), got in zip(rows, target.numpy(), strict=True):
+        d, t0 = fresh.starts[w]
+        obs = Observation(
+            images={c: demos[d].images[c][t0 + t] for c in ("agentview", "wrist")},
+            proprio=demos[d].proprio[t0 + t],
+            instruction=demos[d].instruction,
+        )
+        want = normalize(planner.plan([obs]).actions[0, :1], fresh.low, fresh.high)[0]
+        np.testing.assert_allclose(got, want, atol=1e-4)
+    # the window's own cache (F0 and the stale plan) is the same whichever target is learnt
+    np.testing.assert_array_equal(planned, expert.make(rows)[3])
+    assert not np.allclose(target.numpy(), expert.make(rows)[2].numpy(), atol=1e-3)
+    path = train_verifier(
+        verifier_config(data, frozen_planner, tmp_path, 5, verifier=TINY_VERIFIER, reference="planner"),
+        log=lambda _: None,
+    )
+    assert json.loads((path / "verifier.json").read_text())["training"]["settings"]["reference"] == "planner"
 
 
 @pytest.mark.parametrize("ablation", [{"use_context": False}, {"use_image": False}, {"camera": "wrist"}])

@@ -6,6 +6,10 @@ The verifier then learns (I_{t0+t}, F0(t0)) -> the demonstrated action at t0+t, 
 L1 on actions normalised by the planner's own bounds (the space the deviation rule compares in).
 The image encoder is trained jointly from scratch: no ImageNet weights can be had here, and the
 planner's frames are the only images the verifier will ever see.
+
+`reference="planner"` swaps the target for the frozen planner's own first action at t0+t (what a
+replan there would execute), so E_t measures how far the stale plan is from a fresh one: the
+question the replan decision asks, with the planner's own error taken out of it.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import hashlib
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -41,20 +46,41 @@ class VerifierTrainConfig(LoopConfig):
     freeze_encoder: bool = False  # the paper's frozen ViT-Tiny (needs encoder_weights)
     lr: float = 8e-4  # paper Sec. 4.2
     batch_size: int = 64
+    reference: Literal["expert", "planner"] = "expert"  # the target: the demonstrated action (paper) or a fresh plan's
+
+
+def fresh_actions(demos: list[Demo], planner: OFTPlanner, batch: int = 32) -> list[np.ndarray]:
+    """The planner's first action at every state of every demonstration: what a replan there would do."""
+    obs = [(d, t) for d, demo in enumerate(demos) for t in range(len(demo.actions))]
+    first = []
+    for i in range(0, len(obs), batch):
+        first.append(planner.plan([_observation(demos[d], t) for d, t in obs[i : i + batch]]).actions[:, 0])
+    flat = np.concatenate(first).astype(np.float32) if first else np.zeros((0, 7), np.float32)
+    return np.split(flat, np.cumsum([len(demo.actions) for demo in demos])[:-1])
+
+
+def _observation(demo: Demo, t: int) -> Observation:
+    return Observation(
+        images={cam: img[t] for cam, img in demo.images.items()}, proprio=demo.proprio[t], instruction=demo.instruction
+    )
 
 
 class Windows(SampleSet):
     """Cached planner outputs per window and the (window, t) samples drawn from them."""
 
-    def __init__(self, demos: list[Demo], planner: OFTPlanner, camera: str, stride: int) -> None:
+    def __init__(
+        self, demos: list[Demo], planner: OFTPlanner, camera: str, stride: int, reference: str = "expert"
+    ) -> None:
         self.demos, self.camera = demos, camera
+        # the action each state's target is: the demonstration's label, or a fresh plan's first action
+        self.targets = [d.actions for d in demos] if reference == "expert" else fresh_actions(demos, planner)
         k = planner.cfg.chunk_size
         self.starts = [(d, t0) for d, demo in enumerate(demos) for t0 in range(0, len(demo.actions) - 1, stride)]
         self.low = np.asarray(planner.norm.action_low, np.float32)
         self.high = np.asarray(planner.norm.action_high, np.float32)
         contexts, plans = [], []
         for i in range(0, len(self.starts), 32):
-            obs = [self._observation(d, t0) for d, t0 in self.starts[i : i + 32]]
+            obs = [_observation(demos[d], t0) for d, t0 in self.starts[i : i + 32]]
             out = planner.plan(obs)
             contexts.append(out.contexts)
             plans.append(normalize(out.actions, self.low, self.high))
@@ -64,20 +90,12 @@ class Windows(SampleSet):
             [(w, t) for w, (d, t0) in enumerate(self.starts) for t in range(1, k) if t0 + t < len(demos[d].actions)]
         )
 
-    def _observation(self, d: int, t: int) -> Observation:
-        demo = self.demos[d]
-        return Observation(
-            images={cam: img[t] for cam, img in demo.images.items()},
-            proprio=demo.proprio[t],
-            instruction=demo.instruction,
-        )
-
     def make(self, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
         frames, targets = [], []
         for w, t in rows:
             d, t0 = self.starts[w]
             frames.append(self.demos[d].images[self.camera][t0 + t])
-            targets.append(self.demos[d].actions[t0 + t])
+            targets.append(self.targets[d][t0 + t])
         images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float().div_(255.0)
         target = normalize(np.stack(targets), self.low, self.high)
         planned = self.plans[rows[:, 0], rows[:, 1]]
@@ -133,9 +151,13 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
         raise ValueError(f"verifier context_dim {vcfg.context_dim} != planner F0 size {planner.spec().context_dim}")
     demos = load_demos(cfg.data)
     train, val = split_by_demo(demos, cfg.val_fraction, cfg.seed)
-    log(f"caching planner outputs for {len(train) + len(val)} demonstrations (every {cfg.window_stride} steps)")
-    train_w = Windows(train, planner, vcfg.camera, cfg.window_stride)
-    val_w = Windows(val, planner, vcfg.camera, cfg.window_stride) if val else None
+    log(
+        f"caching planner outputs for {len(train) + len(val)} demonstrations (every {cfg.window_stride} steps"
+        + ("; and at every state, the target" if cfg.reference == "planner" else "")
+        + ")"
+    )
+    train_w = Windows(train, planner, vcfg.camera, cfg.window_stride, cfg.reference)
+    val_w = Windows(val, planner, vcfg.camera, cfg.window_stride, cfg.reference) if val else None
     planner_sha256 = _file_hash(cfg.planner)
     torch.manual_seed(cfg.seed)
     model = VerifierModel(vcfg)
@@ -217,6 +239,7 @@ def main_args(args, argv: list[str]) -> int:
             window_stride=args.window_stride,
             encoder_weights=args.encoder_weights,
             freeze_encoder=args.freeze_encoder,
+            reference=args.reference,
             **run_args(args),
         )
         train_verifier(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
