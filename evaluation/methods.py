@@ -62,6 +62,10 @@ METHODS: dict[str, Method] = {
 _SV_GRID = re.compile(r"sv(?:-tau(?P<tau>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?(?:-gap(?P<gap>\d+))?")
 
 
+# Open-loop execution of any horizon: base-k2, base-k16, ... (the clock sv's replans compete with).
+_BASE_K = re.compile(r"base-k(?P<k>[1-9]\d*)")
+
+
 VGRIP = "-vgrip"
 
 
@@ -73,12 +77,17 @@ def method_named(name: str) -> Method:
         return replace(base, name=name, verifier_gripper=True, verifier=base.verifier or "full")
     if name in METHODS:
         return METHODS[name]
+    base = _BASE_K.fullmatch(name)
+    if base is not None:
+        if int(base["k"]) > 64:
+            raise ValueError(f"method {name!r}: the execution horizon must not exceed the chunk (64)")
+        return replace(METHODS["base-k8"], name=name, horizon=int(base["k"]))
     grid = _SV_GRID.fullmatch(name)
     if grid is None:
         known = ", ".join(METHODS)
         raise ValueError(
-            f"unknown method {name!r}; known: {known}, or sv-tau<X>-every<N>-gap<G> (any of the parts), "
-            "any of them with -vgrip"
+            f"unknown method {name!r}; known: {known}, base-k<N>, or sv-tau<X>-every<N>-gap<G> (any of the "
+            "parts), any of them with -vgrip"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
     every = int(grid["every"]) if grid["every"] else 1

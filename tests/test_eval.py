@@ -23,7 +23,7 @@ def test_wilson_interval_matches_the_published_values() -> None:
 
 def test_unknown_and_unbuilt_methods_are_refused_with_a_reason() -> None:
     with pytest.raises(ValueError, match="unknown method"):
-        resolve(["base-k9"])
+        resolve(["base-kx"])
     with pytest.raises(ValueError, match="autoregressive planner"):
         resolve(["spec-decoding"])
     with pytest.raises(ValueError, match="only with --realtime"):
@@ -43,7 +43,13 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
     assert (g.policy, g.horizon, g.verifier, g.verifier_gripper) == ("open-loop", 64, "full", True)
     assert method_named("sv-tau0.3-every8-vgrip").edge_config(plan_timeout=1.0).verifier_gripper
     assert not method_named("sv-every8").verifier_gripper
-    for bad in ("sv-tau1.5", "sv-every0", "sv-every8-tau0.3", "sv-tau0.3x", "sv-gap65", "-vgrip", "base-k9-vgrip"):
+    k16 = method_named("base-k16")
+    assert (k16.policy, k16.horizon, k16.verifier) == ("open-loop", 16, None)
+    assert k16.edge_config(plan_timeout=1.0).execute_horizon == 16
+    assert method_named("base-k8") is method_named("base-k8")
+    bad_names = ("sv-tau1.5", "sv-every0", "sv-every8-tau0.3", "sv-tau0.3x", "sv-gap65", "-vgrip")
+    bad_names += ("base-k65", "base-k0", "base-k08")
+    for bad in bad_names:
         with pytest.raises(ValueError):
             method_named(bad)
 
