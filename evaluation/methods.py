@@ -67,16 +67,23 @@ _BASE_K = re.compile(r"base-k(?P<k>[1-9]\d*)")
 
 
 VGRIP = "-vgrip"
+PREFETCH = "+prefetch"
 
 
 def method_named(name: str) -> Method:
-    """The method a name stands for: a listed one, or a point of sv's tau x verify-every x gap grid;
-    either with `-vgrip`: the gripper command of every executed action from the (full) verifier."""
+    """The method a name stands for: a listed one, base-k<N>, or a point of sv's tau x verify-every x
+    gap grid; any of them with `-vgrip` (the gripper command of every executed action from the (full)
+    verifier) and then `+prefetch` (real time: ask for the next chunk before this one runs out)."""
+    if name in METHODS:
+        return METHODS[name]
+    if name.endswith(PREFETCH) and len(name) > len(PREFETCH):
+        base = method_named(name[: -len(PREFETCH)])
+        if base.prefetch or base.policy == "verifier-action":
+            raise ValueError(f"method {name!r}: {base.name} has no prefetching variant")
+        return replace(base, name=name, prefetch=True)
     if name.endswith(VGRIP) and len(name) > len(VGRIP):
         base = method_named(name[: -len(VGRIP)])
         return replace(base, name=name, verifier_gripper=True, verifier=base.verifier or "full")
-    if name in METHODS:
-        return METHODS[name]
     base = _BASE_K.fullmatch(name)
     if base is not None:
         if int(base["k"]) > 64:
@@ -87,7 +94,7 @@ def method_named(name: str) -> Method:
         known = ", ".join(METHODS)
         raise ValueError(
             f"unknown method {name!r}; known: {known}, base-k<N>, or sv-tau<X>-every<N>-gap<G> (any of the "
-            "parts), any of them with -vgrip"
+            "parts), any of them with -vgrip and then +prefetch"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
     every = int(grid["every"]) if grid["every"] else 1

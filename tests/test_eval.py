@@ -49,6 +49,14 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
     assert method_named("base-k8") is method_named("base-k8")
     bad_names = ("sv-tau1.5", "sv-every0", "sv-every8-tau0.3", "sv-tau0.3x", "sv-gap65", "-vgrip")
     bad_names += ("base-k65", "base-k0", "base-k08")
+    p = method_named("sv-no-image+prefetch")
+    assert (p.policy, p.verifier, p.tau, p.prefetch) == ("sv", "no-image", 0.2, True)
+    assert (method_named("base-k3+prefetch").horizon, method_named("base-k3+prefetch").prefetch) == (3, True)
+    assert method_named("sv+prefetch") is method_named("sv+prefetch")
+    with pytest.raises(ValueError, match="only with --realtime"):
+        resolve(["base-k3+prefetch"])
+    assert resolve(["sv-tau0.3-every8+prefetch"], realtime=True)[0].verify_every == 8
+    bad_names += ("sv-no-replan+prefetch", "sv+prefetch+prefetch", "+prefetch")
     for bad in bad_names:
         with pytest.raises(ValueError):
             method_named(bad)
