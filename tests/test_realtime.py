@@ -80,6 +80,18 @@ def test_prefetch_hides_the_latency_and_aligns_chunks_to_executed_steps() -> Non
     assert stats.hold_steps <= firsts[1][0] + 2
 
 
+def test_no_prefetch_when_the_latency_outlasts_the_horizon() -> None:
+    # 10 ticks per plan against an 8-action horizon: a prefetch would arrive after all 8 ran, too late
+    env, planner = StepEnv(length=70), SlowPlanner()
+    cfg = EdgeConfig(policy="open-loop", execute_horizon=8)
+    RealtimeRuntime(env, planner, None, cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True)).run_episode(0)
+    executed = {call for call, _ in tags(env) if call > 0}
+    asked = len(planner.seen_steps)
+    assert asked >= 3
+    assert len(executed) >= asked - 1  # every chunk asked for is used (the last may still be in flight)
+    assert all(index == 0 for _step, index in first_steps(env).values())  # each asked while the robot held
+
+
 def test_deviation_cancels_the_chunk_and_the_prefetch_and_asks_from_the_current_step() -> None:
     env, planner = StepEnv(length=100), SlowPlanner()
     cfg = EdgeConfig(policy="sv", tau=0.3)
