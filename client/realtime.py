@@ -6,7 +6,7 @@ still, gripper as it was). Requests go out on a background thread, so the loop n
 
 With `prefetch`, the edge asks for the next chunk `lead` steps before the current one runs out
 (`lead` from the measured latency unless fixed) and keeps executing meanwhile; not when `lead` is
-not shorter than the chunk's executable span, whose reply would start past the horizon, unusable. A chunk is planned
+not shorter than the horizon itself, whose reply would start past the horizon, unusable. A chunk is planned
 for the observation it was asked with; when it arrives, the actions for the steps the robot has
 executed since then are skipped (it starts at index = moves since the request), and it replaces the
 rest of the current chunk. Cancel-on-deviation stays: when E_t > tau the chunk is dropped, an
@@ -139,8 +139,8 @@ class RealtimeRuntime(EdgeRuntime):
                 if pending is None:
                     if chunk is None:
                         ask = reason or ("start" if stats.planner_calls == 0 and stats.faults == 0 else "retry")
-                    elif rt.prefetch and limit - idx <= self._lead(latency) < limit - first:
-                        ask = "prefetch"  # (a reply slower than the chunk's whole span would arrive too late)
+                    elif rt.prefetch and limit - idx <= self._lead(latency) < limit:
+                        ask = "prefetch"  # (a reply slower than the whole horizon would start past it: unusable)
                     else:
                         ask = None
                     if ask is not None:
