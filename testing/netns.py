@@ -12,6 +12,8 @@ import shutil
 import subprocess
 from collections.abc import Sequence
 
+SEEN = "svvla-seen"  # comment on the rules that count every packet crossing the link
+
 
 def _run(*cmd: str) -> None:
     subprocess.run(cmd, check=True, capture_output=True, text=True)
@@ -62,24 +64,32 @@ class NetnsPair:
         return subprocess.run(["ip", "netns", "exec", self.ns, "iptables", *args], capture_output=True, text=True)
 
     def set_loss(self, probability: float) -> None:
-        """Drop each packet crossing the link, either way, with `probability`."""
+        """Drop each packet crossing the link, either way, with `probability`; count every packet first."""
         for chain in ("INPUT", "OUTPUT"):
             self._iptables("-F", chain)
-        if probability > 0:
-            rule = ["-m", "statistic", "--mode", "random", "--probability", f"{probability:.4f}", "-j", "DROP"]
-            for chain, side in (("INPUT", "-i"), ("OUTPUT", "-o")):
+        count = ["-m", "comment", "--comment", SEEN]
+        drop = ["-m", "statistic", "--mode", "random", "--probability", f"{probability:.4f}", "-j", "DROP"]
+        for chain, side in (("INPUT", "-i"), ("OUTPUT", "-o")):
+            for rule in (count, drop) if probability > 0 else (count,):
                 done = self._iptables("-A", chain, side, self.veth_there, *rule)
                 if done.returncode != 0:
                     raise RuntimeError(f"iptables: {done.stderr.strip()}")
 
-    def dropped(self) -> int:
-        """Packets the loss rules have dropped so far."""
+    def _counted(self, marker: str) -> int:
         total = 0
         for chain in ("INPUT", "OUTPUT"):
             for line in self._iptables("-L", chain, "-v", "-n", "-x").stdout.splitlines():
-                if "DROP" in line:
+                if marker in line:
                     total += int(line.split()[0])
         return total
+
+    def dropped(self) -> int:
+        """Packets the loss rules have dropped so far."""
+        return self._counted("DROP")
+
+    def crossed(self) -> int:
+        """Packets that reached the link, either way, since the last `set_loss` (dropped ones included)."""
+        return self._counted(SEEN)
 
     def exec_args(self, cmd: Sequence[str]) -> list[str]:
         """`cmd` run inside the namespace."""

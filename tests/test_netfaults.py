@@ -7,6 +7,7 @@ each fault cost. Zenoh shared memory is off on both sides, so every byte crosses
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
 import subprocess
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from svvla.client.errors import PlannerTimeout
 from svvla.protocol.session import SessionConfig
 from svvla.testing.chaos_proxy import ChaosProxy
 from svvla.testing.netns import NetnsPair, netns_unavailable
@@ -27,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 why_not = netns_unavailable()
 pytestmark = pytest.mark.skipif(why_not is not None, reason=f"no network namespaces here: {why_not}")
 STEPS = 80
+MIN_PACKETS = 400
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +68,13 @@ def test_episode_stays_safe_across_a_faulty_link(link, delay_ms: int, jitter_ms:
             hooks = {20: proxy.stall, 26: proxy.resume, 40: proxy.reset} if stall else {}
             steps = STEPS * 2 if stall else STEPS  # room to reconnect after the reset
             env, events, stats = run_episode(client, hooks, steps=steps, plan_timeout=2.0)  # asserts safety
-            dropped = pair.dropped() - before
+            proxy.toxics.delay_ms = proxy.toxics.jitter_ms = 0
+            for _ in range(200 if loss > 0 else 0):  # enough traffic that a working 5% rule must have dropped some
+                if pair.crossed() >= MIN_PACKETS:
+                    break
+                with contextlib.suppress(PlannerTimeout):
+                    client.plan(observation())
+            crossed, dropped = pair.crossed(), pair.dropped() - before
         finally:
             pair.set_loss(0.0)
             client.close()
@@ -74,11 +83,12 @@ def test_episode_stays_safe_across_a_faulty_link(link, delay_ms: int, jitter_ms:
     print(
         f"\n{delay_ms:3d}±{jitter_ms} ms one way, loss {loss:.0%}{', stall+reset' if stall else ''}: "
         f"plan rtt p50 {p50:.0f} ms, max {max(rtts):.0f} ms; {stats.planner_calls} calls, {stats.faults} faults, "
-        f"{stats.hold_steps} hold steps, {stats.wall_s:.1f} s for {stats.steps} steps; {dropped} packets dropped"
+        f"{stats.hold_steps} hold steps, {stats.wall_s:.1f} s for {stats.steps} steps; "
+        f"{dropped} of {crossed} packets dropped"
     )
     assert p50 >= 2 * (delay_ms - jitter_ms)  # the delay really was on the path
     if loss > 0:
-        assert dropped > 0
+        assert crossed >= MIN_PACKETS and dropped > 0  # P(no drop in 400 packets at 5%) = 1e-9
     if stall:
         assert stats.faults > 0 and stats.hold_steps > 0
         assert proxy.connections >= 2, "Zenoh did not reconnect after the reset"
