@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from svvla.client.deviation import deviation
+from svvla.client.deviation import deviation, normalize_action
 from svvla.client.errors import PlannerException
 from svvla.client.plan_source import PlanSource, ReceivedPlan
 from svvla.client.verifier import Verifier
@@ -163,7 +163,7 @@ class EdgeRuntime:
                 need_plan = "exhausted"
             elif cfg.policy == "verifier-action":  # ablation: the verifier's own action, never a replan
                 assert context is not None
-                override = self.to_action(self.reference(obs, context, t, stats))
+                override = self.to_action(self.reference(obs, context, t, stats, chunk[idx]))
             elif cfg.policy == "sv" and idx % cfg.verify_every == 0:
                 assert context is not None
                 override = self.verify(obs, chunk[idx], context, idx, idx, t, stats)
@@ -218,7 +218,7 @@ class EdgeRuntime:
         """Algorithm 1's check of the planned action at step t (chunk index `idx`, `age` actions of the
         chunk executed): the action to execute (planned, or a'_t for a chunk too young to replan), or
         None to replan."""
-        ref = self.reference(obs, context, t, stats)
+        ref = self.reference(obs, context, t, stats, planned)
         skip = self.config.gripper_index if self.config.verifier_gripper else None
         e_t = deviation(ref, planned, self._low, self._high, skip=skip)
         stats.deviations.append(e_t)
@@ -234,13 +234,17 @@ class EdgeRuntime:
         self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=self.config.tau)
         return None
 
-    def reference(self, obs: Mapping[str, Any], context: np.ndarray, t: int, stats: EpisodeStats) -> np.ndarray:
-        """The verifier's normalised a'_t for step t and this F0: one call however many uses it has."""
+    def reference(
+        self, obs: Mapping[str, Any], context: np.ndarray, t: int, stats: EpisodeStats, planned: np.ndarray
+    ) -> np.ndarray:
+        """The verifier's normalised a'_t for step t, this F0 and the planned a_t (env units; a plan-aware
+        verifier sees it): one call however many uses it has."""
         assert self.verifier is not None
         if self._reference is not None and self._reference[0] == t and self._reference[1] is context:
             return self._reference[2]
         v0 = time.perf_counter()
-        ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context)
+        plan = normalize_action(planned, self._low, self._high)
+        ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context, plan)
         stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
         stats.verifier_calls += 1
         self._reference = (t, context, ref)
@@ -252,7 +256,7 @@ class EdgeRuntime:
         """`action` with the gripper command the verifier gives for step t."""
         g = self.config.gripper_index
         out = np.array(action, np.float32)
-        out[g] = self.to_action(self.reference(obs, context, t, stats))[g]
+        out[g] = self.to_action(self.reference(obs, context, t, stats, action))[g]
         return out
 
     def to_action(self, reference: np.ndarray) -> np.ndarray:

@@ -2,6 +2,9 @@
 
 E_t = phi(I_t); Z_t = FC([E_t || F0]); a'_t = head(Z_t), in normalised action units [-1, 1].
 Ablations by config: `use_context=False` drops F0, `use_image=False` drops I_t (paper Table 3).
+`use_plan=True` (an extension, not in the paper) also feeds the planned action a_t being checked and
+predicts a correction to it, a'_t = a_t + head(Z_t): E_t is then the correction the verifier thinks the
+plan needs, not the gap between two independent estimates that are each as far from the truth.
 """
 
 from __future__ import annotations
@@ -17,8 +20,14 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 WEIGHTS_FILE = "verifier.safetensors"
-VARIANTS: dict[str, tuple[bool, bool]] = {"full": (True, True), "no-context": (True, False), "no-image": (False, True)}
-"""Verifier variant name -> (use_image, use_context): the full verifier and the paper's two ablations."""
+VARIANTS: dict[str, tuple[bool, bool, bool]] = {
+    "full": (True, True, False),
+    "no-context": (True, False, False),
+    "no-image": (False, True, False),
+    "plan": (True, True, True),
+}
+"""Verifier variant name -> (use_image, use_context, use_plan): the full verifier, the paper's two
+ablations, and the plan-aware extension."""
 CONFIG_FILE = "verifier.json"
 
 
@@ -40,6 +49,7 @@ class VerifierConfig(BaseModel):
     action_dim: int = 7
     use_image: bool = True
     use_context: bool = True
+    use_plan: bool = False  # see the planned action a_t and predict a correction to it (extension)
 
     @model_validator(mode="after")
     def _check(self) -> VerifierConfig:
@@ -48,6 +58,13 @@ class VerifierConfig(BaseModel):
         if not (self.use_image or self.use_context):
             raise ValueError("the verifier needs the image, the context, or both")
         return self
+
+
+def variant_flags(cfg: VerifierConfig | dict) -> tuple[bool, bool, bool]:
+    """(use_image, use_context, use_plan) of a config, or of its JSON form (older files lack use_plan)."""
+    if isinstance(cfg, VerifierConfig):
+        return cfg.use_image, cfg.use_context, cfg.use_plan
+    return bool(cfg.get("use_image", True)), bool(cfg.get("use_context", True)), bool(cfg.get("use_plan", False))
 
 
 class TinyViT(nn.Module):
@@ -160,20 +177,26 @@ def _resample_pos(pos: torch.Tensor, n_patches: int) -> torch.Tensor:
 
 
 class VerifierModel(nn.Module):
-    """(I_t, F0) -> a'_t (normalised)."""
+    """(I_t, F0) -> a'_t (normalised); with `use_plan`, (I_t, F0, a_t) -> a_t + correction."""
 
     def __init__(self, cfg: VerifierConfig) -> None:
         super().__init__()
         self.cfg = cfg
         self.encoder = TinyViT(cfg) if cfg.use_image else None
         fused_in = (cfg.dim if cfg.use_image else 0) + (cfg.context_dim if cfg.use_context else 0)
+        fused_in += cfg.action_dim if cfg.use_plan else 0
         self.context_norm = nn.LayerNorm(cfg.context_dim) if cfg.use_context else None
         self.fuse = nn.Sequential(nn.Linear(fused_in, cfg.fusion_dim), nn.GELU())
         self.head = nn.Sequential(
             nn.Linear(cfg.fusion_dim, cfg.fusion_dim), nn.GELU(), nn.Linear(cfg.fusion_dim, cfg.action_dim)
         )
+        if cfg.use_plan:  # start from "the plan is right": no correction until training finds one
+            nn.init.zeros_(self.head[-1].weight)
+            nn.init.zeros_(self.head[-1].bias)
 
-    def forward(self, images: torch.Tensor | None, context: torch.Tensor | None) -> torch.Tensor:
+    def forward(
+        self, images: torch.Tensor | None, context: torch.Tensor | None, planned: torch.Tensor | None = None
+    ) -> torch.Tensor:
         parts = []
         if self.encoder is not None:
             assert images is not None
@@ -181,7 +204,23 @@ class VerifierModel(nn.Module):
         if self.context_norm is not None:
             assert context is not None
             parts.append(self.context_norm(context))
-        return self.head(self.fuse(torch.cat(parts, dim=-1)))
+        if self.cfg.use_plan:
+            if planned is None:
+                raise ValueError("a plan-aware verifier needs the planned action it checks")
+            parts.append(planned)
+        out = self.head(self.fuse(torch.cat(parts, dim=-1)))
+        return planned + out if self.cfg.use_plan else out
+
+    def inputs(
+        self, images: torch.Tensor, context: torch.Tensor, planned: torch.Tensor
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+        """The arguments this variant takes, the rest None (training batches carry all three)."""
+        cfg = self.cfg
+        return (
+            images if cfg.use_image else None,
+            context if cfg.use_context else None,
+            planned if cfg.use_plan else None,
+        )
 
 
 class Verifier(ABC):
@@ -190,8 +229,9 @@ class Verifier(ABC):
     camera: str = "agentview"
 
     @abstractmethod
-    def reference_action(self, image: np.ndarray, context: np.ndarray) -> np.ndarray:
-        """a'_t in normalised units, shape (action_dim,)."""
+    def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
+        """a'_t in normalised units, shape (action_dim,); `planned` is the normalised a_t being checked
+        (used by plan-aware verifiers only)."""
 
 
 class TorchVerifier(Verifier):
@@ -230,9 +270,14 @@ class TorchVerifier(Verifier):
             raise ValueError(f"verifier expects F0 of size {self.cfg.context_dim}, planner sends {context_dim}")
 
     @torch.inference_mode()
-    def reference_action(self, image: np.ndarray, context: np.ndarray) -> np.ndarray:
+    def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
         img = None
         if self.cfg.use_image:
             img = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
         ctx = torch.tensor(np.asarray(context, np.float32)).reshape(1, -1) if self.cfg.use_context else None
-        return self.model(img, ctx)[0].numpy()
+        plan = None
+        if self.cfg.use_plan:
+            if planned is None:
+                raise ValueError("a plan-aware verifier needs the planned action it checks")
+            plan = torch.tensor(np.asarray(planned, np.float32)).reshape(1, -1)
+        return self.model(img, ctx, plan)[0].numpy()

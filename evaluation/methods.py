@@ -20,7 +20,7 @@ class Method:
     min_replan_gap: int = 0  # a younger chunk executes the verifier's a'_t on rejection, no replan
     verifier_gripper: bool = False  # every executed action takes the verifier's gripper command
     prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
-    verifier: str | None = None  # "full", "no-context", "no-image"
+    verifier: str | None = None  # "full", "no-context", "no-image", "plan"
     missing: str | None = None  # why the method cannot run yet
 
     def edge_config(self, plan_timeout: float) -> EdgeConfig:
@@ -49,6 +49,7 @@ METHODS: dict[str, Method] = {
         Method("sv-no-context", "sv", tau=0.2, verifier="no-context"),
         Method("sv-no-image", "sv", tau=0.2, verifier="no-image"),
         Method("sv-no-replan", "verifier-action", verifier="full"),
+        Method("sv-plan", "sv", tau=0.2, verifier="plan"),  # extension: the verifier sees the planned a_t
         Method("base-k8+prefetch", "open-loop", horizon=8, prefetch=True),
         Method("base-k64+prefetch", "open-loop", horizon=64, prefetch=True),
         Method("sv+prefetch", "sv", tau=0.2, verifier="full", prefetch=True),
@@ -58,8 +59,9 @@ METHODS: dict[str, Method] = {
 
 
 # Any other point of sv's grid by name, parts in this order: sv-tau0.3, sv-every8, sv-gap8,
-# sv-tau0.3-every8-gap16 (tau; verify every N-th action; no replan of a chunk younger than G actions).
-_SV_GRID = re.compile(r"sv(?:-tau(?P<tau>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?(?:-gap(?P<gap>\d+))?")
+# sv-tau0.3-every8-gap16 (tau; verify every N-th action; no replan of a chunk younger than G actions);
+# sv-plan-... the same with the plan-aware verifier.
+_SV_GRID = re.compile(r"sv(?P<plan>-plan)?(?:-tau(?P<tau>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?(?:-gap(?P<gap>\d+))?")
 
 
 # Open-loop execution of any horizon: base-k2, base-k16, ... (the clock sv's replans compete with).
@@ -93,7 +95,7 @@ def method_named(name: str) -> Method:
     if grid is None:
         known = ", ".join(METHODS)
         raise ValueError(
-            f"unknown method {name!r}; known: {known}, base-k<N>, or sv-tau<X>-every<N>-gap<G> (any of the "
+            f"unknown method {name!r}; known: {known}, base-k<N>, or sv[-plan]-tau<X>-every<N>-gap<G> (any of the "
             "parts), any of them with -vgrip and then +prefetch"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
@@ -103,7 +105,8 @@ def method_named(name: str) -> Method:
         raise ValueError(f"method {name!r}: tau must lie in (0, 1)")
     if gap > 64 or every > 64:
         raise ValueError(f"method {name!r}: verify-every and gap must not exceed the chunk (64)")
-    return replace(METHODS["sv"], name=name, tau=tau, verify_every=every, min_replan_gap=gap)
+    base = METHODS["sv-plan" if grid["plan"] else "sv"]
+    return replace(base, name=name, tau=tau, verify_every=every, min_replan_gap=gap)
 
 
 def resolve(names: list[str], realtime: bool = False) -> list[Method]:

@@ -34,9 +34,14 @@ def _averages(rows: list[dict[str, Any]], cost: tuple[float, float]) -> dict[str
 def success_vs_speedup(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST) -> Path:
     avg = _averages(rows, cost)
     fig, ax = plt.subplots(figsize=(6, 4.2))
+    placed: list[tuple[float, float]] = []
     for method, a in avg.items():
-        ax.scatter(a["speedup"], 100 * a["success"], s=40)
-        ax.annotate(method, (a["speedup"], 100 * a["success"]), textcoords="offset points", xytext=(5, 4), fontsize=8)
+        x, y = a["speedup"], 100 * a["success"]
+        ax.scatter(x, y, s=40)
+        # stack the labels of points that (nearly) coincide, e.g. two methods with the same success
+        near = sum(abs(x - px) < 0.25 and abs(y - py) < 3.0 for px, py in placed)
+        placed.append((x, y))
+        ax.annotate(method, (x, y), textcoords="offset points", xytext=(5, 4 - 10 * near), fontsize=8)
     ax.set_xlabel(f"projected speed-up vs base-k8 ({cost[0]} s / planner call, {cost[1]} s / verifier call)")
     ax.set_ylabel("success, average over suites (%)")
     ax.set_ylim(-3, 103)

@@ -49,7 +49,7 @@ class EvalConfig:
 def _verifier(variant: str, path: Path | None, context_dim: int, progress: Callable[[str], None]):
     """The verifier variant a method needs: the given folder, else the shipped one, else a fresh
     (untrained) one, said out loud, so a smoke run works before any model is trained."""
-    from svvla.client.verifier import VARIANTS, TorchVerifier, VerifierConfig
+    from svvla.client.verifier import VARIANTS, TorchVerifier, VerifierConfig, variant_flags
     from svvla.server.defaults import default_verifier_checkpoint
 
     want = VARIANTS[variant]
@@ -57,10 +57,11 @@ def _verifier(variant: str, path: Path | None, context_dim: int, progress: Calla
     if path is None:
         flag = "--verifier" if variant == "full" else f"--verifier-{variant}"
         progress(f"verifier {variant}: UNTRAINED (no checkpoint; pass {flag})")
-        return TorchVerifier.fresh(VerifierConfig(context_dim=context_dim, use_image=want[0], use_context=want[1]))
+        flags = {"use_image": want[0], "use_context": want[1], "use_plan": want[2]}
+        return TorchVerifier.fresh(VerifierConfig(context_dim=context_dim, **flags))
     verifier = TorchVerifier.load(path)
     verifier.check_context(context_dim)
-    if (verifier.cfg.use_image, verifier.cfg.use_context) != want:
+    if variant_flags(verifier.cfg) != want:
         raise ValueError(f"{path} is not a {variant} verifier")
     progress(f"verifier {variant}: {path}")
     return verifier

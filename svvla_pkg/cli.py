@@ -60,6 +60,7 @@ def _eval(args: argparse.Namespace) -> int:
                 "full": args.verifier,
                 "no-context": args.verifier_no_context,
                 "no-image": args.verifier_no_image,
+                "plan": args.verifier_plan,
             },
             max_steps=args.max_steps,
             dynamic=args.dynamic,
@@ -174,6 +175,11 @@ def build_parser() -> argparse.ArgumentParser:
     verifier.add_argument("--window-stride", type=int, default=4, help="a planning window every N demo steps")
     verifier.add_argument("--no-context", action="store_true", help="ablation: verifier without F0")
     verifier.add_argument("--no-image", action="store_true", help="ablation: verifier without I_t")
+    verifier.add_argument(
+        "--plan",
+        action="store_true",
+        help="extension: the verifier also sees the planned action it checks and predicts its correction",
+    )
     verifier.add_argument("--vit-tiny", action="store_true", help="the paper's encoder size (ViT-Tiny: 192 x 12)")
     verifier.add_argument(
         "--camera", default="agentview", choices=("agentview", "wrist"), help="the camera I_t comes from"
@@ -200,6 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--verifier", type=Path, default=None, help="verifier checkpoint (default: the shipped one)")
     ev.add_argument("--verifier-no-context", type=Path, default=None, help="for sv-no-context")
     ev.add_argument("--verifier-no-image", type=Path, default=None, help="for sv-no-image")
+    ev.add_argument("--verifier-plan", type=Path, default=None, help="for sv-plan (a plan-aware verifier)")
     ev.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
     ev.add_argument(
         "--no-video", action="store_true", help="skip the rerun of one episode for its timeline PNG and video"
@@ -237,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
                 action="append",
                 default=[],
                 metavar="VARIANT=DIR",
-                help="an ablation verifier to ship too (no-context=DIR, no-image=DIR): svvla eval's default for it",
+                help="another verifier variant to ship (no-context=DIR, no-image=DIR, plan=DIR): svvla eval's default",
             )
         sub.set_defaults(run=_checkpoints)
 

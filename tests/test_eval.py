@@ -47,7 +47,19 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
     assert (k16.policy, k16.horizon, k16.verifier) == ("open-loop", 16, None)
     assert k16.edge_config(plan_timeout=1.0).execute_horizon == 16
     assert method_named("base-k8") is method_named("base-k8")
-    bad_names = ("sv-tau1.5", "sv-every0", "sv-every8-tau0.3", "sv-tau0.3x", "sv-gap65", "-vgrip")
+    sp = method_named("sv-plan-tau0.1-every4")
+    assert (sp.policy, sp.verifier, sp.tau, sp.verify_every) == ("sv", "plan", 0.1, 4)
+    assert method_named("sv-plan-vgrip").verifier == "plan" and method_named("sv-tau0.1").verifier == "full"
+    bad_names = (
+        "sv-tau1.5",
+        "sv-tau0.1-plan",
+        "sv-plan-plan",
+        "sv-every0",
+        "sv-every8-tau0.3",
+        "sv-tau0.3x",
+        "sv-gap65",
+        "-vgrip",
+    )
     bad_names += ("base-k65", "base-k0", "base-k08")
     p = method_named("sv-no-image+prefetch")
     assert (p.policy, p.verifier, p.tau, p.prefetch) == ("sv", "no-image", 0.2, True)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from svvla.client.deviation import deviation, normalize_action
-from svvla.client.verifier import TorchVerifier, VerifierConfig
+from svvla.client.verifier import VARIANTS, TorchVerifier, VerifierConfig, variant_flags
 from svvla.protocol import Observation
 from svvla.server.oft import Normalization, OFTConfig, OFTModel, OFTPlanner, tokenize
 
@@ -100,6 +100,32 @@ def test_verifier_variants_use_exactly_their_inputs(use_image: bool, use_context
     other_ctx = v.reference_action(img, rng.standard_normal(16).astype(np.float32))
     assert (not np.allclose(a, other_img)) is use_image
     assert (not np.allclose(a, other_ctx)) is use_context
+
+
+def test_plan_aware_verifier_starts_from_the_plan_and_corrects_it_from_every_input(tmp_path: Path) -> None:
+    cfg = VerifierConfig(image_size=64, context_dim=16, use_plan=True)
+    v = TorchVerifier.fresh(cfg, seed=0)
+    rng = np.random.default_rng(0)
+    img, ctx = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8), rng.standard_normal(16).astype(np.float32)
+    plan = rng.uniform(-1, 1, 7).astype(np.float32)
+    np.testing.assert_allclose(v.reference_action(img, ctx, plan), plan, atol=1e-6)  # untrained: E_t = 0
+    with pytest.raises(ValueError, match="planned action"):
+        v.reference_action(img, ctx)
+    with torch.no_grad():  # as training would: a non-zero correction head
+        v.model.head[-1].weight.normal_(0.0, 0.5)
+    a = v.reference_action(img, ctx, plan)
+    assert not np.allclose(a, plan, atol=1e-3)
+    other_plan = rng.uniform(-1, 1, 7).astype(np.float32)
+    for changed in (
+        v.reference_action(rng.integers(0, 256, (64, 64, 3), dtype=np.uint8), ctx, plan),
+        v.reference_action(img, rng.standard_normal(16).astype(np.float32), plan),
+        v.reference_action(img, ctx, other_plan) - other_plan + plan,  # the correction itself depends on a_t
+    ):
+        assert not np.allclose(a, changed, atol=1e-4)
+    v.save(tmp_path / "v")
+    w = TorchVerifier.load(tmp_path / "v")
+    assert w.cfg.use_plan and variant_flags(w.cfg) == VARIANTS["plan"]
+    np.testing.assert_array_equal(w.reference_action(img, ctx, plan), a)
 
 
 def test_verifier_checkpoint_round_trip_and_context_check(tmp_path: Path) -> None:

@@ -102,7 +102,7 @@ class ScriptedVerifier(Verifier):
         self.steps: list[int] = []
         self.contexts: list[float] = []
 
-    def reference_action(self, image: np.ndarray, context: np.ndarray) -> np.ndarray:
+    def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
         t = int(image[0, 0, 0])
         self.steps.append(t)
         self.contexts.append(float(context[0]))
@@ -137,8 +137,8 @@ def test_a_chunk_younger_than_the_replan_gap_executes_the_verifier_action_instea
 class GripperVerifier(ScriptedVerifier):
     """ScriptedVerifier whose reference gripper is -1 on even steps and +1 on odd ones."""
 
-    def reference_action(self, image: np.ndarray, context: np.ndarray) -> np.ndarray:
-        ref = super().reference_action(image, context)
+    def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
+        ref = super().reference_action(image, context, planned)
         ref[6] = 1.0 if int(image[0, 0, 0]) % 2 else -1.0
         return ref
 

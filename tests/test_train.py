@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from svvla.client.verifier import TorchVerifier, VerifierConfig
+from svvla.client.verifier import TorchVerifier, VerifierConfig, variant_flags
 from svvla.protocol import Observation
 from svvla.server.oft import OFTConfig, OFTPlanner
 from svvla.sim.record import CollectConfig, collect
@@ -190,13 +190,27 @@ def test_planner_reference_targets_a_fresh_plans_first_action(data: Path, frozen
     assert json.loads((path / "verifier.json").read_text())["training"]["settings"]["reference"] == "planner"
 
 
-@pytest.mark.parametrize("ablation", [{"use_context": False}, {"use_image": False}, {"camera": "wrist"}])
+@pytest.mark.parametrize(
+    "ablation", [{"use_context": False}, {"use_image": False}, {"camera": "wrist"}, {"use_plan": True}]
+)
 def test_verifier_ablations_train(data: Path, frozen_planner: Path, tmp_path: Path, ablation: dict) -> None:
     vcfg = TINY_VERIFIER.model_copy(update=ablation)
     path = train_verifier(verifier_config(data, frozen_planner, tmp_path, 5, verifier=vcfg), log=lambda _: None)
     loaded = TorchVerifier.load(path)
-    assert loaded.cfg.use_context == vcfg.use_context and loaded.cfg.use_image == vcfg.use_image
+    assert variant_flags(loaded.cfg) == variant_flags(vcfg)
     assert loaded.camera == vcfg.camera
+
+
+def test_plan_aware_verifier_learns_a_correction_that_beats_trusting_the_plan(
+    data: Path, frozen_planner: Path, tmp_path: Path
+) -> None:
+    """Starting from a'_t = a_t (the plan's own error), training on (I, F0, a_t) -> the demonstrated
+    action must bring the held-out error below the plan's."""
+    vcfg = TINY_VERIFIER.model_copy(update={"use_plan": True})
+    cfg = verifier_config(data, frozen_planner, tmp_path, 60, verifier=vcfg)
+    path = train_verifier(cfg.model_copy(update={"eval_every": 60, "val_fraction": 0.25}), log=lambda _: None)
+    final = json.loads((path / "verifier.json").read_text())["training"]["final_eval"]
+    assert final["val_l1"] < final["val_plan_l1"]
 
 
 def test_verifier_trains_on_a_frozen_timm_format_encoder(data: Path, frozen_planner: Path, tmp_path: Path) -> None:

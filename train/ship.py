@@ -72,7 +72,7 @@ def pack(
 ) -> dict[str, Any]:
     """Copy the models under `root` (an ablation verifier not given is removed there, so none is
     left unlisted) and write the manifest; refuses more than `SIZE_LIMIT` bytes."""
-    from svvla.client.verifier import VARIANTS
+    from svvla.client.verifier import VARIANTS, variant_flags
     from svvla.server.defaults import verifier_folder
     from svvla.sim.record import COLLECTION_FILE, dataset_file
 
@@ -84,7 +84,7 @@ def pack(
     for variant, source in ablations.items():  # all checked before anything under root changes
         meta = source / "verifier.json"
         cfg = json.loads(meta.read_text()).get("config", {}) if meta.is_file() else {}
-        if (cfg.get("use_image", True), cfg.get("use_context", True)) != VARIANTS[variant]:
+        if variant_flags(cfg) != VARIANTS[variant]:
             raise ValueError(f"{source} is not a {variant} verifier")
     root.mkdir(parents=True, exist_ok=True)
     for variant in set(known) - set(ablations):
@@ -127,7 +127,7 @@ def pack(
 
 def verify(root: Path) -> dict[str, Any]:
     """Check `root` against its manifest; raises ValueError naming the first mismatch."""
-    from svvla.client.verifier import VARIANTS, TorchVerifier
+    from svvla.client.verifier import VARIANTS, TorchVerifier, variant_flags
     from svvla.server.defaults import verifier_folder
     from svvla.server.oft import OFTPlanner
 
@@ -147,6 +147,6 @@ def verify(root: Path) -> dict[str, Any]:
         if name not in variant_of:
             raise ValueError(f"the manifest lists an unknown model {name!r}")
         cfg = TorchVerifier.load(root / entry["path"]).cfg
-        if (cfg.use_image, cfg.use_context) != VARIANTS[variant_of[name]]:
+        if variant_flags(cfg) != VARIANTS[variant_of[name]]:
             raise ValueError(f"{name} is not the variant its name says")
     return manifest

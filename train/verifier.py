@@ -10,6 +10,9 @@ planner's frames are the only images the verifier will ever see.
 `reference="planner"` swaps the target for the frozen planner's own first action at t0+t (what a
 replan there would execute), so E_t measures how far the stale plan is from a fresh one: the
 question the replan decision asks, with the planner's own error taken out of it.
+
+A plan-aware verifier (`--plan`, `VerifierConfig.use_plan`) also gets the cached planned action at
+t0+t and learns the correction it needs toward the same target.
 """
 
 from __future__ import annotations
@@ -55,7 +58,7 @@ def fresh_actions(demos: list[Demo], planner: OFTPlanner, batch: int = 32) -> li
     first = []
     for i in range(0, len(obs), batch):
         first.append(planner.plan([_observation(demos[d], t) for d, t in obs[i : i + batch]]).actions[:, 0])
-    flat = np.concatenate(first).astype(np.float32) if first else np.zeros((0, 7), np.float32)
+    flat = np.concatenate(first).astype(np.float32) if first else np.zeros((0, planner.cfg.action_dim), np.float32)
     return np.split(flat, np.cumsum([len(demo.actions) for demo in demos])[:-1])
 
 
@@ -69,7 +72,12 @@ class Windows(SampleSet):
     """Cached planner outputs per window and the (window, t) samples drawn from them."""
 
     def __init__(
-        self, demos: list[Demo], planner: OFTPlanner, camera: str, stride: int, reference: str = "expert"
+        self,
+        demos: list[Demo],
+        planner: OFTPlanner,
+        camera: str,
+        stride: int,
+        reference: Literal["expert", "planner"] = "expert",
     ) -> None:
         self.demos, self.camera = demos, camera
         # the action each state's target is: the demonstration's label, or a fresh plan's first action
@@ -102,20 +110,22 @@ class Windows(SampleSet):
         return images, torch.from_numpy(self.contexts[rows[:, 0]]), torch.from_numpy(target), planned, rows[:, 1]
 
 
-def _l1(model: torch.nn.Module, batch) -> torch.Tensor:
-    images, context, target, _, _ = batch
-    cfg = model.cfg
-    pred = model(images if cfg.use_image else None, context if cfg.use_context else None)
-    return (pred.float() - target).abs().mean()
+def _predict(model: VerifierModel, batch) -> torch.Tensor:
+    images, context, _, planned, _ = batch
+    return model(*model.inputs(images, context, torch.from_numpy(planned))).float()
 
 
-def evaluate(model: torch.nn.Module, windows: Windows) -> dict[str, float]:
+def _l1(model: VerifierModel, batch) -> torch.Tensor:
+    return (_predict(model, batch) - batch[2]).abs().mean()
+
+
+def evaluate(model: VerifierModel, windows: Windows) -> dict[str, float]:
     """Verifier L1 and the planned action's own L1 to the demonstration, overall and by t bucket."""
-    cfg = model.cfg
     err_v, err_p, ts = [], [], []
     for rows in windows.fixed(2048):
-        images, context, target, planned, t = windows.make(rows)
-        pred = model(images if cfg.use_image else None, context if cfg.use_context else None).float()
+        batch = windows.make(rows)
+        _, _, target, planned, t = batch
+        pred = _predict(model, batch)
         err_v.append((pred - target).abs().mean(1).numpy())
         err_p.append(np.abs(planned - target.numpy()).mean(1))
         ts.append(t)
@@ -172,7 +182,8 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
             model.encoder.requires_grad_(False)
     log(
         f"verifier {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters "
-        f"(image {'on' if vcfg.use_image else 'off'}, F0 {'on' if vcfg.use_context else 'off'}); "
+        f"(image {'on' if vcfg.use_image else 'off'}, F0 {'on' if vcfg.use_context else 'off'}"
+        f"{', planned action on' if vcfg.use_plan else ''}); "
         f"{len(train_w.rows)} train samples from {len(train_w.starts)} windows"
     )
     target = cfg.out / "verifier"
@@ -231,6 +242,7 @@ def main_args(args, argv: list[str]) -> int:
             context_dim=spec.context_dim,
             use_context=not args.no_context,
             use_image=not args.no_image,
+            use_plan=args.plan,
             **(VIT_TINY if args.vit_tiny else {}),
         )
         cfg = VerifierTrainConfig(
