@@ -55,8 +55,9 @@ def record(suite: str, seed: int, planner, verifier, horizon: int) -> tuple[dict
             )
             if chunk is None or idx >= horizon:
                 chunk, context, idx = batch.actions[0], batch.contexts[0], 0
-            ref = np.clip(verifier.reference_action(obs["images"][verifier.camera], context), -1.0, 1.0)
-            for key, value in (("index", idx), ("ref", ref), ("stale", normalize_action(chunk[idx], low, high)),
+            stale = normalize_action(chunk[idx], low, high)
+            ref = np.clip(verifier.reference_action(obs["images"][verifier.camera], context, stale), -1.0, 1.0)
+            for key, value in (("index", idx), ("ref", ref), ("stale", stale),
                                ("fresh", normalize_action(batch.actions[0][0], low, high)),
                                ("expert", normalize_action(label, low, high))):  # fmt: skip
                 out[key].append(value)

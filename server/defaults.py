@@ -22,7 +22,8 @@ def default_planner_checkpoint() -> Path | None:
 
 
 def verifier_folder(variant: str = "full") -> str:
-    """The folder a verifier variant ships in: `verifier/`, or `verifier-no-context/`, `verifier-no-image/`."""
+    """The folder a verifier variant ships in: `verifier/`, or `verifier-no-context/`, `verifier-no-image/`,
+    `verifier-plan/`."""
     return "verifier" if variant == "full" else f"verifier-{variant}"
 
 
