@@ -111,10 +111,13 @@ def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
             assert r["verifier_calls"] + r["planner_calls"] - r["replans"] == 12
     text = tables.read_text()
     assert "| base-k8 |" in text and "| sv |" in text and "(n=2)" in text
-    # plots, and one sv episode rerun with its frames: timeline PNG and video of the same 12 steps
-    for name in ("success_vs_speedup-static.png", "episode-static-sv-goal-10000.png"):
+    # plots, and one sv episode rerun with its frames (the one with the most replans, ties to the lower
+    # seed): timeline PNG and video of the same 12 steps
+    pick = max((r for r in rows if r["method"] == "sv"), key=lambda r: (r["replans"], -r["seed"]))["seed"]
+    stem = f"episode-static-sv-goal-{pick}"
+    for name in ("success_vs_speedup-static.png", f"{stem}.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    video = next(p for p in tmp_path.iterdir() if p.name.startswith("episode-") and p.suffix in (".gif", ".mp4"))
+    video = next(p for p in tmp_path.iterdir() if p.stem == stem and p.suffix in (".gif", ".mp4"))
     assert len(imageio.mimread(video)) == 12
     stats = summarize(rows)
     assert stats[("goal", "base-k8")]["speedup_projected"] == pytest.approx(1.0)
