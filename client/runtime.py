@@ -243,7 +243,7 @@ class EdgeRuntime:
         if self._reference is not None and self._reference[0] == t and self._reference[1] is context:
             return self._reference[2]
         v0 = time.perf_counter()
-        plan = normalize_action(planned, self._low, self._high)
+        plan = normalize_action(planned, self._low, self._high) if self.verifier.uses_plan else None
         ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context, plan)
         stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
         stats.verifier_calls += 1

@@ -227,6 +227,7 @@ class Verifier(ABC):
     """What the edge runtime needs from a verifier: a reference action for (image, F0)."""
 
     camera: str = "agentview"
+    uses_plan: bool = False  # whether reference_action needs the planned a_t (the runtime skips it otherwise)
 
     @abstractmethod
     def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
@@ -241,6 +242,7 @@ class TorchVerifier(Verifier):
         self.model = model.eval()
         self.cfg = model.cfg
         self.camera = model.cfg.camera
+        self.uses_plan = model.cfg.use_plan
         self.trained = trained
         self.checkpoint = checkpoint
 
@@ -275,9 +277,5 @@ class TorchVerifier(Verifier):
         if self.cfg.use_image:
             img = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
         ctx = torch.tensor(np.asarray(context, np.float32)).reshape(1, -1) if self.cfg.use_context else None
-        plan = None
-        if self.cfg.use_plan:
-            if planned is None:
-                raise ValueError("a plan-aware verifier needs the planned action it checks")
-            plan = torch.tensor(np.asarray(planned, np.float32)).reshape(1, -1)
-        return self.model(img, ctx, plan)[0].numpy()
+        plan = torch.tensor(np.asarray(planned, np.float32)).reshape(1, -1) if planned is not None else None
+        return self.model(img, ctx, plan)[0].numpy()  # a plan-aware model refuses plan=None

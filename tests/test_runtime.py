@@ -134,6 +134,34 @@ def test_a_chunk_younger_than_the_replan_gap_executes_the_verifier_action_instea
     assert [e["step"] for e in rt.events if e["kind"] == "verifier_fallback"] == [2, 3]
 
 
+class PlanSeeingVerifier(ScriptedVerifier):
+    """ScriptedVerifier that declares it needs the planned action, and records what it is given."""
+
+    uses_plan = True
+
+    def __init__(self) -> None:
+        super().__init__(deviate_at=set())
+        self.planned: list[np.ndarray | None] = []
+
+    def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
+        self.planned.append(planned)
+        return super().reference_action(image, context, planned)
+
+
+@pytest.mark.parametrize("uses_plan", [True, False])
+def test_the_planned_action_reaches_only_a_verifier_that_uses_it(uses_plan: bool) -> None:
+    env = StepEnv(length=10)
+    verifier = PlanSeeingVerifier()
+    verifier.uses_plan = uses_plan
+    EdgeRuntime(env, ScriptedPlanner(), verifier, EdgeConfig(policy="sv", tau=0.3)).run_episode(seed=0)
+    assert verifier.steps == list(range(1, 10))  # every step after the planning one, one chunk
+    if uses_plan:  # normalised by the planner's bounds, which are [-1, 1] here: the action itself
+        np.testing.assert_allclose([p[0] for p in verifier.planned], [code(1, i) for i in range(1, 10)], atol=1e-6)
+        assert all(p[6] == 1.0 for p in verifier.planned)
+    else:
+        assert verifier.planned == [None] * 9
+
+
 class GripperVerifier(ScriptedVerifier):
     """ScriptedVerifier whose reference gripper is -1 on even steps and +1 on odd ones."""
 
