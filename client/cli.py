@@ -46,7 +46,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="sv",
         help="sv: verify every step (SV-VLA); open-loop: BASE; verifier-action: the no-replanning ablation",
     )
-    p.add_argument("--execute-horizon", type=int, default=None, help="open-loop: actions executed per chunk")
+    p.add_argument(
+        "--execute-horizon",
+        type=int,
+        default=None,
+        help="actions executed per chunk at most (open-loop: BASE's horizon; sv: replan after them even without a "
+        "deviation)",
+    )
     p.add_argument("--verify-every", type=int, default=1, help="sv: check every N-th action of a chunk (default 1)")
     p.add_argument(
         "--min-replan-gap",
@@ -312,7 +318,8 @@ def main(argv: list[str] | None = None) -> int:
             f"running {args.episodes} episode(s) of {args.suite!r}"
             + (f" task {args.task!r}" if args.task else "")
             + f", policy {args.policy}"
-            + (f", tau {args.tau}" if args.policy == "sv" else f", horizon {edge_config.horizon}")
+            + (f", tau {args.tau}" if args.policy == "sv" else "")
+            + (f", horizon {edge_config.horizon}" if args.policy != "sv" or args.execute_horizon else "")
             + f", chunk {args.chunk}"
             + (f", real time at {args.hz:g} Hz{' with prefetch' if args.prefetch else ''}" if args.realtime else ""),
             flush=True,

@@ -70,7 +70,7 @@ class RealtimeRuntime(EdgeRuntime):
     def run_episode(self, seed: int, on_frame: Callable[[Mapping[str, Any]], None] | None = None) -> EpisodeStats:
         cfg, rt = self.config, self.realtime
         obs, stats = self.start_episode(seed)
-        limit = cfg.horizon if cfg.policy == "open-loop" else cfg.chunk
+        limit = cfg.horizon
         chunk: np.ndarray | None = None
         context: np.ndarray | None = None
         idx = first = 0

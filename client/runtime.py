@@ -9,7 +9,8 @@ younger than G actions: a rejected action of such a chunk is replaced by the ver
 a plan made from nearly the same observation would be the same plan). With `verifier_gripper` the
 gripper command of every executed action is the verifier's (its wrist-camera view of the fingers
 is closer to now than the plan), and E_t compares the other dimensions. Policy `open-loop` executes
-`execute_horizon` actions of each chunk (BASE in the paper); `verifier-action` executes the
+`execute_horizon` actions of each chunk (BASE in the paper); given to `sv`, it caps a chunk's
+run, so that sv is a clock with early cancel-on-deviation; `verifier-action` executes the
 verifier's a'_t instead of the planned action and replans only when the chunk is used up (the
 paper's "w/o replanning" ablation). When the planner fails, the robot
 holds still (zero motion, gripper as it was) and the runtime retries next step; it never executes
@@ -43,7 +44,7 @@ class EdgeConfig:
     policy: Policy = "sv"
     tau: float = 0.2
     chunk: int = 64  # at most this many actions of each plan are used
-    execute_horizon: int | None = None  # open-loop: actions executed per chunk (default: chunk)
+    execute_horizon: int | None = None  # actions executed per chunk at most (default: chunk); sv replans after them
     verify_every: int = 1  # sv: check every N-th action of a chunk (the paper's official code: 8)
     min_replan_gap: int = 0  # sv: a chunk younger than this many actions executes a'_t instead of replanning
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
@@ -159,7 +160,7 @@ class EdgeRuntime:
             override: np.ndarray | None = None
             if chunk is None:
                 need_plan = "start" if stats.planner_calls == 0 else "retry"
-            elif idx >= (cfg.horizon if cfg.policy == "open-loop" else cfg.chunk):
+            elif idx >= cfg.horizon:
                 need_plan = "exhausted"
             elif cfg.policy == "verifier-action":  # ablation: the verifier's own action, never a replan
                 assert context is not None

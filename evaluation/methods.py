@@ -58,10 +58,14 @@ METHODS: dict[str, Method] = {
 }
 
 
-# Any other point of sv's grid by name, parts in this order: sv-tau0.3, sv-every8, sv-gap8,
-# sv-tau0.3-every8-gap16 (tau; verify every N-th action; no replan of a chunk younger than G actions);
-# sv-plan-... the same with the plan-aware verifier.
-_SV_GRID = re.compile(r"sv(?P<plan>-plan)?(?:-tau(?P<tau>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?(?:-gap(?P<gap>\d+))?")
+# Any other point of sv's grid by name, parts in this order: sv-tau0.3, sv-every8, sv-gap8, sv-k16,
+# sv-tau0.3-every8-gap16-k16 (tau; verify every N-th action; no replan of a chunk younger than G actions;
+# replan after K actions even without a deviation: a clock with early cancel); sv-plan-..., sv-no-image-...,
+# sv-no-context-... the same with that verifier variant.
+_SV_GRID = re.compile(
+    r"sv(?P<variant>-plan|-no-image|-no-context)?(?:-tau(?P<tau>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?"
+    r"(?:-gap(?P<gap>\d+))?(?:-k(?P<k>[1-9]\d*))?"
+)
 
 
 # Open-loop execution of any horizon: base-k2, base-k16, ... (the clock sv's replans compete with).
@@ -95,18 +99,20 @@ def method_named(name: str) -> Method:
     if grid is None:
         known = ", ".join(METHODS)
         raise ValueError(
-            f"unknown method {name!r}; known: {known}, base-k<N>, or sv[-plan]-tau<X>-every<N>-gap<G> (any of the "
+            f"unknown method {name!r}; known: {known}, base-k<N>, or sv[-plan|-no-image|-no-context]-tau<X>-every<N>"
+            "-gap<G>-k<K> (any of the "
             "parts), any of them with -vgrip and then +prefetch"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
     every = int(grid["every"]) if grid["every"] else 1
     gap = int(grid["gap"]) if grid["gap"] else 0
+    k = int(grid["k"]) if grid["k"] else None
     if not 0.0 < tau < 1.0:
         raise ValueError(f"method {name!r}: tau must lie in (0, 1)")
-    if gap > 64 or every > 64:
-        raise ValueError(f"method {name!r}: verify-every and gap must not exceed the chunk (64)")
-    base = METHODS["sv-plan" if grid["plan"] else "sv"]
-    return replace(base, name=name, tau=tau, verify_every=every, min_replan_gap=gap)
+    if gap > 64 or every > 64 or (k or 0) > 64:
+        raise ValueError(f"method {name!r}: verify-every, gap and k must not exceed the chunk (64)")
+    base = METHODS["sv" + (grid["variant"] or "")]
+    return replace(base, name=name, tau=tau, verify_every=every, min_replan_gap=gap, horizon=k)
 
 
 def resolve(names: list[str], realtime: bool = False) -> list[Method]:

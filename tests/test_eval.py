@@ -50,6 +50,11 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
     sp = method_named("sv-plan-tau0.1-every4")
     assert (sp.policy, sp.verifier, sp.tau, sp.verify_every) == ("sv", "plan", 0.1, 4)
     assert method_named("sv-plan-vgrip").verifier == "plan" and method_named("sv-tau0.1").verifier == "full"
+    capped = method_named("sv-no-image-tau0.4-k8")
+    assert (capped.policy, capped.verifier, capped.tau, capped.horizon) == ("sv", "no-image", 0.4, 8)
+    assert capped.edge_config(plan_timeout=1.0).execute_horizon == 8
+    assert method_named("sv-no-context-gap4").verifier == "no-context" and method_named("sv-k16").verifier == "full"
+    assert method_named("sv-tau0.3").horizon is None  # no cap: a chunk runs until it deviates or ends
     bad_names = (
         "sv-tau1.5",
         "sv-tau0.1-plan",
@@ -58,6 +63,10 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
         "sv-every8-tau0.3",
         "sv-tau0.3x",
         "sv-gap65",
+        "sv-k65",
+        "sv-k0",
+        "sv-k8-tau0.3",
+        "sv-no-image-plan",
         "-vgrip",
     )
     bad_names += ("base-k65", "base-k0", "base-k08")

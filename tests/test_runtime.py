@@ -231,6 +231,23 @@ def test_sv_replans_when_the_chunk_runs_out_without_asking_the_verifier() -> Non
     assert stats.planner_calls == 3 and stats.replans == 0
 
 
+def test_sv_with_an_execution_horizon_replans_after_it_or_earlier_on_a_deviation() -> None:
+    env = StepEnv(length=20)
+    planner = ScriptedPlanner()
+    verifier = ScriptedVerifier(deviate_at={11})
+    rt = EdgeRuntime(env, planner, verifier, EdgeConfig(policy="sv", tau=0.3, execute_horizon=4))
+    stats = rt.run_episode(seed=0)
+    # chunks of 4 from steps 0, 4, 8; the deviation at 11 cuts the third one at 3 actions; then 11, 15, 19
+    expected = [(1, i) for i in range(4)] + [(2, i) for i in range(4)] + [(3, i) for i in range(3)]
+    expected += [(4, i) for i in range(4)] + [(5, i) for i in range(4)] + [(6, 0)]
+    assert tags(env) == expected
+    assert planner.seen_steps == [0, 4, 8, 11, 15, 19]
+    assert stats.replans == 1  # running out of the horizon is no deviation
+    assert verifier.steps == [t for t in range(20) if t not in (0, 4, 8, 15, 19)]  # not a fresh chunk's first action
+    reasons = [e["reason"] for e in rt.events if e["kind"] == "chunk_received"]
+    assert reasons == ["start", "exhausted", "exhausted", "deviation", "exhausted", "exhausted"]
+
+
 @pytest.mark.parametrize(("horizon", "length", "calls"), [(8, 130, 17), (64, 130, 3), (8, 64, 8), (64, 64, 1)])
 def test_open_loop_calls_the_planner_once_per_horizon(horizon: int, length: int, calls: int) -> None:
     env = StepEnv(length=length)
