@@ -56,6 +56,7 @@ class CollectConfig:
     policy: Path | None = None
     horizon: int = 8
     max_steps: int | None = None  # episode step limit (default: the suite's)
+    dynamic: bool = False  # one seeded perturbation per episode (`svvla.sim.dynamic`); the expert recovers
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.noise < 0 or self.first_seed < 0 or self.horizon < 1:
@@ -100,6 +101,7 @@ def record_episode(
         k: [] for k in ("actions", "executed", "rewards", "dones", "states", *OBS_KEYS)
     }
     chunk: np.ndarray | None = None
+    perturbation: dict | None = None
     while True:
         label = expert.act()  # every step, so the expert's phase follows the real state
         if policy is None:
@@ -118,6 +120,7 @@ def record_episode(
         rows["actions"].append(label)
         rows["executed"].append(executed)
         obs, reward, terminated, truncated, info = env.step(executed)
+        perturbation = info.get("perturbation", perturbation)
         rows["rewards"].append(np.float32(reward))
         rows["dones"].append(np.uint8(terminated))
         if terminated or truncated:
@@ -139,6 +142,8 @@ def record_episode(
         "num_samples": len(rows["actions"]),
         "driver": "policy" if policy is not None else "expert",
     }
+    if perturbation is not None:  # dynamic scenes: what moved, when (replays need a moved fixture's place)
+        attrs["perturbation"] = json.dumps(perturbation)
     return arrays, attrs
 
 
@@ -182,7 +187,7 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     meta = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()}
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
-        keys = ("suite", "task", "noise", "grasp_offset", "image_size", "policy", "horizon", "max_steps")
+        keys = ("suite", "task", "noise", "grasp_offset", "image_size", "policy", "horizon", "max_steps", "dynamic")
         defaults = {f.name: f.default for f in fields(CollectConfig)}  # a key older files lack held its default
         changed = {k for k in keys if old.get(k, defaults[k]) != meta[k]}
         if changed:
@@ -192,7 +197,9 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     todo = [s for s in seeds if not episode_path(out, s).exists()]
     if len(todo) < len(seeds):
         progress(f"resuming: {len(seeds) - len(todo)} of {len(seeds)} episodes already recorded")
-    env = TabletopEnv(config.suite, config.task, image_size=config.image_size, max_steps=config.max_steps)
+    env = TabletopEnv(
+        config.suite, config.task, image_size=config.image_size, max_steps=config.max_steps, dynamic=config.dynamic
+    )
     policy = planner_policy(config.policy) if config.policy is not None else None
     start = time.perf_counter()
     try:
@@ -206,7 +213,7 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
             )
     finally:
         env.close()
-    env_args = {"suite": config.suite, "task": config.task, "image_size": config.image_size}
+    env_args = {"suite": config.suite, "task": config.task, "image_size": config.image_size, "dynamic": config.dynamic}
     return merge(out, seeds, env_args=env_args, progress=progress, keep_failed=policy is not None)
 
 

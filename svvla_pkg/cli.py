@@ -25,6 +25,7 @@ def _data_collect(args: argparse.Namespace) -> int:
             policy=args.policy,
             horizon=args.horizon,
             max_steps=args.max_steps,
+            dynamic=args.dynamic,
         )
         collect(config, progress=lambda line: print(line, flush=True))
     except (ValueError, OSError) as exc:  # OSError: e.g. a --policy folder that holds no checkpoint
@@ -145,6 +146,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="off-centre descents: the executed action pushes the descending gripper up to this many metres "
         "off the object, the expert re-centres over the last 3 cm (labels stay clean)",
+    )
+    collect.add_argument(
+        "--dynamic",
+        action="store_true",
+        help="one seeded perturbation per episode (an object displaced, a grasp that slips, a target moved), "
+        "so the learners see the expert recover from them",
     )
     collect.add_argument("--image-size", type=int, default=128)
     collect.add_argument(

@@ -41,6 +41,18 @@ def test_layout_labels_and_replayable_states(tmp_path: Path) -> None:
         assert data.attrs["total"] == total
 
 
+def test_dynamic_collection_records_each_episode_perturbation(tmp_path: Path) -> None:
+    path = collect(CollectConfig(out=tmp_path, suite="goal", episodes=4, dynamic=True), progress=quiet)
+    with h5py.File(path, "r") as f:
+        assert json.loads(f["data"].attrs["env_args"])["dynamic"] is True
+        events = [json.loads(f[f"data/demo_{i}"].attrs["perturbation"]) for i in range(4)]
+        successes = [bool(f[f"data/demo_{i}"].attrs["success"]) for i in range(4)]
+    assert all(e["kind"] in ("displace", "slip", "target") and e["step"] >= 2 for e in events)
+    assert sum(successes) >= 3  # the expert recovers from what happened to the scene
+    with pytest.raises(ValueError, match="dynamic"):
+        collect(CollectConfig(out=tmp_path, suite="goal", episodes=5), progress=quiet)
+
+
 def test_noise_free_labels_equal_what_was_executed(tmp_path: Path) -> None:
     path = collect(CollectConfig(out=tmp_path, episodes=1, noise=0.0), progress=quiet)
     with h5py.File(path, "r") as f:

@@ -352,6 +352,36 @@ def test_auxiliary_offsets_replayed_from_states_match_the_live_episode(suite: st
         goal_offsets(suite, other, 7, np.stack(states))
 
 
+def test_auxiliary_offsets_follow_a_plate_that_a_dynamic_scene_moved() -> None:
+    """A moved plate is not in the MuJoCo state (it is a fixed body): the replay must move it at the
+    recorded step, or the target offsets after it would point at where the plate was."""
+    from svvla.sim.env import TabletopEnv
+    from svvla.sim.expert import ExpertConfig, ScriptedExpert
+    from svvla.train.privileged import OFFSET_SCALE, goal_offsets
+
+    env = TabletopEnv("spatial", render_images=False, dynamic=True)
+    seed = next(s for s in range(100) if env.reset(seed=s) and env.perturber and env.perturber.p.kind == "target")
+    env.reset(seed=seed)
+    ep = env.episode
+    assert ep is not None and env.suite.shape(ep.target_name) == "plate"
+    expert = ScriptedExpert(env, ExpertConfig(noise=0.0), np.random.default_rng(1))
+    states, live, event = [], [], None
+    for _ in range(200):
+        states.append(np.concatenate([env.data.qpos, env.data.qvel]))
+        live.append(env.body_pos(ep.target_name) - env.eef_pos)
+        *_, terminated, truncated, info = env.step(expert.act())
+        event = info.get("perturbation", event)
+        if terminated or truncated:
+            break
+    assert event is not None and "to" in event, "the plate should have moved"
+    replayed = goal_offsets("spatial", ep.task, seed, np.stack(states), perturbation=event)
+    np.testing.assert_allclose(replayed[:, 3:] * OFFSET_SCALE, np.stack(live), atol=1e-3)
+    stale = goal_offsets("spatial", ep.task, seed, np.stack(states))  # without the event: the old place
+    moved = np.abs(stale[event["step"] :, 3:5] - replayed[event["step"] :, 3:5]).max() * OFFSET_SCALE
+    assert moved > 0.025  # target moves are 3-5 cm
+    np.testing.assert_array_equal(stale[: event["step"]], replayed[: event["step"]])
+
+
 def test_chunk_head_weighs_more_and_the_auxiliary_loss_is_optional(data: Path, tmp_path: Path) -> None:
     from svvla.train.planner import Batches, chunk_weights
 

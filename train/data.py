@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +27,7 @@ class Demo:
     driver: str = "expert"  # "policy": a DAgger episode (the policy acted, the expert only labelled)
     success: bool = True  # whether the episode solved its task (policy-driven datasets keep failures)
     executed: np.ndarray | None = None  # (N, 7) what ran: the label plus noise, or the policy's own action
+    perturbation: dict | None = None  # dynamic scenes: the event (kind, step, object, to) the recording saw
 
     @property
     def ran(self) -> np.ndarray:
@@ -57,6 +59,7 @@ def load_demos(paths: list[Path]) -> list[Demo]:
                         driver=str(g.attrs.get("driver", "expert")),
                         success=bool(g.attrs.get("success", True)),
                         executed=g["executed"][:].astype(np.float32) if "executed" in g else None,
+                        perturbation=json.loads(g.attrs["perturbation"]) if "perturbation" in g.attrs else None,
                     )
                 )
     if not demos:

@@ -268,7 +268,7 @@ def replayed_offsets(demos: list[Demo]) -> list[np.ndarray]:
             raise ValueError("the auxiliary loss needs recorded states and suite names; pass --aux-weight 0")
         if demo.suite not in envs:
             envs[demo.suite] = TabletopEnv(demo.suite, render_images=False)
-        out.append(goal_offsets(demo.suite, demo.task, demo.seed, demo.states, envs[demo.suite]))
+        out.append(goal_offsets(demo.suite, demo.task, demo.seed, demo.states, envs[demo.suite], demo.perturbation))
     for env in envs.values():
         env.close()
     return out

@@ -18,18 +18,34 @@ OFFSET_SCALE = 0.1  # metres per unit of the auxiliary target (offsets on the ta
 OFFSET_DIM = 6  # object - gripper (xyz), target - gripper (xyz)
 
 
-def goal_offsets(suite: str, task: str, seed: int, states: np.ndarray, env: TabletopEnv | None = None) -> np.ndarray:
+def goal_offsets(
+    suite: str,
+    task: str,
+    seed: int,
+    states: np.ndarray,
+    env: TabletopEnv | None = None,
+    perturbation: dict | None = None,
+) -> np.ndarray:
     """(N, 6) offsets of the instructed object and target from the gripper, in `OFFSET_SCALE` units,
-    for one demonstration recorded with `env.reset(seed=seed)` and MuJoCo states `states`."""
+    for one demonstration recorded with `env.reset(seed=seed)` and MuJoCo states `states`. A dynamic
+    scene's `perturbation` (as recorded) that moved a fixed body (a plate) is replayed from its step on:
+    the MuJoCo state holds only the bodies that move freely."""
     env = env or TabletopEnv(suite, render_images=False)
     env.reset(seed=seed)
     ep = env.episode
     assert ep is not None
     if ep.task != task:
         raise ValueError(f"seed {seed} of suite {suite!r} replays task {ep.task!r}, the recording says {task!r}")
+    fixture_move = None
+    if perturbation is not None and "to" in perturbation:
+        body = env.model.body(perturbation["object"])
+        if body.jntnum[0] == 0:
+            fixture_move = (int(perturbation["step"]), body.id, np.asarray(perturbation["to"], np.float64))
     nq = env.model.nq
     out = np.empty((len(states), OFFSET_DIM), np.float32)
     for t, state in enumerate(states):
+        if fixture_move is not None and t == fixture_move[0]:
+            env.model.body_pos[fixture_move[1]][:2] = fixture_move[2]
         env.data.qpos[:] = state[:nq]
         mujoco.mj_kinematics(env.model, env.data)
         eef = env.eef_pos
