@@ -30,8 +30,11 @@ def netns_unavailable() -> str | None:
     try:
         _run("ip", "netns", "add", probe)
         _run("ip", "netns", "exec", probe, "iptables", "-L", "-n")
+        # the loss rules need the statistic and comment matches (kernel modules some hosts lack)
+        probe_rule = ["-m", "comment", "--comment", SEEN, "-m", "statistic", "--mode", "random", "--probability", "0.5"]
+        _run("ip", "netns", "exec", probe, "iptables", "-A", "OUTPUT", *probe_rule, "-j", "DROP")
     except (subprocess.CalledProcessError, OSError) as exc:
-        return f"cannot make a namespace with iptables: {getattr(exc, 'stderr', exc)}"
+        return f"cannot make a namespace with iptables' statistic and comment matches: {getattr(exc, 'stderr', exc)}"
     finally:
         subprocess.run(["ip", "netns", "del", probe], capture_output=True)
     return None
