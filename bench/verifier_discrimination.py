@@ -6,8 +6,8 @@ of the stale planned action and of a fresh plan's first action made from this ve
     python bench/verifier_discrimination.py --suites spatial,object,goal --episodes 5
 
 Prints, by index within the chunk, the mean E_t, the stale plan's and the fresh plan's error and
-the verifier's own; per dimension, the same errors; and the AUC of E_t (all dimensions, and
-without the gripper) for "a replan would bring the action at least --benefit closer to the
+the verifier's own; per dimension, the same errors; and the AUC of E_t (all dimensions, without
+the gripper, and the gripper alone) for "a replan would bring the action at least --benefit closer to the
 expert's" (0.5: E_t carries no information; 1: perfect). SV-VLA can only work where the verifier's
 error is well below the stale plan's.
 """
@@ -119,7 +119,8 @@ def main() -> int:
     arm = np.arange(e_t.shape[1]) != e_t.shape[1] - 1
     print(f"\nreplan would gain > {args.benefit}: {label.mean():.0%} of checked steps")
     print(f"AUC of E_t: {auc(e_t[checked].mean(1), label):.3f} (all dimensions), "
-          f"{auc(e_t[checked][:, arm].mean(1), label):.3f} (arm only); "
+          f"{auc(e_t[checked][:, arm].mean(1), label):.3f} (arm only), "
+          f"{auc(e_t[checked][:, ~arm].mean(1), label):.3f} (gripper only); "
           f"with the true stale error as E_t: {auc(err['stale'][checked].mean(1), label):.3f}")  # fmt: skip
     return 0
 

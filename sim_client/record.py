@@ -4,7 +4,8 @@ Why this format: LIBERO ships its demonstrations this way, and robomimic, LIBERO
 LIBERO conversion scripts read it as is. Layout of the merged `demo.hdf5`::
 
     data/                        attrs: env_args (JSON), total (samples), svvla (collection config)
-      demo_<i>/                  attrs: num_samples, seed, suite, task, instruction, success
+      demo_<i>/                  attrs: num_samples, seed, suite, task, instruction, success, driver,
+                                 perturbation (JSON; `--dynamic` only: kind, step, object, to)
         actions   (N, 7) f4      the expert's clean action for each state (the label)
         executed  (N, 7) f4      what was executed: the label plus action noise
         rewards (N,) f4, dones (N,) u1, states (N, nq+nv) f8 (MuJoCo qpos|qvel, for replay)
