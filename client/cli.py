@@ -62,6 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(default 0: every rejection replans, as in the paper)",
     )
     p.add_argument(
+        "--gripper-check",
+        action="store_true",
+        help="sv: E_t compares the gripper command alone (the verifier sees the fingers through the wrist camera)",
+    )
+    p.add_argument(
         "--planner",
         type=Path,
         default=None,
@@ -242,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
             execute_horizon=args.execute_horizon,
             verify_every=args.verify_every,
             min_replan_gap=args.min_replan_gap,
+            gripper_check=args.gripper_check,
             plan_timeout=args.plan_timeout,
         )
         if args.realtime and args.policy == "verifier-action":

@@ -12,11 +12,20 @@ def normalize_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> n
 
 
 def deviation(
-    reference: np.ndarray, planned: np.ndarray, low: np.ndarray, high: np.ndarray, skip: int | None = None
+    reference: np.ndarray,
+    planned: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    skip: int | None = None,
+    only: int | None = None,
 ) -> float:
     """E_t in [0, 1]: `reference` is the verifier's normalised action, `planned` is in env units;
-    `skip` leaves one dimension out (and out of the mean)."""
+    `skip` leaves one dimension out (and out of the mean), `only` compares that dimension alone."""
     diff = np.abs(np.clip(np.asarray(reference, np.float64), -1.0, 1.0) - normalize_action(planned, low, high))
+    if skip is not None and only is not None:
+        raise ValueError("give skip or only, not both")
     if skip is not None:
         diff = np.delete(diff, skip, axis=-1)
+    if only is not None:
+        diff = diff[..., only : only + 1]
     return float(diff.sum() / (2.0 * diff.shape[-1]))

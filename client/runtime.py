@@ -8,11 +8,12 @@ action, as the paper's official code does with 8; `min_replan_gap` G > 0 never r
 younger than G actions: a rejected action of such a chunk is replaced by the verifier's a'_t, since
 a plan made from nearly the same observation would be the same plan). With `verifier_gripper` the
 gripper command of every executed action is the verifier's (its wrist-camera view of the fingers
-is closer to now than the plan), and E_t compares the other dimensions. Policy `open-loop` executes
-`execute_horizon` actions of each chunk (BASE in the paper); given to `sv`, it caps a chunk's
-run, so that sv is a clock with early cancel-on-deviation; `verifier-action` executes the
-verifier's a'_t instead of the planned action and replans only when the chunk is used up (the
-paper's "w/o replanning" ablation). When the planner fails, the robot
+is closer to now than the plan), and E_t compares the other dimensions; with `gripper_check` E_t
+compares the gripper command alone (a plan that closes on nothing, or carries what has slipped).
+Policy `open-loop` executes `execute_horizon` actions of each chunk (BASE in the paper); given to
+`sv`, it caps a chunk's run, so that sv is a clock with early cancel-on-deviation.
+`verifier-action` executes the verifier's a'_t instead of the planned action and replans only when
+the chunk is used up (the paper's "w/o replanning" ablation). When the planner fails, the robot
 holds still (zero motion, gripper as it was) and the runtime retries next step; it never executes
 an action past the end of the chunk it holds.
 """
@@ -48,6 +49,7 @@ class EdgeConfig:
     verify_every: int = 1  # sv: check every N-th action of a chunk (the paper's official code: 8)
     min_replan_gap: int = 0  # sv: a chunk younger than this many actions executes a'_t instead of replanning
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
+    gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
     plan_timeout: float = 5.0
     max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
     gripper_index: int = 6
@@ -65,6 +67,8 @@ class EdgeConfig:
             raise ValueError("verify_every must lie in [1, chunk]")
         if not 0 <= self.min_replan_gap <= self.chunk:
             raise ValueError("min_replan_gap must lie in [0, chunk]")
+        if self.gripper_check and self.verifier_gripper:
+            raise ValueError("gripper_check compares the gripper alone; verifier_gripper leaves it out: pick one")
 
     @property
     def horizon(self) -> int:
@@ -220,8 +224,10 @@ class EdgeRuntime:
         chunk executed): the action to execute (planned, or a'_t for a chunk too young to replan), or
         None to replan."""
         ref = self.reference(obs, context, t, stats, planned)
-        skip = self.config.gripper_index if self.config.verifier_gripper else None
-        e_t = deviation(ref, planned, self._low, self._high, skip=skip)
+        cfg = self.config
+        skip = cfg.gripper_index if cfg.verifier_gripper else None
+        only = cfg.gripper_index if cfg.gripper_check else None
+        e_t = deviation(ref, planned, self._low, self._high, skip=skip, only=only)
         stats.deviations.append(e_t)
         stats.verify_steps.append(t)
         if e_t <= self.config.tau:

@@ -19,6 +19,7 @@ class Method:
     verify_every: int = 1
     min_replan_gap: int = 0  # a younger chunk executes the verifier's a'_t on rejection, no replan
     verifier_gripper: bool = False  # every executed action takes the verifier's gripper command
+    gripper_check: bool = False  # E_t compares the gripper command alone
     prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
     verifier: str | None = None  # "full", "no-context", "no-image", "plan"
     missing: str | None = None  # why the method cannot run yet
@@ -31,6 +32,7 @@ class Method:
             verify_every=self.verify_every,
             min_replan_gap=self.min_replan_gap,
             verifier_gripper=self.verifier_gripper,
+            gripper_check=self.gripper_check,
             plan_timeout=plan_timeout,
         )
 
@@ -61,9 +63,10 @@ METHODS: dict[str, Method] = {
 # Any other point of sv's grid by name, parts in this order: sv-tau0.3, sv-every8, sv-gap8, sv-k16,
 # sv-tau0.3-every8-gap16-k16 (tau; verify every N-th action; no replan of a chunk younger than G actions;
 # replan after K actions even without a deviation: a clock with early cancel); sv-plan-..., sv-no-image-...,
-# sv-no-context-... the same with that verifier variant.
+# sv-no-context-... the same with that verifier variant; sv-gripcheck-... E_t on the gripper command alone.
 _SV_GRID = re.compile(
-    r"sv(?P<variant>-plan|-no-image|-no-context)?(?:-tau(?P<tau>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?"
+    r"sv(?P<variant>-plan|-no-image|-no-context)?(?P<grip>-gripcheck)?(?:-tau(?P<tau>0?\.\d+))?"
+    r"(?:-every(?P<every>[1-9]\d*))?"
     r"(?:-gap(?P<gap>\d+))?(?:-k(?P<k>[1-9]\d*))?"
 )
 
@@ -89,6 +92,8 @@ def method_named(name: str) -> Method:
         return replace(base, name=name, prefetch=True)
     if name.endswith(VGRIP) and len(name) > len(VGRIP):
         base = method_named(name[: -len(VGRIP)])
+        if base.gripper_check:
+            raise ValueError(f"method {name!r}: -gripcheck compares the gripper alone, -vgrip leaves it out")
         return replace(base, name=name, verifier_gripper=True, verifier=base.verifier or "full")
     base = _BASE_K.fullmatch(name)
     if base is not None:
@@ -99,9 +104,9 @@ def method_named(name: str) -> Method:
     if grid is None:
         known = ", ".join(METHODS)
         raise ValueError(
-            f"unknown method {name!r}; known: {known}, base-k<N>, or sv[-plan|-no-image|-no-context]-tau<X>-every<N>"
-            "-gap<G>-k<K> (any of the "
-            "parts), any of them with -vgrip and then +prefetch"
+            f"unknown method {name!r}; known: {known}, base-k<N>, or "
+            "sv[-plan|-no-image|-no-context][-gripcheck]-tau<X>-every<N>-gap<G>-k<K> (any of the parts), any of "
+            "them with -vgrip and then +prefetch"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
     every = int(grid["every"]) if grid["every"] else 1
@@ -112,7 +117,9 @@ def method_named(name: str) -> Method:
     if gap > 64 or every > 64 or (k or 0) > 64:
         raise ValueError(f"method {name!r}: verify-every, gap and k must not exceed the chunk (64)")
     base = METHODS["sv" + (grid["variant"] or "")]
-    return replace(base, name=name, tau=tau, verify_every=every, min_replan_gap=gap, horizon=k)
+    return replace(
+        base, name=name, tau=tau, verify_every=every, min_replan_gap=gap, horizon=k, gripper_check=bool(grid["grip"])
+    )
 
 
 def resolve(names: list[str], realtime: bool = False) -> list[Method]:

@@ -59,7 +59,12 @@ def _tau_point(name: str) -> bool:
     m = known_method(name)
     if m is None:
         return False
-    plain = m.verify_every == 1 and m.min_replan_gap == 0 and not (m.prefetch or m.verifier_gripper)
+    plain = (
+        m.verify_every == 1
+        and m.min_replan_gap == 0
+        and m.horizon is None
+        and not (m.prefetch or m.verifier_gripper or m.gripper_check)
+    )
     return m.policy == "sv" and m.verifier == "full" and plain
 
 

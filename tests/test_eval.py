@@ -55,6 +55,9 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
     assert capped.edge_config(plan_timeout=1.0).execute_horizon == 8
     assert method_named("sv-no-context-gap4").verifier == "no-context" and method_named("sv-k16").verifier == "full"
     assert method_named("sv-tau0.3").horizon is None  # no cap: a chunk runs until it deviates or ends
+    gc = method_named("sv-gripcheck-tau0.5-k16")
+    assert (gc.verifier, gc.tau, gc.horizon, gc.gripper_check) == ("full", 0.5, 16, True)
+    assert gc.edge_config(plan_timeout=1.0).gripper_check and not method_named("sv-tau0.5").gripper_check
     bad_names = (
         "sv-tau1.5",
         "sv-tau0.1-plan",
@@ -67,6 +70,8 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
         "sv-k0",
         "sv-k8-tau0.3",
         "sv-no-image-plan",
+        "sv-tau0.5-gripcheck",
+        "sv-gripcheck-vgrip",
         "-vgrip",
     )
     bad_names += ("base-k65", "base-k0", "base-k08")

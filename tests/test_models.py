@@ -85,6 +85,13 @@ def test_deviation_is_l1_over_twice_the_action_dim() -> None:
     low2, high2 = np.zeros(7), np.full(7, 0.2)
     assert deviation(np.zeros(7), np.full(7, 0.1), low2, high2) == pytest.approx(0.0, abs=1e-9)
     assert deviation(np.zeros(7), np.full(7, 0.2), low2, high2) == pytest.approx(0.5)
+    one_off = np.zeros(7)
+    one_off[6] = 1.0
+    assert deviation(one_off, np.zeros(7), low, high) == pytest.approx(0.5 / 7)
+    assert deviation(one_off, np.zeros(7), low, high, only=6) == pytest.approx(0.5)  # the gripper alone
+    assert deviation(one_off, np.zeros(7), low, high, skip=6) == 0.0
+    with pytest.raises(ValueError):
+        deviation(one_off, np.zeros(7), low, high, skip=6, only=6)
 
 
 @pytest.mark.parametrize(("use_image", "use_context"), [(True, True), (False, True), (True, False)])

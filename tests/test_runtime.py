@@ -193,6 +193,20 @@ def test_verifier_gripper_commands_every_executed_action_and_leaves_e_t_to_the_a
         assert planner.seen_steps == [0, 8] and stats.replans == 0
 
 
+def test_gripper_check_replans_on_a_gripper_disagreement_and_ignores_the_arm() -> None:
+    env = StepEnv(length=6)
+    planner = ScriptedPlanner()  # gripper +1 on odd calls, -1 on even ones
+    verifier = GripperVerifier(deviate_at={1})  # an arm deviation at step 1, far beyond tau
+    config = EdgeConfig(policy="sv", tau=0.3, gripper_check=True)
+    stats = EdgeRuntime(env, planner, verifier, config).run_episode(seed=0)
+    # step 1: grippers agree (+1, +1), the arm does not: accepted; from step 2 on the verifier's gripper
+    # flips every step and each new chunk's gripper is the other one's: every check replans
+    assert planner.seen_steps == [0, 2, 3, 4, 5] and stats.replans == 4
+    assert stats.deviations == [0.0, 1.0, 1.0, 1.0, 1.0]
+    with pytest.raises(ValueError, match="pick one"):
+        EdgeConfig(gripper_check=True, verifier_gripper=True)
+
+
 def test_sv_accepts_then_replans_and_executes_the_new_chunk_first_action() -> None:
     env = StepEnv(length=20)
     planner = ScriptedPlanner()
