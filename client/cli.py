@@ -67,6 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="sv: E_t compares the gripper command alone (the verifier sees the fingers through the wrist camera)",
     )
     p.add_argument(
+        "--relative-check",
+        action="store_true",
+        help="sv: E_t measures how far a'_t - a_t has moved since the chunk's first action (one more verifier "
+        "call per chunk), so a verifier that disagrees with every fresh plan does not replan each step",
+    )
+    p.add_argument(
         "--planner",
         type=Path,
         default=None,
@@ -248,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
             verify_every=args.verify_every,
             min_replan_gap=args.min_replan_gap,
             gripper_check=args.gripper_check,
+            relative_check=args.relative_check,
             plan_timeout=args.plan_timeout,
         )
         if args.realtime and args.policy == "verifier-action":

@@ -18,10 +18,14 @@ def deviation(
     high: np.ndarray,
     skip: int | None = None,
     only: int | None = None,
+    offset: np.ndarray | None = None,
 ) -> float:
     """E_t in [0, 1]: `reference` is the verifier's normalised action, `planned` is in env units;
-    `skip` leaves one dimension out (and out of the mean), `only` compares that dimension alone."""
-    diff = np.abs(np.clip(np.asarray(reference, np.float64), -1.0, 1.0) - normalize_action(planned, low, high))
+    `skip` leaves one dimension out (and out of the mean), `only` compares that dimension alone;
+    `offset` (normalised) is subtracted from reference - planned before the comparison (E_t may then
+    exceed 1)."""
+    gap = np.clip(np.asarray(reference, np.float64), -1.0, 1.0) - normalize_action(planned, low, high)
+    diff = np.abs(gap if offset is None else gap - offset)
     if skip is not None and only is not None:
         raise ValueError("give skip or only, not both")
     if skip is not None:

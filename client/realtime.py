@@ -109,6 +109,7 @@ class RealtimeRuntime(EdgeRuntime):
                         else:
                             self.count_plan(plan, t, stats)
                             chunk, context, idx, first = plan.actions[: cfg.chunk], plan.context, offset, offset
+                            self.start_chunk(obs, chunk[idx], context, t, stats)
                             self.emit(
                                 "chunk_received",
                                 t,

@@ -9,7 +9,9 @@ younger than G actions: a rejected action of such a chunk is replaced by the ver
 a plan made from nearly the same observation would be the same plan). With `verifier_gripper` the
 gripper command of every executed action is the verifier's (its wrist-camera view of the fingers
 is closer to now than the plan), and E_t compares the other dimensions; with `gripper_check` E_t
-compares the gripper command alone (a plan that closes on nothing, or carries what has slipped).
+compares the gripper command alone (a plan that closes on nothing, or carries what has slipped);
+with `relative_check` E_t compares a'_t - a_t with its value at the chunk's first action, so that a
+verifier that disagrees with every fresh plan in some state does not replan there step after step.
 Policy `open-loop` executes `execute_horizon` actions of each chunk (BASE in the paper); given to
 `sv`, it caps a chunk's run, so that sv is a clock with early cancel-on-deviation.
 `verifier-action` executes the verifier's a'_t instead of the planned action and replans only when
@@ -50,6 +52,7 @@ class EdgeConfig:
     min_replan_gap: int = 0  # sv: a chunk younger than this many actions executes a'_t instead of replanning
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
     gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
+    relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
     plan_timeout: float = 5.0
     max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
     gripper_index: int = 6
@@ -67,6 +70,8 @@ class EdgeConfig:
             raise ValueError("verify_every must lie in [1, chunk]")
         if not 0 <= self.min_replan_gap <= self.chunk:
             raise ValueError("min_replan_gap must lie in [0, chunk]")
+        if self.relative_check and self.policy != "sv":
+            raise ValueError("relative_check is a way of checking: it needs policy 'sv'")
         if self.gripper_check and self.verifier_gripper:
             raise ValueError("gripper_check compares the gripper alone; verifier_gripper leaves it out: pick one")
 
@@ -139,6 +144,7 @@ class EdgeRuntime:
         self.events: list[dict[str, Any]] = []
         self._t0 = time.perf_counter()  # events carry seconds since the episode began
         self._reference: tuple[int, np.ndarray, np.ndarray] | None = None  # (step, F0, a'_t): one call per step
+        self._bias: np.ndarray | None = None  # relative_check: a'_t - a_t at the current chunk's first action
 
     def emit(self, kind: str, step: int, **fields: Any) -> None:
         event = {"kind": kind, "step": step, "t_s": round(time.perf_counter() - self._t0, 4), **fields}
@@ -187,6 +193,7 @@ class EdgeRuntime:
                     consecutive_faults = 0
                     self.count_plan(plan, t, stats)
                     chunk, context = plan.actions[: cfg.chunk], plan.context
+                    self.start_chunk(obs, chunk[0], context, t, stats)
                     self.emit(
                         "chunk_received",
                         t,
@@ -227,7 +234,7 @@ class EdgeRuntime:
         cfg = self.config
         skip = cfg.gripper_index if cfg.verifier_gripper else None
         only = cfg.gripper_index if cfg.gripper_check else None
-        e_t = deviation(ref, planned, self._low, self._high, skip=skip, only=only)
+        e_t = deviation(ref, planned, self._low, self._high, skip=skip, only=only, offset=self._bias)
         stats.deviations.append(e_t)
         stats.verify_steps.append(t)
         if e_t <= self.config.tau:
@@ -240,6 +247,17 @@ class EdgeRuntime:
         stats.replans += 1
         self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=self.config.tau)
         return None
+
+    def start_chunk(
+        self, obs: Mapping[str, Any], first: np.ndarray, context: np.ndarray, t: int, stats: EpisodeStats
+    ) -> None:
+        """A chunk starts executing at step t with action `first`. With `relative_check`, remember how far
+        the verifier is from it now: nothing is stale yet, so that gap is the verifier's own disagreement
+        with the planner in this state, which later checks subtract (one verifier call per chunk)."""
+        self._bias = None
+        if self.config.relative_check:
+            ref = self.reference(obs, context, t, stats, first)
+            self._bias = np.clip(ref, -1.0, 1.0) - normalize_action(first, self._low, self._high)
 
     def reference(
         self, obs: Mapping[str, Any], context: np.ndarray, t: int, stats: EpisodeStats, planned: np.ndarray
@@ -284,6 +302,7 @@ class EdgeRuntime:
         self.events = []
         self._t0 = time.perf_counter()
         self._reference = None
+        self._bias = None
         obs, info = self.env.reset(seed=seed)
         stats = EpisodeStats(
             seed=seed,

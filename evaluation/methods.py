@@ -20,6 +20,7 @@ class Method:
     min_replan_gap: int = 0  # a younger chunk executes the verifier's a'_t on rejection, no replan
     verifier_gripper: bool = False  # every executed action takes the verifier's gripper command
     gripper_check: bool = False  # E_t compares the gripper command alone
+    relative_check: bool = False  # E_t: the change of a'_t - a_t since the chunk's first action
     prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
     verifier: str | None = None  # "full", "no-context", "no-image", "plan"
     missing: str | None = None  # why the method cannot run yet
@@ -33,6 +34,7 @@ class Method:
             min_replan_gap=self.min_replan_gap,
             verifier_gripper=self.verifier_gripper,
             gripper_check=self.gripper_check,
+            relative_check=self.relative_check,
             plan_timeout=plan_timeout,
         )
 
@@ -63,9 +65,10 @@ METHODS: dict[str, Method] = {
 # Any other point of sv's grid by name, parts in this order: sv-tau0.3, sv-every8, sv-gap8, sv-k16,
 # sv-tau0.3-every8-gap16-k16 (tau; verify every N-th action; no replan of a chunk younger than G actions;
 # replan after K actions even without a deviation: a clock with early cancel); sv-plan-..., sv-no-image-...,
-# sv-no-context-... the same with that verifier variant; sv-gripcheck-... E_t on the gripper command alone.
+# sv-no-context-... the same with that verifier variant; sv-gripcheck-... E_t on the gripper command alone;
+# sv-rel-... E_t relative to the verifier's disagreement with the chunk's first action.
 _SV_GRID = re.compile(
-    r"sv(?P<variant>-plan|-no-image|-no-context)?(?P<grip>-gripcheck)?(?:-tau(?P<tau>0?\.\d+))?"
+    r"sv(?P<variant>-plan|-no-image|-no-context)?(?P<grip>-gripcheck)?(?P<rel>-rel)?(?:-tau(?P<tau>0?\.\d+))?"
     r"(?:-every(?P<every>[1-9]\d*))?"
     r"(?:-gap(?P<gap>\d+))?(?:-k(?P<k>[1-9]\d*))?"
 )
@@ -105,7 +108,7 @@ def method_named(name: str) -> Method:
         known = ", ".join(METHODS)
         raise ValueError(
             f"unknown method {name!r}; known: {known}, base-k<N>, or "
-            "sv[-plan|-no-image|-no-context][-gripcheck]-tau<X>-every<N>-gap<G>-k<K> (any of the parts), any of "
+            "sv[-plan|-no-image|-no-context][-gripcheck][-rel]-tau<X>-every<N>-gap<G>-k<K> (any of the parts), any of "
             "them with -vgrip and then +prefetch"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
@@ -118,7 +121,14 @@ def method_named(name: str) -> Method:
         raise ValueError(f"method {name!r}: verify-every, gap and k must not exceed the chunk (64)")
     base = METHODS["sv" + (grid["variant"] or "")]
     return replace(
-        base, name=name, tau=tau, verify_every=every, min_replan_gap=gap, horizon=k, gripper_check=bool(grid["grip"])
+        base,
+        name=name,
+        tau=tau,
+        verify_every=every,
+        min_replan_gap=gap,
+        horizon=k,
+        gripper_check=bool(grid["grip"]),
+        relative_check=bool(grid["rel"]),
     )
 
 

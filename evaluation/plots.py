@@ -63,7 +63,7 @@ def _tau_point(name: str) -> bool:
         m.verify_every == 1
         and m.min_replan_gap == 0
         and m.horizon is None
-        and not (m.prefetch or m.verifier_gripper or m.gripper_check)
+        and not (m.prefetch or m.verifier_gripper or m.gripper_check or m.relative_check)
     )
     return m.policy == "sv" and m.verifier == "full" and plain
 

@@ -58,6 +58,9 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
     gc = method_named("sv-gripcheck-tau0.5-k16")
     assert (gc.verifier, gc.tau, gc.horizon, gc.gripper_check) == ("full", 0.5, 16, True)
     assert gc.edge_config(plan_timeout=1.0).gripper_check and not method_named("sv-tau0.5").gripper_check
+    rel = method_named("sv-no-image-rel-tau0.3")
+    assert (rel.verifier, rel.tau, rel.relative_check, rel.gripper_check) == ("no-image", 0.3, True, False)
+    assert rel.edge_config(plan_timeout=1.0).relative_check and not method_named("sv").relative_check
     bad_names = (
         "sv-tau1.5",
         "sv-tau0.1-plan",
@@ -71,6 +74,7 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
         "sv-k8-tau0.3",
         "sv-no-image-plan",
         "sv-tau0.5-gripcheck",
+        "sv-rel-gripcheck",
         "sv-gripcheck-vgrip",
         "-vgrip",
     )

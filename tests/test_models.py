@@ -92,6 +92,8 @@ def test_deviation_is_l1_over_twice_the_action_dim() -> None:
     assert deviation(one_off, np.zeros(7), low, high, skip=6) == 0.0
     with pytest.raises(ValueError):
         deviation(one_off, np.zeros(7), low, high, skip=6, only=6)
+    assert deviation(one_off, np.zeros(7), low, high, offset=one_off) == 0.0  # the gap it started with
+    assert deviation(np.zeros(7), np.zeros(7), low, high, offset=one_off) == pytest.approx(0.5 / 7)
 
 
 @pytest.mark.parametrize(("use_image", "use_context"), [(True, True), (False, True), (True, False)])

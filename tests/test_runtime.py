@@ -207,6 +207,34 @@ def test_gripper_check_replans_on_a_gripper_disagreement_and_ignores_the_arm() -
         EdgeConfig(gripper_check=True, verifier_gripper=True)
 
 
+class BiasedVerifier(ScriptedVerifier):
+    """ScriptedVerifier that also disagrees with every plan by 0.5 on dimensions 1-5, whatever the state."""
+
+    def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
+        ref = super().reference_action(image, context, planned)
+        ref[1:6] += 0.5
+        return ref
+
+
+@pytest.mark.parametrize("relative", [False, True])
+def test_relative_check_subtracts_the_disagreement_a_fresh_chunk_starts_with(relative: bool) -> None:
+    env = StepEnv(length=12)
+    planner = ScriptedPlanner()
+    verifier = BiasedVerifier(deviate_at=set(range(6, 12)))  # the scene changes at step 6 and stays changed
+    config = EdgeConfig(policy="sv", tau=0.2, relative_check=relative)
+    stats = EdgeRuntime(env, planner, verifier, config).run_episode(seed=0)
+    if not relative:  # E_t = (5 x 0.5 + 1 (gripper)) / 14 = 0.25 > tau on every check: a plan every step
+        assert planner.seen_steps == list(range(12)) and stats.verifier_calls == 11
+    else:
+        # only the change since the chunk's first action counts: the change at step 6 replans once, and
+        # the chunk planned after it starts from the changed scene
+        assert planner.seen_steps == [0, 6] and stats.replans == 1
+        assert stats.verifier_calls == 11 + 2  # one more call per chunk, at its first action
+        assert max(d for t, d in zip(stats.verify_steps, stats.deviations, strict=True) if t != 6) < 0.01
+    with pytest.raises(ValueError, match="needs policy 'sv'"):
+        EdgeConfig(policy="open-loop", relative_check=True)
+
+
 def test_sv_accepts_then_replans_and_executes_the_new_chunk_first_action() -> None:
     env = StepEnv(length=20)
     planner = ScriptedPlanner()
