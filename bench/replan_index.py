@@ -4,7 +4,8 @@ For each sv-family method in `results.jsonl`: the checks grouped by the checked 
 its chunk (1, 2-7, 8-15, 16-31, 32-63), how many there are, the share whose E_t exceeds the method's
 tau (a replan), and their median E_t. A verifier that tells stale from fresh rejects few checks at
 index 1 (a chunk planned from the current observation) and more further in; one that rejects most
-index-1 checks drives sv into a replan loop, one planned action per planner call.
+index-1 checks drives sv into a replan loop, one planned action per planner call (the share of chunks
+that ran a single action, printed below each table).
 
     python bench/replan_index.py --results runs/eval9/results.jsonl
     python bench/replan_index.py --results runs/eval9/results.jsonl --pair base-k8 sv-every8
@@ -19,6 +20,7 @@ import argparse
 import bisect
 import json
 from collections import defaultdict
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +63,12 @@ def first_chunk_length(ep: dict) -> int:
     return chunks[1] - chunks[0] if len(chunks) > 1 else ep["steps"]
 
 
+def chunk_lengths(ep: dict) -> list[int]:
+    """Actions each of the episode's chunks ran before the next one started (the last: until the end)."""
+    starts = [*ep["chunk_steps"], ep["steps"]]
+    return [b - a for a, b in pairwise(starts)]
+
+
 def main() -> None:
     from svvla.evaluation.tables import known_method
 
@@ -87,6 +95,11 @@ def main() -> None:
         print(f"  {'index':>6} {'checks':>8} {'share':>7} {'> tau':>7} {'median E_t':>11}")
         for label, n, above, median in index_table(eps, method.tau):
             print(f"  {label:>6} {n:8d} {n / total:7.1%} {above:7.1%} {median:11.3f}")
+        lengths = [n for ep in eps for n in chunk_lengths(ep)]
+        if lengths:
+            one = sum(n == 1 for n in lengths)
+            share = one / len(lengths)
+            print(f"  {len(lengths)} chunks, {share:.0%} of them ran one action; mean {np.mean(lengths):.1f}")
     if args.pair:
         a, b = args.pair
         for name in (a, b):
