@@ -1,0 +1,47 @@
+"""Success on dynamic scenes by what happened to the scene, per method, from an eval's results file.
+
+Each dynamic episode records its perturbation (`displace`, `slip`, `target`; `none` when its trigger
+never came, e.g. the object was never lifted; `-skipped` when no free spot was found). Which kind a
+method fails on says what it cannot do: after a `slip` the planner must regrasp.
+
+    python bench/perturbation_outcomes.py --results runs/eval14d/results.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+
+def kind_of(episode: dict) -> str:
+    """The episode's perturbation kind(s), as one label."""
+    kinds = sorted({p["kind"] + ("-skipped" if "skipped" in p else "") for p in episode.get("perturbations", [])})
+    return ",".join(kinds) or "none"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--results", type=Path, required=True, help="an eval's results.jsonl (dynamic episodes)")
+    args = parser.parse_args()
+    table: dict[str, dict[str, list[int]]] = defaultdict(lambda: defaultdict(lambda: [0, 0]))
+    with args.results.open() as f:
+        for line in f:
+            if line.strip():
+                ep = json.loads(line)
+                if ep.get("scene") == "dynamic":
+                    cell = table[ep["method"]][kind_of(ep)]
+                    cell[0] += bool(ep["success"])
+                    cell[1] += 1
+    if not table:
+        parser.error(f"{args.results} holds no dynamic episodes")
+    kinds = sorted({k for row in table.values() for k in row})
+    print(f"{'method':<24} " + " ".join(f"{k:>14}" for k in kinds))
+    for method, row in table.items():
+        cells = [f"{row[k][0]:>5} / {row[k][1]:<5}" if k in row else f"{'—':>14}" for k in kinds]
+        print(f"{method:<24} " + " ".join(f"{c:>14}" for c in cells))
+
+
+if __name__ == "__main__":
+    main()
