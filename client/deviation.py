@@ -11,6 +11,11 @@ def normalize_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> n
     return np.clip(2.0 * (np.asarray(action, np.float64) - low) / span - 1.0, -1.0, 1.0)
 
 
+def action_gap(reference: np.ndarray, planned: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """a'_t - a_t per dimension in normalised space (`reference` normalised, `planned` in env units)."""
+    return np.clip(np.asarray(reference, np.float64), -1.0, 1.0) - normalize_action(planned, low, high)
+
+
 def deviation(
     reference: np.ndarray,
     planned: np.ndarray,
@@ -24,10 +29,10 @@ def deviation(
     `skip` leaves one dimension out (and out of the mean), `only` compares that dimension alone;
     `offset` (normalised) is subtracted from reference - planned before the comparison (E_t may then
     exceed 1)."""
-    gap = np.clip(np.asarray(reference, np.float64), -1.0, 1.0) - normalize_action(planned, low, high)
-    diff = np.abs(gap if offset is None else gap - offset)
     if skip is not None and only is not None:
         raise ValueError("give skip or only, not both")
+    gap = action_gap(reference, planned, low, high)
+    diff = np.abs(gap if offset is None else gap - offset)
     if skip is not None:
         diff = np.delete(diff, skip, axis=-1)
     if only is not None:

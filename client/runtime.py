@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from svvla.client.deviation import deviation, normalize_action
+from svvla.client.deviation import action_gap, deviation, normalize_action
 from svvla.client.errors import PlannerException
 from svvla.client.plan_source import PlanSource, ReceivedPlan
 from svvla.client.verifier import Verifier
@@ -257,7 +257,7 @@ class EdgeRuntime:
         self._bias = None
         if self.config.relative_check:
             ref = self.reference(obs, context, t, stats, first)
-            self._bias = np.clip(ref, -1.0, 1.0) - normalize_action(first, self._low, self._high)
+            self._bias = action_gap(ref, first, self._low, self._high)
 
     def reference(
         self, obs: Mapping[str, Any], context: np.ndarray, t: int, stats: EpisodeStats, planned: np.ndarray

@@ -36,16 +36,12 @@ def goal_offsets(
     assert ep is not None
     if ep.task != task:
         raise ValueError(f"seed {seed} of suite {suite!r} replays task {ep.task!r}, the recording says {task!r}")
-    fixture_move = None
-    if perturbation is not None and "to" in perturbation:
-        body = env.model.body(perturbation["object"])
-        if body.jntnum[0] == 0:
-            fixture_move = (int(perturbation["step"]), body.id, np.asarray(perturbation["to"], np.float64))
+    moved = perturbation if perturbation is not None and "to" in perturbation else None
     nq = env.model.nq
     out = np.empty((len(states), OFFSET_DIM), np.float32)
     for t, state in enumerate(states):
-        if fixture_move is not None and t == fixture_move[0]:
-            env.model.body_pos[fixture_move[1]][:2] = fixture_move[2]
+        if moved is not None and t == moved["step"]:  # a free body's place is overwritten by the state next
+            env.place(moved["object"], np.asarray(moved["to"], np.float64))
         env.data.qpos[:] = state[:nq]
         mujoco.mj_kinematics(env.model, env.data)
         eef = env.eef_pos
