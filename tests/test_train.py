@@ -12,7 +12,7 @@ from svvla.client.verifier import TorchVerifier, VerifierConfig, variant_flags
 from svvla.protocol import Observation
 from svvla.server.oft import OFTConfig, OFTPlanner
 from svvla.sim.record import CollectConfig, collect
-from svvla.train.data import content_hash, load_demos, normalize, split_by_demo
+from svvla.train.data import Frames, content_hash, load_demos, normalize, split_by_demo
 from svvla.train.planner import PlannerTrainConfig, train_planner
 from svvla.train.verifier import VerifierTrainConfig, Windows, train_verifier
 
@@ -71,6 +71,34 @@ def test_tiny_training_learns_and_exports_a_loadable_recorded_checkpoint(data: P
 
 class Interrupt(Exception):
     pass
+
+
+def test_demos_keep_frames_compressed_and_give_back_the_recorded_pixels(data: Path) -> None:
+    import h5py
+
+    demos = load_demos([data])
+    with h5py.File(data / "demo.hdf5", "r") as f:
+        names = sorted(f["data"], key=lambda n: int(n.split("_")[1]))
+        for demo, name in zip(demos, names, strict=True):
+            for cam, key in (("agentview", "agentview_rgb"), ("wrist", "eye_in_hand_rgb")):
+                frames, recorded = demo.images[cam], f["data"][name]["obs"][key][:]
+                assert isinstance(frames, Frames) and frames.shape == recorded.shape
+                assert all(np.array_equal(frames[t], recorded[t]) for t in range(len(recorded)))
+                assert sum(map(len, frames.blobs)) < recorded.nbytes / 2  # held compressed, not decoded
+
+
+def test_frames_stored_without_per_frame_gzip_are_read_in_full(tmp_path: Path) -> None:
+    import h5py
+
+    pixels = np.random.default_rng(0).integers(0, 256, (3, 8, 8, 3), dtype=np.uint8)
+    with h5py.File(tmp_path / "f.hdf5", "w") as f:
+        f.create_dataset("plain", data=pixels)
+        f.create_dataset("shuffled", data=pixels, chunks=(1, 8, 8, 3), compression="gzip", shuffle=True)
+        f.create_dataset("gz", data=pixels, chunks=(1, 8, 8, 3), compression="gzip")
+        plain, shuffled, gz = Frames.read(f["plain"]), Frames.read(f["shuffled"]), Frames.read(f["gz"])
+    assert isinstance(plain, np.ndarray) and isinstance(shuffled, np.ndarray) and isinstance(gz, Frames)
+    for frames in (plain, shuffled, gz):
+        assert all(np.array_equal(frames[t], pixels[t]) for t in range(3))
 
 
 def test_resume_continues_exactly_where_it_stopped(data: Path, tmp_path: Path) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from svvla.sim.record import dataset_file
 class Demo:
     """One demonstration: images by camera, proprio, labels (clean expert actions), instruction."""
 
-    images: dict[str, np.ndarray]  # camera -> (N, H, W, 3) uint8
+    images: dict[str, np.ndarray | Frames]  # camera -> (N, H, W, 3) uint8, indexed by step
     proprio: np.ndarray  # (N, 8) float32
     actions: np.ndarray  # (N, 7) float32
     instruction: str
@@ -38,6 +39,40 @@ class Demo:
 CAMERA_KEYS = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
 
 
+class Frames:
+    """One camera's frames kept as the file's own gzip chunks (one per frame) and inflated on index:
+    ~9x less memory than decoded uint8 arrays (5.6 KB against 49 KB a 128x128 frame), which is what
+    lets a training set of thousands of demonstrations fit in RAM, for ~20 ms per 128 frames decoded."""
+
+    def __init__(self, blobs: list[bytes], shape: tuple[int, ...]) -> None:
+        self.blobs, self.frame_shape = blobs, shape
+
+    @classmethod
+    def read(cls, ds: h5py.Dataset) -> np.ndarray | Frames:
+        """The dataset's frames, compressed when it is stored as plain gzip chunks of one frame each
+        (what `svvla data collect` writes), else decoded in full."""
+        one_frame = ds.chunks == (1, *ds.shape[1:])
+        if ds.compression != "gzip" or not one_frame or ds.shuffle or ds.fletcher32 or ds.dtype != np.uint8:
+            return ds[:]
+        blobs = []
+        for t in range(ds.shape[0]):
+            mask, blob = ds.id.read_direct_chunk((t,) + (0,) * (ds.ndim - 1))
+            if mask:  # a filter was skipped for this chunk: its bytes are not plain deflate
+                return ds[:]
+            blobs.append(blob)
+        return cls(blobs, tuple(ds.shape[1:]))
+
+    def __len__(self) -> int:
+        return len(self.blobs)
+
+    def __getitem__(self, t: int) -> np.ndarray:
+        return np.frombuffer(bytearray(zlib.decompress(self.blobs[t])), np.uint8).reshape(self.frame_shape)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self.blobs), *self.frame_shape)
+
+
 def load_demos(paths: list[Path]) -> list[Demo]:
     """Every demo of every file (a `demo.hdf5` or a folder holding one), in file and demo order."""
     demos = []
@@ -48,7 +83,7 @@ def load_demos(paths: list[Path]) -> list[Demo]:
                 obs = g["obs"]
                 demos.append(
                     Demo(
-                        images={cam: obs[key][:] for cam, key in CAMERA_KEYS.items()},
+                        images={cam: Frames.read(obs[key]) for cam, key in CAMERA_KEYS.items()},
                         proprio=np.concatenate([obs["ee_pos"][:], obs["ee_ori"][:], obs["gripper_states"][:]], 1),
                         actions=g["actions"][:].astype(np.float32),
                         instruction=str(g.attrs["instruction"]),
