@@ -24,19 +24,19 @@ def held_states(demo, envs: dict) -> np.ndarray:
     `envs` keeps one environment per suite across calls)."""
     import mujoco
     from svvla.sim.env import TabletopEnv
+    from svvla.train.privileged import replay_reset
 
     if demo.states is None:
         return np.zeros(len(demo.actions), bool)
     if demo.suite not in envs:
         envs[demo.suite] = TabletopEnv(demo.suite, render_images=False)
     env = envs[demo.suite]
-    env.reset(seed=demo.seed)
-    assert env.episode is not None
+    episode = replay_reset(env, demo.task, demo.seed, demo.states[0])
     out = np.zeros(len(demo.states), bool)
     for t, state in enumerate(demo.states):
         env.data.qpos[:] = state[: env.model.nq]
         mujoco.mj_forward(env.model, env.data)
-        out[t] = env.grasped(env.episode.object_name)
+        out[t] = env.grasped(episode.object_name)
     return out
 
 

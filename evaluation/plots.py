@@ -31,24 +31,34 @@ def _averages(rows: list[dict[str, Any]], cost: tuple[float, float]) -> dict[str
     return out
 
 
+MARKERS = "os^Dv<>PX*"
+
+
 def success_vs_speedup(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST) -> Path:
+    """One marker per method, named in a legend beside the axes: methods crowd into the same corner
+    (several near 80-95% at 0.2-0.7x), where labels beside the points overprint or mislead."""
     avg = _averages(rows, cost)
-    fig, ax = plt.subplots(figsize=(6, 4.2))
-    placed: list[tuple[float, float]] = []
-    for method, a in avg.items():
-        x, y = a["speedup"], 100 * a["success"]
-        ax.scatter(x, y, s=40)
-        # stack the labels of points that (nearly) coincide, e.g. two methods with the same success
-        near = sum(abs(x - px) < 0.25 and abs(y - py) < 3.0 for px, py in placed)
-        placed.append((x, y))
-        ax.annotate(method, (x, y), textcoords="offset points", xytext=(5, 4 - 10 * near), fontsize=8)
+    fig, ax = plt.subplots(figsize=(7.6, 4.2))
+    colours = plt.get_cmap("tab10").colors
+    for i, (method, a) in enumerate(avg.items()):
+        ax.scatter(
+            a["speedup"],
+            100 * a["success"],
+            s=42,
+            color=colours[i % 10],
+            marker=MARKERS[(i // 10) % len(MARKERS)],
+            label=method,
+            edgecolors="black",
+            linewidths=0.4,
+        )
     ax.set_xlabel(f"projected speed-up vs base-k8 ({cost[0]} s / planner call, {cost[1]} s / verifier call)")
     ax.set_ylabel("success, average over suites (%)")
     ax.set_ylim(-3, 103)
     ax.set_title(title)
     ax.grid(alpha=0.3)
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 

@@ -347,15 +347,17 @@ def test_the_shipped_checkpoints_load_and_match_their_manifest() -> None:
         assert result.get("commands") or result.get("config")
 
 
-@pytest.mark.parametrize("suite", ["spatial", "goal"])
-def test_auxiliary_offsets_replayed_from_states_match_the_live_episode(suite: str) -> None:
+# goal seed 7 draws blue_on_red; recorded with that task fixed (`--task`), it places the cubes elsewhere
+@pytest.mark.parametrize(("suite", "task"), [("spatial", None), ("goal", None), ("goal", "blue_on_red")])
+def test_auxiliary_offsets_replayed_from_states_match_the_live_episode(suite: str, task: str | None) -> None:
     """The auxiliary targets come from replaying recorded states; they must be what the simulator
-    showed while the expert ran, including after the object was picked up and moved."""
+    showed while the expert ran, including after the object was picked up and moved, whether the
+    collection drew each seed's task or fixed it."""
     from svvla.sim.env import TabletopEnv
     from svvla.sim.expert import ExpertConfig, ScriptedExpert
     from svvla.train.privileged import OFFSET_SCALE, goal_offsets
 
-    env = TabletopEnv(suite, render_images=False)
+    env = TabletopEnv(suite, task=task, render_images=False)
     env.reset(seed=7)
     ep = env.episode
     assert ep is not None
@@ -375,9 +377,10 @@ def test_auxiliary_offsets_replayed_from_states_match_the_live_episode(suite: st
     # the replay computes them from the stored (integrated) state
     np.testing.assert_allclose(offsets * OFFSET_SCALE, np.stack(live), atol=1e-3)
     assert np.ptp(offsets[:, :3], axis=0).max() > 1.0  # the object moved relative to the gripper (> 10 cm)
-    with pytest.raises(ValueError, match="replays task"):
-        other = next(t for t in env.suite.tasks if t != ep.task)
-        goal_offsets(suite, other, 7, np.stack(states))
+    if task is None:  # a drawn task is part of what the seed replays: naming another one is refused
+        with pytest.raises(ValueError, match="replays neither"):
+            other = next(t for t in env.suite.tasks if t != ep.task)
+            goal_offsets(suite, other, 7, np.stack(states))
 
 
 def test_auxiliary_offsets_follow_a_plate_that_a_dynamic_scene_moved() -> None:

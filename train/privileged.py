@@ -13,9 +13,28 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 from svvla.sim.env import TabletopEnv
+from svvla.sim.tasks import Episode
 
 OFFSET_SCALE = 0.1  # metres per unit of the auxiliary target (offsets on the table are within +-0.6 m)
 OFFSET_DIM = 6  # object - gripper (xyz), target - gripper (xyz)
+
+
+def replay_reset(env: TabletopEnv, task: str, seed: int, first_state: np.ndarray) -> Episode:
+    """Reset `env` to the episode a recording started from: `seed` with its task drawn (a suite-wide
+    collection) or with `task` fixed (`svvla data collect --task`; fixing the task changes what the
+    seed's draws place where). The one whose initial MuJoCo positions equal the recording's first
+    state is it; neither is an error, not a silently wrong replay."""
+    nq = env.model.nq
+    for options in (None, {"task": task}):
+        env.reset(seed=seed, options=options)
+        ep = env.episode
+        assert ep is not None
+        if ep.task == task and np.allclose(env.data.qpos, first_state[:nq], atol=1e-9):
+            return ep
+    raise ValueError(
+        f"seed {seed} of suite {env.suite.name!r} replays neither with its task drawn nor with task {task!r} "
+        "fixed to the recording's first state"
+    )
 
 
 def goal_offsets(
@@ -31,11 +50,7 @@ def goal_offsets(
     scene's `perturbation` (as recorded) that moved a fixed body (a plate) is replayed from its step on:
     the MuJoCo state holds only the bodies that move freely."""
     env = env or TabletopEnv(suite, render_images=False)
-    env.reset(seed=seed)
-    ep = env.episode
-    assert ep is not None
-    if ep.task != task:
-        raise ValueError(f"seed {seed} of suite {suite!r} replays task {ep.task!r}, the recording says {task!r}")
+    ep = replay_reset(env, task, seed, states[0])
     moved = perturbation if perturbation is not None and "to" in perturbation else None
     nq = env.model.nq
     out = np.empty((len(states), OFFSET_DIM), np.float32)
