@@ -41,8 +41,9 @@ CAMERA_KEYS = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
 
 class Frames:
     """One camera's frames kept as the file's own gzip chunks (one per frame) and inflated on index:
-    ~9x less memory than decoded uint8 arrays (5.6 KB against 49 KB a 128x128 frame), which is what
-    lets a training set of thousands of demonstrations fit in RAM, for ~20 ms per 128 frames decoded."""
+    about a tenth of the memory of decoded uint8 arrays, which is what lets a training set of
+    thousands of demonstrations fit in RAM, for a few per cent of a training step
+    (`bench/frame_memory.py` measures both)."""
 
     def __init__(self, blobs: list[bytes], shape: tuple[int, ...]) -> None:
         self.blobs, self.frame_shape = blobs, shape
