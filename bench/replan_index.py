@@ -85,6 +85,8 @@ def main() -> None:
                 ep = json.loads(line)
                 if ep["scene"] == args.scene:
                     episodes[ep["method"]].append(ep)
+    if not episodes:
+        parser.error(f"{args.results} holds no {args.scene} episodes (--scene picks static or dynamic)")
     for name in sorted(episodes):
         method = known_method(name)
         if method is None or method.policy != "sv" or not any(ep["verify_steps"] for ep in episodes[name]):
