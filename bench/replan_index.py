@@ -57,16 +57,17 @@ def index_table(episodes: list[dict], tau: float) -> list[tuple[str, int, float,
     return rows
 
 
-def first_chunk_length(ep: dict) -> int:
-    """Actions of the episode's first chunk that ran before the next chunk started (or the whole episode)."""
-    chunks = ep["chunk_steps"]
-    return chunks[1] - chunks[0] if len(chunks) > 1 else ep["steps"]
-
-
 def chunk_lengths(ep: dict) -> list[int]:
     """Actions each of the episode's chunks ran before the next one started (the last: until the end)."""
     starts = [*ep["chunk_steps"], ep["steps"]]
     return [b - a for a, b in pairwise(starts)]
+
+
+def first_chunk_length(ep: dict) -> int:
+    """Actions of the episode's first chunk that ran before the next chunk started (the whole episode
+    when no chunk ever arrived)."""
+    lengths = chunk_lengths(ep)
+    return lengths[0] if lengths else ep["steps"]
 
 
 def main() -> None:
