@@ -22,7 +22,7 @@ class Method:
     gripper_check: bool = False  # E_t compares the gripper command alone
     relative_check: bool = False  # E_t: the change of a'_t - a_t since the chunk's first action
     prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
-    verifier: str | None = None  # "full", "no-context", "no-image", "plan"
+    verifier: str | None = None  # "full", "no-context", "no-image", "plan"; "self": a fresh plan (a bound)
     missing: str | None = None  # why the method cannot run yet
 
     def edge_config(self, plan_timeout: float) -> EdgeConfig:
@@ -54,6 +54,8 @@ METHODS: dict[str, Method] = {
         Method("sv-no-image", "sv", tau=0.2, verifier="no-image"),
         Method("sv-no-replan", "verifier-action", verifier="full"),
         Method("sv-plan", "sv", tau=0.2, verifier="plan"),  # extension: the verifier sees the planned a_t
+        # bound: a fresh plan per check as the reference, i.e. a verifier that knows what a replan would do
+        Method("sv-self", "sv", tau=0.2, verifier="self"),
         Method("base-k8+prefetch", "open-loop", horizon=8, prefetch=True),
         Method("base-k64+prefetch", "open-loop", horizon=64, prefetch=True),
         Method("sv+prefetch", "sv", tau=0.2, verifier="full", prefetch=True),
@@ -65,10 +67,10 @@ METHODS: dict[str, Method] = {
 # Any other point of sv's grid by name, parts in this order: sv-tau0.3, sv-every8, sv-gap8, sv-k16,
 # sv-tau0.3-every8-gap16-k16 (tau; verify every N-th action; no replan of a chunk younger than G actions;
 # replan after K actions even without a deviation: a clock with early cancel); sv-plan-..., sv-no-image-...,
-# sv-no-context-... the same with that verifier variant; sv-gripcheck-... E_t on the gripper command alone;
+# sv-no-context-..., sv-self-... the same with that verifier variant; sv-gripcheck-... E_t on the gripper command alone;
 # sv-rel-... E_t relative to the verifier's disagreement with the chunk's first action.
 _SV_GRID = re.compile(
-    r"sv(?P<variant>-plan|-no-image|-no-context)?(?P<grip>-gripcheck)?(?P<rel>-rel)?(?:-tau(?P<tau>0?\.\d+))?"
+    r"sv(?P<variant>-plan|-no-image|-no-context|-self)?(?P<grip>-gripcheck)?(?P<rel>-rel)?(?:-tau(?P<tau>0?\.\d+))?"
     r"(?:-every(?P<every>[1-9]\d*))?"
     r"(?:-gap(?P<gap>\d+))?(?:-k(?P<k>[1-9]\d*))?"
 )
@@ -108,8 +110,8 @@ def method_named(name: str) -> Method:
         known = ", ".join(METHODS)
         raise ValueError(
             f"unknown method {name!r}; known: {known}, base-k<N>, or "
-            "sv[-plan|-no-image|-no-context][-gripcheck][-rel]-tau<X>-every<N>-gap<G>-k<K> (any of the parts), any of "
-            "them with -vgrip and then +prefetch"
+            "sv[-plan|-no-image|-no-context|-self][-gripcheck][-rel]-tau<X>-every<N>-gap<G>-k<K> (any of the parts), "
+            "any of them with -vgrip and then +prefetch"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
     every = int(grid["every"]) if grid["every"] else 1
@@ -141,6 +143,8 @@ def resolve(names: list[str], realtime: bool = False) -> list[Method]:
             raise ValueError(f"method {name!r} cannot run: {m.missing}")
         if m.prefetch and not realtime:
             raise ValueError(f"method {name!r} runs only with --realtime (prefetching hides real latency)")
+        if realtime and m.verifier == "self":
+            raise ValueError(f"method {name!r} checks with a planner pass per step: no real-time variant")
         if realtime and m.policy == "verifier-action":
             raise ValueError(f"method {name!r} has no real-time variant")
         out.append(m)

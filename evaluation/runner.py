@@ -92,6 +92,7 @@ class _Bench:
         progress(f"planner {self.info.server_id}: {trained}")
         self.verifiers: dict[str, Any] = {}
         self.envs: dict[str, Any] = {}
+        self.self_verifiers: dict[str, Any] = {}
 
     def episode(self, suite: str, method: Method, seed: int, on_frame: Callable | None = None) -> dict[str, Any]:
         """One episode through the real server; its results row."""
@@ -103,7 +104,9 @@ class _Bench:
         if suite not in self.envs:
             self.envs[suite] = TabletopEnv(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
         verifier = None
-        if method.verifier is not None:
+        if method.verifier == "self":  # the bound of evaluation/oracles.py, one per environment
+            verifier = self._self_verifier(suite)
+        elif method.verifier is not None:
             if method.verifier not in self.verifiers:
                 path = cfg.verifiers.get(method.verifier)
                 self.verifiers[method.verifier] = _verifier(method.verifier, path, self.info.context_dim, self.progress)
@@ -117,6 +120,15 @@ class _Bench:
             runtime = EdgeRuntime(env, self.client, verifier, edge, self.info)
         stats = runtime.run_episode(seed, on_frame=on_frame)
         return {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json(), "seed": seed}
+
+    def _self_verifier(self, suite: str) -> Any:
+        """A fresh plan per check from this suite's environment (`sv-self`)."""
+        from svvla.evaluation.oracles import PlannerVerifier
+
+        if suite not in self.self_verifiers:
+            low, high = self.info.action_low, self.info.action_high
+            self.self_verifiers[suite] = PlannerVerifier(self.envs[suite], self.client, low, high)
+        return self.self_verifiers[suite]
 
     def close(self) -> None:
         for env in self.envs.values():

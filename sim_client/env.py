@@ -223,6 +223,10 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         self._renderer.update_scene(self.data, camera=camera)
         return self._renderer.render()
 
+    def observation(self) -> dict[str, Any]:
+        """The current observation (rendered again), as `reset` and `step` return it."""
+        return self._observation()
+
     def _observation(self) -> dict[str, Any]:
         assert self.episode is not None
         if self.render_images:
