@@ -87,7 +87,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _checkpoints(args: argparse.Namespace) -> int:
-    from svvla.train.ship import pack, verify
+    from svvla.train.ship import pack, record_results, verify
 
     try:
         if args.action == "pack":
@@ -97,6 +97,10 @@ def _checkpoints(args: argparse.Namespace) -> int:
             manifest = pack(args.root, args.planner, args.verifier, reports, evaluations, ablations)
             size = manifest["total_bytes"] / 2**20
             print(f"packed into {args.root}: {size:.2f} MiB, results {sorted(manifest['results'])}")
+        elif args.action == "results":
+            evaluations = {k: Path(v) for k, v in (item.split("=", 1) for item in args.eval)}
+            manifest = record_results(args.root, evaluations)
+            print(f"{args.root}: results {sorted(manifest['results'])}")
         else:
             manifest = verify(args.root)
             print(f"{args.root}: every file matches its manifest; {', '.join(manifest['models'])} load")
@@ -234,7 +238,11 @@ def build_parser() -> argparse.ArgumentParser:
     ship_actions = ship.add_subparsers(dest="action", required=True)
     from svvla.server.defaults import checkpoint_root
 
-    for action, text in (("pack", "copy trained models in and write the manifest"), ("verify", "check the manifest")):
+    for action, text in (
+        ("pack", "copy trained models in and write the manifest"),
+        ("results", "record svvla eval folders in the manifest, the models untouched"),
+        ("verify", "check the manifest"),
+    ):
         sub = ship_actions.add_parser(action, help=text)
         sub.add_argument("--root", type=Path, default=checkpoint_root(), help="checkpoint folder")
         if action == "pack":
@@ -243,9 +251,11 @@ def build_parser() -> argparse.ArgumentParser:
             sub.add_argument(
                 "--report", action="append", default=[], metavar="NAME=FILE", help="svvla-edge --report JSON"
             )
+        if action in ("pack", "results"):
             sub.add_argument(
                 "--eval", action="append", default=[], metavar="NAME=DIR", help="an svvla eval folder (results.jsonl)"
             )
+        if action == "pack":
             sub.add_argument(
                 "--ablation",
                 action="append",

@@ -276,7 +276,7 @@ def test_verifier_trains_on_a_frozen_timm_format_encoder(data: Path, frozen_plan
 
 
 def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path: Path) -> None:
-    from svvla.train.ship import MANIFEST, pack, verify
+    from svvla.train.ship import MANIFEST, pack, record_results, verify
 
     planner = train_planner(config(data, tmp_path / "p", 4, model=TINY.model_copy(update={"film": True})), log=str)
     verifier = train_verifier(
@@ -306,6 +306,17 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
     assert collected["episodes"] >= 1 and "suite" in collected
     assert manifest["models"]["verifier"]["training"]["planner_sha256"]
     assert verify(root)["total_bytes"] == manifest["total_bytes"]
+
+    # evaluations run later join the results (a name given again is replaced); models stay as packed
+    later = tmp_path / "later"
+    later.mkdir()
+    (later / "results.jsonl").write_text("".join(json.dumps({**r, "success": True}) + "\n" for r in rows[:2]))
+    updated = record_results(root, {"main": later, "dynamic": evaluation})
+    assert updated["models"] == manifest["models"] and sorted(updated["results"]) == ["base_k8", "dynamic", "main"]
+    assert updated["results"]["main"]["results"]["static"]["base-k8"]["goal"]["episodes"] == 2
+    assert verify(root)["results"] == updated["results"]
+    with pytest.raises(ValueError, match="holds no evaluation results"):
+        record_results(root, {"empty": tmp_path})
 
     # an ablation verifier ships beside them, under the name svvla eval looks for; a mislabelled one
     # is refused, and packing without it again leaves none behind unlisted

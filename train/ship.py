@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -122,6 +123,22 @@ def pack(
         results[name] = evaluation_record(folder)
     manifest = {"total_bytes": total, "models": entries, "results": results}
     (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def record_results(root: Path, evaluations: dict[str, Path]) -> dict[str, Any]:
+    """Put `svvla eval` folders into the manifest's results (a name given again is replaced), the
+    models and their records untouched: for evaluations run after the models were packed, when the
+    training data `pack` reads sizes and settings from may be gone."""
+    if not evaluations:
+        raise ValueError("name at least one evaluation (--eval NAME=DIR)")
+    path = root / MANIFEST
+    manifest = json.loads(path.read_text())
+    records = {name: evaluation_record(folder) for name, folder in evaluations.items()}  # all read first
+    manifest.setdefault("results", {}).update(records)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+    os.replace(tmp, path)
     return manifest
 
 
