@@ -18,6 +18,8 @@ from svvla.client.verifier import Verifier
 
 
 class Observable(Protocol):
+    """What `PlannerVerifier` needs of an environment: its current observation, on demand."""
+
     def observation(self) -> dict[str, Any]: ...
 
 
