@@ -14,19 +14,9 @@ from svvla.evaluation.methods import resolve
 from svvla.evaluation.oracles import PlannerVerifier
 from svvla.protocol import ServerInfo, ServerTiming
 
-K = 64
-INFO = ServerInfo(
-    model="oft",
-    server_id="fake",
-    chunk_size=K,
-    action_dim=7,
-    proprio_dim=8,
-    action_low=[-1.0] * 7,
-    action_high=[1.0] * 7,
-    image_shapes={"agentview": (4, 4, 3)},
-    context_dim=3,
-    trained=False,
-)
+from tests.test_runtime import K, info
+
+INFO = info()  # test_runtime's: bounds [-1, 1], so normalised and env units agree
 
 
 class ClockEnv(gym.Env):
