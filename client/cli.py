@@ -7,6 +7,7 @@ loopback in its own process (the embedded default) and says so.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import logging
 import os
@@ -281,6 +282,13 @@ def main(argv: list[str] | None = None) -> int:
             import imageio.v2 as imageio
         except ImportError:
             print("svvla-edge: --video needs imageio and imageio-ffmpeg (pip install 'svvla[video]')", file=sys.stderr)
+            return 2
+        if args.video.suffix.lower() != ".gif" and importlib.util.find_spec("imageio_ffmpeg") is None:
+            print(
+                f"svvla-edge: writing {args.video.suffix or 'a file without suffix'} needs imageio-ffmpeg "
+                "(pip install 'svvla[video]'); a .gif path needs only imageio",
+                file=sys.stderr,
+            )
             return 2
         args.video.parent.mkdir(parents=True, exist_ok=True)
         video = imageio.get_writer(str(args.video), fps=20, macro_block_size=1)

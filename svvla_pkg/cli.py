@@ -177,6 +177,12 @@ def build_parser() -> argparse.ArgumentParser:
     planner.add_argument("--head-steps", type=int, default=8, help="first actions of a chunk that weigh more")
     planner.add_argument("--head-weight", type=float, default=3.0, help="their loss weight relative to the rest")
     planner.add_argument("--init", type=Path, default=None, help="start from this planner checkpoint's weights")
+    planner.add_argument(
+        "--grow-depth",
+        type=int,
+        default=0,
+        help="with --init: add this many transformer layers below the top one, starting as the identity",
+    )
     planner.add_argument("--aux-weight", type=float, default=0.5, help="auxiliary object/target offset loss (0: none)")
     planner.set_defaults(run=_train_planner)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import signal
@@ -125,6 +126,9 @@ def test_bad_arguments_fail_with_a_message() -> None:
     assert run.returncode != 0 and "no liveliness" in run.stderr
     run = edge("--image-size", "64", "--episodes", "1")  # the local planner wants 128x128 images
     assert run.returncode != 0 and "see --image-size" in run.stderr
+    if importlib.util.find_spec("imageio_ffmpeg") is None:  # refused before any episode runs, not at its end
+        run = edge("--video", "episode.mp4", "--episodes", "1")
+        assert run.returncode == 2 and "needs imageio-ffmpeg" in run.stderr and ".gif" in run.stderr
 
 
 def test_interrupted_run_keeps_finished_episodes_and_stops_its_local_planner(tmp_path: Path) -> None:

@@ -10,10 +10,10 @@ import pytest
 import torch
 from svvla.client.verifier import TorchVerifier, VerifierConfig, variant_flags
 from svvla.protocol import Observation
-from svvla.server.oft import OFTConfig, OFTPlanner
+from svvla.server.oft import OFTConfig, OFTModel, OFTPlanner
 from svvla.sim.record import CollectConfig, collect
 from svvla.train.data import Frames, content_hash, load_demos, normalize, split_by_demo
-from svvla.train.planner import PlannerTrainConfig, train_planner
+from svvla.train.planner import PlannerTrainConfig, deeper, load_grown, train_planner
 from svvla.train.verifier import VerifierTrainConfig, Windows, train_verifier
 
 TINY = OFTConfig(image_size=32, grid=2, stem_channels=(8,), width=32, depth=2, heads=2)
@@ -463,3 +463,36 @@ def test_train_planner_command_line_passes_every_recipe_flag(data: Path, tmp_pat
     assert (s["head_steps"], s["head_weight"], s["aux_weight"], s["augment_shift"]) == (4, 2.0, 0.25, 2)
     assert s["steps"] == 2 and s["threads"] == 1
     assert record["invocations"][0]["command"] == record["command"]
+
+
+def test_a_grown_planner_starts_as_its_source_and_then_learns(data: Path, tmp_path: Path) -> None:
+    from svvla.cli import main
+
+    start = tmp_path / "start"
+    source = train_planner(config(data, tmp_path / "src", 5), log=lambda _: None)
+    OFTPlanner.load(source).save(start)
+    demo = load_demos([data])[0]
+    obs = [
+        Observation(
+            images={c: demo.images[c][t] for c in TINY.cameras}, proprio=demo.proprio[t], instruction=demo.instruction
+        )
+        for t in (0, 5)
+    ]
+    # as initialised, the grown model plans exactly what its source plans (and gives the same F0)
+    src = OFTPlanner.load(start)
+    model = OFTModel(deeper(TINY, 2))
+    load_grown(model, src.model)
+    before, at_init = src.plan(obs), OFTPlanner(model, src.norm).plan(obs)
+    np.testing.assert_allclose(at_init.actions, before.actions, atol=1e-5)
+    np.testing.assert_allclose(at_init.contexts, before.contexts, atol=1e-5)
+    argv = ["train", "planner", "--data", str(data), "--init", str(start), "--grow-depth", "2", "--threads", "1"]
+    # a few steps later the new layers are no longer the identity
+    assert main([*argv, "--out", str(tmp_path / "g3"), "--steps", "3", "--batch-size", "8", "--lr", "3e-3"]) == 0
+    trained = OFTPlanner.load(tmp_path / "g3" / "planner")
+    assert trained.cfg == deeper(TINY, 2)
+    assert trained.model.layers[TINY.depth].linear2.weight.detach().abs().sum().item() > 0  # a new layer
+    assert not np.allclose(trained.plan(obs).actions, before.actions, atol=1e-5)
+    record = json.loads((tmp_path / "g3" / "planner" / "config.json").read_text())["training"]
+    assert record["settings"]["grow_depth"] == 2 and record["init"] == str(start)
+    # growing needs a planner to grow
+    assert main(["train", "planner", "--data", str(data), "--out", str(tmp_path / "x"), "--grow-depth", "1"]) == 2

@@ -52,6 +52,7 @@ class PlannerTrainConfig(LoopConfig):
     head_weight: float = Field(default=3.0, ge=1.0)
     aux_weight: float = Field(default=0.5, ge=0.0)  # auxiliary offset loss (needs model.aux_dim and states)
     init: Path | None = None  # start from this exported planner (its architecture and normalisation)
+    grow_depth: int = Field(default=0, ge=0)  # with init: this many more transformer layers (`load_grown`)
 
 
 class Batches(SampleSet):
@@ -173,9 +174,11 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     demos = load_demos(cfg.data)
     train, val = split_by_demo(demos, cfg.val_fraction, cfg.seed)
     init = OFTPlanner.load(cfg.init) if cfg.init is not None else None
+    if cfg.grow_depth and init is None:
+        raise ValueError("--grow-depth needs --init (the planner to grow)")
     if init is not None:  # fine-tuning (e.g. on DAgger data) keeps the space the model was trained in
-        if init.cfg != cfg.model:
-            raise ValueError(f"--init {cfg.init} has another architecture than --model-config")
+        if deeper(init.cfg, cfg.grow_depth) != cfg.model:
+            raise ValueError(f"--init {cfg.init} (grown by {cfg.grow_depth} layers) has another architecture")
         norm = init.norm
     else:
         low, high = action_bounds(train)
@@ -205,8 +208,8 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     model = OFTModel(cfg.model)
     init_record = None
     if init is not None:
-        model.load_state_dict(init.model.state_dict())
-        log(f"weights initialised from {cfg.init}")
+        load_grown(model, init.model)
+        log(f"weights initialised from {cfg.init}" + (f", {cfg.grow_depth} layers added" if cfg.grow_depth else ""))
         # the lineage travels with the weights: how the starting point was trained (minus its curve)
         init_record = json.loads((cfg.init / "config.json").read_text()).get("training")
         if init_record is not None:
@@ -257,6 +260,36 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     return target
 
 
+def deeper(cfg: OFTConfig, extra: int) -> OFTConfig:
+    """`cfg` with `extra` more transformer layers."""
+    return cfg.model_copy(update={"depth": cfg.depth + extra}) if extra else cfg
+
+
+def load_grown(model: OFTModel, source: OFTModel) -> None:
+    """Copy `source` into `model`, which may have more transformer layers. They go in just below the top
+    layer and start as the identity (attention and MLP output projections zeroed), so the grown planner
+    computes exactly the actions and the F0 (second-to-top layer) that `source` does; training then adds
+    capacity without first undoing a random initialisation, and a verifier of `source` still applies."""
+    extra = model.cfg.depth - source.cfg.depth
+    if extra < 0 or deeper(source.cfg, extra) != model.cfg:
+        raise ValueError("the model must be the source architecture with zero or more extra layers")
+    top = source.cfg.depth - 1
+    state = {}
+    for key, value in source.state_dict().items():
+        if key.startswith(f"layers.{top}."):
+            key = f"layers.{top + extra}." + key[len(f"layers.{top}.") :]
+        state[key] = value
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    new = {f"layers.{i}." for i in range(top, top + extra)}
+    if unexpected or any(not any(k.startswith(prefix) for prefix in new) for k in missing):
+        raise ValueError(f"weights do not fit: missing {missing}, unexpected {unexpected}")
+    with torch.no_grad():
+        for layer in list(model.layers)[top : top + extra]:
+            for proj in (layer.self_attn.out_proj, layer.linear2):
+                proj.weight.zero_()
+                proj.bias.zero_()
+
+
 def replayed_offsets(demos: list[Demo]) -> list[np.ndarray]:
     """Auxiliary targets of every demonstration (one replay environment per suite)."""
     from svvla.sim.env import TabletopEnv
@@ -277,7 +310,12 @@ def replayed_offsets(demos: list[Demo]) -> list[np.ndarray]:
 def main_args(args, argv: list[str]) -> int:
     """Entry from `svvla train planner`."""
     try:
-        model = OFTConfig.model_validate_json(args.model_config.read_text()) if args.model_config else OFTConfig()
+        if args.model_config:
+            model = OFTConfig.model_validate_json(args.model_config.read_text())
+        elif args.init:  # fine-tuning keeps the starting planner's architecture (grown on request)
+            model = deeper(OFTPlanner.load(args.init).cfg, args.grow_depth)
+        else:
+            model = OFTConfig()
         cfg = PlannerTrainConfig(
             model=model,
             augment_shift=args.augment_shift,
@@ -285,6 +323,7 @@ def main_args(args, argv: list[str]) -> int:
             head_weight=args.head_weight,
             aux_weight=args.aux_weight,
             init=args.init,
+            grow_depth=args.grow_depth,
             **run_args(args),
         )
         train_planner(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
