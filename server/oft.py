@@ -246,12 +246,22 @@ class OFTPlanner(Planner):
         torch.manual_seed(seed)
         return cls(OFTModel(cfg or OFTConfig()), device=device, trained=False)
 
-    @classmethod
-    def load(cls, path: str | Path, device: str = "cpu") -> OFTPlanner:
-        path = Path(path)
+    @staticmethod
+    def _meta(path: Path) -> dict:
         meta = json.loads((path / CONFIG_FILE).read_text())
         if meta.get("model") != MODEL_NAME:
             raise ValueError(f"{path} holds a {meta.get('model')!r} checkpoint, not {MODEL_NAME!r}")
+        return meta
+
+    @classmethod
+    def config_of(cls, path: str | Path) -> OFTConfig:
+        """A checkpoint's architecture, without loading its weights."""
+        return OFTConfig.model_validate(cls._meta(Path(path))["config"])
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu") -> OFTPlanner:
+        path = Path(path)
+        meta = cls._meta(path)
         model = OFTModel(OFTConfig.model_validate(meta["config"]))
         model.load_state_dict(load_file(path / WEIGHTS_FILE, device="cpu"))
         return cls(

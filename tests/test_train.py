@@ -468,9 +468,8 @@ def test_train_planner_command_line_passes_every_recipe_flag(data: Path, tmp_pat
 def test_a_grown_planner_starts_as_its_source_and_then_learns(data: Path, tmp_path: Path) -> None:
     from svvla.cli import main
 
-    start = tmp_path / "start"
-    source = train_planner(config(data, tmp_path / "src", 5), log=lambda _: None)
-    OFTPlanner.load(source).save(start)
+    start = train_planner(config(data, tmp_path / "src", 5), log=lambda _: None)
+    assert OFTPlanner.config_of(start) == TINY
     demo = load_demos([data])[0]
     obs = [
         Observation(

@@ -262,7 +262,7 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
 
 def deeper(cfg: OFTConfig, extra: int) -> OFTConfig:
     """`cfg` with `extra` more transformer layers."""
-    return cfg.model_copy(update={"depth": cfg.depth + extra}) if extra else cfg
+    return cfg.model_copy(update={"depth": cfg.depth + extra})
 
 
 def load_grown(model: OFTModel, source: OFTModel) -> None:
@@ -313,7 +313,7 @@ def main_args(args, argv: list[str]) -> int:
         if args.model_config:
             model = OFTConfig.model_validate_json(args.model_config.read_text())
         elif args.init:  # fine-tuning keeps the starting planner's architecture (grown on request)
-            model = deeper(OFTPlanner.load(args.init).cfg, args.grow_depth)
+            model = deeper(OFTPlanner.config_of(args.init), args.grow_depth)
         else:
             model = OFTConfig()
         cfg = PlannerTrainConfig(
