@@ -130,7 +130,7 @@ class RealtimeRuntime(EdgeRuntime):
                 override: np.ndarray | None = None
                 if chunk is not None and cfg.policy == "sv" and idx > first and idx % cfg.verify_every == 0:
                     assert context is not None
-                    override = self.verify(obs, chunk[idx], context, idx, idx - first, t, stats)
+                    override = self.verify(obs, chunk[idx], context, idx, idx - first, t, stats, chunk=chunk)
                     if override is None:
                         chunk, reason = None, "deviation"
                         if pending is not None:  # asked from an older observation than this one

@@ -53,6 +53,7 @@ class EdgeConfig:
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
     gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
     relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
+    gate_miss: float = 0.1  # a replan gate: the miss rate its calibrated replan threshold was chosen for
     plan_timeout: float = 5.0
     max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
     gripper_index: int = 6
@@ -72,6 +73,8 @@ class EdgeConfig:
             raise ValueError("min_replan_gap must lie in [0, chunk]")
         if self.relative_check and self.policy != "sv":
             raise ValueError("relative_check is a way of checking: it needs policy 'sv'")
+        if not 0.0 <= self.gate_miss < 1.0:
+            raise ValueError("gate_miss must lie in [0, 1)")
         if self.gripper_check and self.verifier_gripper:
             raise ValueError("gripper_check compares the gripper alone; verifier_gripper leaves it out: pick one")
 
@@ -140,6 +143,14 @@ class EdgeRuntime:
             raise ValueError(f"chunk {config.chunk} exceeds the planner's chunk size {self.info.chunk_size}")
         self._low = np.asarray(self.info.action_low, np.float64)
         self._high = np.asarray(self.info.action_high, np.float64)
+        self._gate_p: float | None = None  # a replan gate's calibrated threshold on P(E*_t > tau)
+        if getattr(verifier, "is_gate", False):
+            if config.policy != "sv" or config.min_replan_gap or config.verifier_gripper or config.gripper_check:
+                raise ValueError("a replan gate decides replans only: policy 'sv' without gap, -vgrip or -gripcheck")
+            if config.relative_check:
+                raise ValueError("a replan gate has no reference action for relative_check")
+            self._gate_p = verifier.threshold(config.tau, config.gate_miss)  # type: ignore[union-attr]
+        self._chunk_norm: tuple[np.ndarray, np.ndarray] | None = None  # (chunk, normalised), for the gate
         self.sinks = sinks
         self.events: list[dict[str, Any]] = []
         self._t0 = time.perf_counter()  # events carry seconds since the episode began
@@ -177,7 +188,7 @@ class EdgeRuntime:
                 override = self.to_action(self.reference(obs, context, t, stats, chunk[idx]))
             elif cfg.policy == "sv" and idx % cfg.verify_every == 0:
                 assert context is not None
-                override = self.verify(obs, chunk[idx], context, idx, idx, t, stats)
+                override = self.verify(obs, chunk[idx], context, idx, idx, t, stats, chunk=chunk)
                 if override is None:
                     need_plan = "deviation"
 
@@ -226,10 +237,14 @@ class EdgeRuntime:
     # ---- pieces the real-time runtime shares ---------------------------------------------------
 
     def verify(self, obs: Mapping[str, Any], planned: np.ndarray, context: np.ndarray, idx: int, age: int, t: int,
-               stats: EpisodeStats) -> np.ndarray | None:  # fmt: skip
+               stats: EpisodeStats, chunk: np.ndarray | None = None) -> np.ndarray | None:  # fmt: skip
         """Algorithm 1's check of the planned action at step t (chunk index `idx`, `age` actions of the
         chunk executed): the action to execute (planned, or a'_t for a chunk too young to replan), or
-        None to replan."""
+        None to replan. A replan gate needs the `chunk` itself (it reads the next actions too)."""
+        if self._gate_p is not None:
+            if chunk is None:
+                raise ValueError("a replan gate needs the chunk being checked")
+            return self._gate(obs, chunk, context, idx, t, stats)
         ref = self.reference(obs, context, t, stats, planned)
         cfg = self.config
         skip = cfg.gripper_index if cfg.verifier_gripper else None
@@ -246,6 +261,27 @@ class EdgeRuntime:
             return self.to_action(ref)
         stats.replans += 1
         self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=self.config.tau)
+        return None
+
+    def _gate(
+        self, obs: Mapping[str, Any], chunk: np.ndarray, context: np.ndarray, idx: int, t: int, stats: EpisodeStats
+    ) -> np.ndarray | None:
+        """The gate's check: P(a fresh plan now differs from chunk[idx] by more than tau) against its
+        calibrated threshold; chunk[idx] to execute, or None to replan. The scores go to `deviations`."""
+        assert self._gate_p is not None and self.verifier is not None
+        if self._chunk_norm is None or self._chunk_norm[0] is not chunk:
+            self._chunk_norm = (chunk, normalize_action(chunk, self._low, self._high))
+        v0 = time.perf_counter()
+        p = self.verifier.replan_probability(obs, context, self._chunk_norm[1], idx, self.config.tau)  # type: ignore[attr-defined]
+        stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
+        stats.verifier_calls += 1
+        stats.deviations.append(p)
+        stats.verify_steps.append(t)
+        if p <= self._gate_p:
+            self.emit("step_accepted", t, index=idx, deviation=p)
+            return chunk[idx]
+        stats.replans += 1
+        self.emit("deviation_replan", t, index=idx, deviation=p, tau=self._gate_p)
         return None
 
     def start_chunk(

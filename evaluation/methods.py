@@ -22,7 +22,8 @@ class Method:
     gripper_check: bool = False  # E_t compares the gripper command alone
     relative_check: bool = False  # E_t: the change of a'_t - a_t since the chunk's first action
     prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
-    verifier: str | None = None  # "full", "no-context", "no-image", "plan"; "self": a fresh plan (a bound)
+    gate_miss: float = 0.1  # verifier "gate": the miss rate of its calibrated replan threshold
+    verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
     missing: str | None = None  # why the method cannot run yet
 
     def edge_config(self, plan_timeout: float) -> EdgeConfig:
@@ -35,6 +36,7 @@ class Method:
             verifier_gripper=self.verifier_gripper,
             gripper_check=self.gripper_check,
             relative_check=self.relative_check,
+            gate_miss=self.gate_miss,
             plan_timeout=plan_timeout,
         )
 
@@ -56,6 +58,8 @@ METHODS: dict[str, Method] = {
         Method("sv-plan", "sv", tau=0.2, verifier="plan"),  # extension: the verifier sees the planned a_t
         # bound: a fresh plan per check as the reference, i.e. a verifier that knows what a replan would do
         Method("sv-self", "sv", tau=0.2, verifier="self"),
+        # the replan gate: P(a fresh plan differs by > tau) against its threshold calibrated for a 10% miss rate
+        Method("sv-gate", "sv", tau=0.2, verifier="gate"),
         Method("base-k8+prefetch", "open-loop", horizon=8, prefetch=True),
         Method("base-k64+prefetch", "open-loop", horizon=64, prefetch=True),
         Method("sv+prefetch", "sv", tau=0.2, verifier="full", prefetch=True),
@@ -68,10 +72,11 @@ METHODS: dict[str, Method] = {
 # sv-tau0.3-every8-gap16-k16 (tau; verify every N-th action; no replan of a chunk younger than G actions;
 # replan after K actions even without a deviation: a clock with early cancel); sv-plan-..., sv-no-image-...,
 # sv-no-context-..., sv-self-... the same with that verifier variant; sv-gripcheck-... E_t on the gripper command alone;
-# sv-rel-... E_t relative to the verifier's disagreement with the chunk's first action.
+# sv-rel-... E_t relative to the verifier's disagreement with the chunk's first action; sv-gate-tau0.2-miss0.2 the
+# replan gate at that tau with its threshold calibrated for that miss rate (-miss: the gate only).
 _SV_GRID = re.compile(
-    r"sv(?P<variant>-plan|-no-image|-no-context|-self)?(?P<grip>-gripcheck)?(?P<rel>-rel)?(?:-tau(?P<tau>0?\.\d+))?"
-    r"(?:-every(?P<every>[1-9]\d*))?"
+    r"sv(?P<variant>-plan|-no-image|-no-context|-self|-gate)?(?P<grip>-gripcheck)?(?P<rel>-rel)?"
+    r"(?:-tau(?P<tau>0?\.\d+))?(?:-miss(?P<miss>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?"
     r"(?:-gap(?P<gap>\d+))?(?:-k(?P<k>[1-9]\d*))?"
 )
 
@@ -110,13 +115,17 @@ def method_named(name: str) -> Method:
         known = ", ".join(METHODS)
         raise ValueError(
             f"unknown method {name!r}; known: {known}, base-k<N>, or "
-            "sv[-plan|-no-image|-no-context|-self][-gripcheck][-rel]-tau<X>-every<N>-gap<G>-k<K> (any of the parts), "
+            "sv[-plan|-no-image|-no-context|-self|-gate][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>-gap<G>-k<K> "
+            "(any of the parts), "
             "any of them with -vgrip and then +prefetch"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
     every = int(grid["every"]) if grid["every"] else 1
     gap = int(grid["gap"]) if grid["gap"] else 0
     k = int(grid["k"]) if grid["k"] else None
+    miss = float(grid["miss"]) if grid["miss"] else METHODS["sv-gate"].gate_miss
+    if grid["miss"] and grid["variant"] != "-gate":
+        raise ValueError(f"method {name!r}: -miss sets the replan gate's miss rate (sv-gate-...)")
     if not 0.0 < tau < 1.0:
         raise ValueError(f"method {name!r}: tau must lie in (0, 1)")
     if gap > 64 or every > 64 or (k or 0) > 64:
@@ -131,6 +140,7 @@ def method_named(name: str) -> Method:
         horizon=k,
         gripper_check=bool(grid["grip"]),
         relative_check=bool(grid["rel"]),
+        gate_miss=miss,
     )
 
 

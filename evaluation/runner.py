@@ -52,6 +52,16 @@ def _verifier(variant: str, path: Path | None, context_dim: int, progress: Calla
     from svvla.client.verifier import VARIANTS, TorchVerifier, VerifierConfig, variant_flags
     from svvla.server.defaults import default_verifier_checkpoint
 
+    if variant == "gate":
+        from svvla.client.gate import TorchGate
+
+        path = path or default_verifier_checkpoint("gate")
+        if path is None or not TorchGate.is_gate_folder(path):
+            raise ValueError(f"sv-gate needs a trained replan gate (--gate; {path or 'none shipped'} holds none)")
+        gate = TorchGate.load(path)
+        gate.check_context(context_dim)
+        progress(f"replan gate: {path}")
+        return gate
     want = VARIANTS[variant]
     path = path or default_verifier_checkpoint(variant)
     if path is None:

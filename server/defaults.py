@@ -23,11 +23,12 @@ def default_planner_checkpoint() -> Path | None:
 
 def verifier_folder(variant: str = "full") -> str:
     """The folder a verifier variant ships in: `verifier/`, or `verifier-no-context/`, `verifier-no-image/`,
-    `verifier-plan/`."""
+    `verifier-plan/`, `verifier-gate/` (the replan gate)."""
     return "verifier" if variant == "full" else f"verifier-{variant}"
 
 
 def default_verifier_checkpoint(variant: str = "full") -> Path | None:
     """The shipped verifier of this variant, if there is one."""
     path = checkpoint_root() / verifier_folder(variant)
-    return path if (path / "verifier.json").is_file() else None
+    config = "gate.json" if variant == "gate" else "verifier.json"
+    return path if (path / config).is_file() else None

@@ -34,6 +34,28 @@ def _data_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _data_rollouts(args: argparse.Namespace) -> int:
+    from svvla.train.rollouts import RolloutConfig, collect_rollouts
+
+    try:
+        config = RolloutConfig(
+            out=args.out,
+            planner=args.planner,
+            suite=args.suite,
+            episodes=args.episodes,
+            first_seed=args.first_seed,
+            dynamic=args.dynamic,
+            image_size=args.image_size,
+            max_steps=args.max_steps,
+            verifier=args.verifier,
+        )
+        collect_rollouts(config, progress=lambda line: print(line, flush=True))
+    except (ValueError, OSError) as exc:
+        print(f"svvla data rollouts: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _train_planner(args: argparse.Namespace) -> int:
     from svvla.train.planner import main_args
 
@@ -42,6 +64,12 @@ def _train_planner(args: argparse.Namespace) -> int:
 
 def _train_verifier(args: argparse.Namespace) -> int:
     from svvla.train.verifier import main_args
+
+    return main_args(args, args.argv)
+
+
+def _train_gate(args: argparse.Namespace) -> int:
+    from svvla.train.gate import main_args
 
     return main_args(args, args.argv)
 
@@ -62,6 +90,7 @@ def _eval(args: argparse.Namespace) -> int:
                 "no-context": args.verifier_no_context,
                 "no-image": args.verifier_no_image,
                 "plan": args.verifier_plan,
+                "gate": args.gate,
             },
             max_steps=args.max_steps,
             dynamic=args.dynamic,
@@ -169,6 +198,22 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--out", type=Path, required=True, help="folder; rerunning resumes it")
     collect.set_defaults(run=_data_collect)
 
+    rollouts = data.add_parser(
+        "rollouts", help="the planner's own rollouts, each state labelled with what a fresh plan would change"
+    )
+    rollouts.add_argument("--planner", type=Path, required=True, help="planner checkpoint folder (runs in-process)")
+    rollouts.add_argument("--suite", default="spatial", choices=sorted(SUITES))
+    rollouts.add_argument("--episodes", type=int, default=50)
+    rollouts.add_argument("--first-seed", type=int, default=50_000, help="0-9999 or 50000-89999")
+    rollouts.add_argument("--dynamic", action="store_true", help="one seeded perturbation per episode")
+    rollouts.add_argument("--image-size", type=int, default=64, help="frames are stored downsampled to this size")
+    rollouts.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
+    rollouts.add_argument(
+        "--verifier", type=Path, default=None, help="also record this verifier's E_t at every state (to compare)"
+    )
+    rollouts.add_argument("--out", type=Path, required=True, help="folder; rerunning resumes it")
+    rollouts.set_defaults(run=_data_rollouts)
+
     train = commands.add_parser("train", help="train the models").add_subparsers(dest="model", required=True)
     planner = train.add_parser("planner", help="train the oft planner on demonstrations (OpenVLA-OFT recipe)")
     _add_run_args(planner, steps=3000, lr=5e-4)
@@ -213,6 +258,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     verifier.set_defaults(run=_train_verifier)
 
+    gate = train.add_parser("gate", help="train the replan gate on the planner's labelled rollouts, and calibrate it")
+    _add_run_args(gate, steps=3000, lr=5e-4)
+    gate.add_argument(
+        "--calibration", type=Path, nargs="+", required=True, help="rollout folders of other seeds (thresholds)"
+    )
+    gate.set_defaults(run=_train_gate)
+
     ev = commands.add_parser("eval", help="suites x methods x seeds through the real planner and edge; tables")
     ev.add_argument("--suites", default="spatial,object,goal")
     ev.add_argument("--methods", default="base-k8,base-k64,sv", help="comma-separated, see svvla.evaluation.methods")
@@ -224,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--verifier-no-context", type=Path, default=None, help="for sv-no-context")
     ev.add_argument("--verifier-no-image", type=Path, default=None, help="for sv-no-image")
     ev.add_argument("--verifier-plan", type=Path, default=None, help="for sv-plan (a plan-aware verifier)")
+    ev.add_argument("--gate", type=Path, default=None, help="for sv-gate (a replan gate, `svvla train gate`)")
     ev.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
     ev.add_argument(
         "--no-video", action="store_true", help="skip the rerun of one episode for its timeline PNG and video"

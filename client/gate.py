@@ -1,0 +1,228 @@
+"""The replan gate: a verifier trained for the decision it makes, not to imitate demonstrations.
+
+The paper's verifier predicts a reference action a'_t and compares it with the planned a_t; its
+error (~0.15 L1) is as large as the differences that decide a replan (E_t ~ 0.2). The gate instead
+estimates, from what the edge has (both cameras, proprio, F0, the stale chunk's next actions and
+its index), the probability that a fresh plan from the current observation would differ from the
+planned a_t by more than tau: P(E*_t > tau), E*_t being `sv-self`'s deviation (a fresh plan as
+the reference). It is trained on the planner's own rollouts labelled with fresh plans
+(`svvla data rollouts`, `svvla train gate`), and its operating point is calibrated on rollouts kept
+apart: for a stated miss rate alpha, the replan threshold p_alpha is the alpha-quantile of the
+gate's scores over the held-apart states where a replan was needed (split-conformal on the
+positive class), so that about alpha of the needed replans are missed.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from svvla.client.verifier import TinyViT, Verifier, VerifierConfig
+
+GATE_CONFIG_FILE = "gate.json"
+GATE_WEIGHTS_FILE = "gate.safetensors"
+TAUS: tuple[float, ...] = (0.1, 0.15, 0.2, 0.25, 0.3)
+"""The deviation thresholds the gate has a head for (a method's tau must be one of them)."""
+LOOKAHEAD = 4
+"""The stale chunk's actions a_t .. a_{t+3} the gate sees (the last one repeated at the chunk's end)."""
+MAX_INDEX = 64
+
+
+class GateConfig(BaseModel):
+    """Gate architecture; stored beside its weights."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    image_size: int = Field(default=128, ge=16)
+    cameras: tuple[str, ...] = ("agentview", "wrist")
+    patch: int = Field(default=16, ge=2)
+    dim: int = Field(default=96, ge=16)
+    depth: int = Field(default=2, ge=1)
+    heads: int = Field(default=4, ge=1)
+    context_dim: int = Field(default=128, ge=1)
+    proprio_dim: int = 8
+    action_dim: int = 7
+    hidden: int = Field(default=256, ge=8)
+    taus: tuple[float, ...] = TAUS
+
+    @model_validator(mode="after")
+    def _check(self) -> GateConfig:
+        if self.image_size % self.patch:
+            raise ValueError("image_size must be a multiple of patch")
+        if not self.cameras:
+            raise ValueError("the gate needs at least one camera")
+        if list(self.taus) != sorted(set(self.taus)) or not all(0 < t < 1 for t in self.taus):
+            raise ValueError("taus must be increasing and lie in (0, 1)")
+        return self
+
+    def encoder_config(self) -> VerifierConfig:
+        return VerifierConfig(
+            image_size=self.image_size, patch=self.patch, dim=self.dim, depth=self.depth, heads=self.heads
+        )
+
+
+def lookahead(chunk_norm: np.ndarray, idx: int) -> np.ndarray:
+    """Normalised a_idx .. a_{idx+LOOKAHEAD-1} of a chunk, the last action repeated past its end, flat."""
+    rows = np.minimum(np.arange(idx, idx + LOOKAHEAD), len(chunk_norm) - 1)
+    return np.asarray(chunk_norm, np.float32)[rows].reshape(-1)
+
+
+class GateModel(nn.Module):
+    """(images, proprio, F0, stale actions, index) -> one logit per tau of P(E*_t > tau), and E*_t itself."""
+
+    def __init__(self, cfg: GateConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoders = nn.ModuleDict({cam: TinyViT(cfg.encoder_config()) for cam in cfg.cameras})
+        self.context_norm = nn.LayerNorm(cfg.context_dim)
+        self.index = nn.Embedding(MAX_INDEX, 16)
+        fused = cfg.dim * len(cfg.cameras) + cfg.context_dim + cfg.proprio_dim + cfg.action_dim * LOOKAHEAD + 16
+        self.trunk = nn.Sequential(
+            nn.Linear(fused, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, cfg.hidden), nn.GELU()
+        )
+        self.out = nn.Linear(cfg.hidden, len(cfg.taus) + 1)
+
+    def _sized(self, images: torch.Tensor) -> torch.Tensor:
+        """Frames averaged down to the gate's image size (the edge renders larger ones)."""
+        factor = images.shape[-1] // self.cfg.image_size
+        if images.shape[-1] != self.cfg.image_size * factor or images.shape[-2] != images.shape[-1]:
+            raise ValueError(f"frames of {tuple(images.shape[-2:])} px do not reduce to {self.cfg.image_size} px")
+        return nn.functional.avg_pool2d(images, factor) if factor > 1 else images
+
+    def forward(
+        self,
+        images: Mapping[str, torch.Tensor],  # camera -> (B, 3, H, W) in [0, 1]
+        proprio: torch.Tensor,  # (B, proprio_dim)
+        context: torch.Tensor,  # (B, context_dim)
+        actions: torch.Tensor,  # (B, action_dim * LOOKAHEAD), normalised
+        index: torch.Tensor,  # (B,) long, the chunk index of a_t
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        parts = [self.encoders[cam](self._sized(images[cam])) for cam in self.cfg.cameras]
+        parts += [proprio, self.context_norm(context), actions, self.index(index.clamp(0, MAX_INDEX - 1))]
+        out = self.out(self.trunk(torch.cat(parts, dim=-1)))
+        return out[:, :-1], nn.functional.softplus(out[:, -1])  # logits (B, len(taus)), E*_t estimate (B,)
+
+
+def calibrate(scores: np.ndarray, needed: np.ndarray, miss_rate: float) -> float:
+    """The replan threshold p for a stated miss rate: the `miss_rate`-quantile of the scores of the
+    states where a replan was needed (a replan is asked when score > p, so about that fraction of
+    needed replans is missed on data exchangeable with these). 1.0 when none was needed."""
+    if not 0.0 <= miss_rate < 1.0:
+        raise ValueError("miss_rate must lie in [0, 1)")
+    pos = np.sort(np.asarray(scores, np.float64)[np.asarray(needed, bool)])
+    if len(pos) == 0:
+        return 1.0
+    # conformal rank: p just below the k-th smallest positive score misses k of the n, and a new
+    # exchangeable positive with probability k / (n + 1) <= miss_rate
+    k = min(int(np.floor(miss_rate * (len(pos) + 1))), len(pos) - 1)
+    return float(np.nextafter(np.float32(pos[k]), np.float32(-np.inf)))  # below it in float32 and float64 alike
+
+
+def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve (ties count half): the chance a random positive outscores a random negative."""
+    scores, labels = np.asarray(scores, np.float64), np.asarray(labels, bool)
+    n_pos, n_neg = int(labels.sum()), int((~labels).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = np.argsort(scores, kind="mergesort")
+    ranks = np.empty(len(scores), np.float64)
+    sorted_scores = scores[order]
+    i = 0
+    while i < len(scores):  # average ranks over ties
+        j = i
+        while j + 1 < len(scores) and sorted_scores[j + 1] == sorted_scores[i]:
+            j += 1
+        ranks[order[i : j + 1]] = (i + j) / 2 + 1
+        i = j + 1
+    return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+class TorchGate(Verifier):
+    """`GateModel` on the edge CPU. `replan_probability` is what the runtime compares with the
+    calibrated threshold; the gate gives no reference action (it cannot stand in for the plan)."""
+
+    is_gate = True
+
+    def __init__(self, model: GateModel, calibration: dict[str, dict[str, float]] | None = None,
+                 checkpoint: str | None = None, trained: bool = False) -> None:  # fmt: skip
+        self.model = model.eval()
+        self.cfg = model.cfg
+        self.camera = model.cfg.cameras[0]
+        self.calibration = calibration or {}  # f"{tau:g}" -> {f"{miss:g}": p}
+        self.checkpoint = checkpoint
+        self.trained = trained
+
+    @classmethod
+    def load(cls, path: str | Path) -> TorchGate:
+        path = Path(path)
+        meta = json.loads((path / GATE_CONFIG_FILE).read_text())
+        model = GateModel(GateConfig.model_validate(meta["config"]))
+        model.load_state_dict(load_file(path / GATE_WEIGHTS_FILE))
+        return cls(model, meta.get("calibration"), checkpoint=str(path), trained=True)
+
+    @staticmethod
+    def is_gate_folder(path: str | Path) -> bool:
+        return (Path(path) / GATE_CONFIG_FILE).is_file()
+
+    def save(self, path: str | Path, extra: dict[str, Any] | None = None) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        save_file({k: v.contiguous() for k, v in self.model.state_dict().items()}, path / GATE_WEIGHTS_FILE)
+        meta = {"config": self.cfg.model_dump(mode="json"), "calibration": self.calibration, **(extra or {})}
+        (path / GATE_CONFIG_FILE).write_text(json.dumps(meta, indent=2))
+
+    def check_context(self, context_dim: int) -> None:
+        if self.cfg.context_dim != context_dim:
+            raise ValueError(f"gate expects F0 of size {self.cfg.context_dim}, planner sends {context_dim}")
+
+    def tau_index(self, tau: float) -> int:
+        for i, t in enumerate(self.cfg.taus):
+            if abs(t - tau) < 1e-9:
+                return i
+        raise ValueError(f"the gate has heads for tau in {list(self.cfg.taus)}, not {tau:g}")
+
+    def threshold(self, tau: float, miss_rate: float) -> float:
+        """The calibrated replan threshold for this tau and miss rate."""
+        self.tau_index(tau)
+        table = self.calibration.get(f"{tau:g}", {})
+        if f"{miss_rate:g}" not in table:
+            known = ", ".join(sorted(table)) or "none"
+            raise ValueError(f"the gate has no calibration for tau {tau:g} at miss rate {miss_rate:g} (has: {known})")
+        return float(table[f"{miss_rate:g}"])
+
+    def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
+        raise TypeError("a replan gate gives no reference action; it answers replan_probability")
+
+    @torch.inference_mode()
+    def replan_probability(
+        self, obs: Mapping[str, Any], context: np.ndarray, chunk_norm: np.ndarray, idx: int, tau: float
+    ) -> float:
+        """P(a fresh plan now differs from chunk[idx] by more than tau), from the current observation."""
+        logits, _ = self.model(*batch_inputs([obs], [context], [chunk_norm], [idx]))
+        return float(torch.sigmoid(logits[0, self.tau_index(tau)]))
+
+
+def batch_inputs(
+    observations: Sequence[Mapping[str, Any]],
+    contexts: Sequence[np.ndarray],
+    chunks_norm: Sequence[np.ndarray],
+    indices: Sequence[int],
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """GateModel's inputs from edge observations (the images by camera, proprio) and chunk state."""
+    cams = observations[0]["images"].keys()
+    images = {
+        cam: torch.from_numpy(np.stack([o["images"][cam] for o in observations])).permute(0, 3, 1, 2).float() / 255.0
+        for cam in cams
+    }
+    proprio = torch.from_numpy(np.stack([np.asarray(o["proprio"], np.float32) for o in observations]))
+    context = torch.from_numpy(np.stack([np.asarray(c, np.float32) for c in contexts]))
+    actions = torch.from_numpy(np.stack([lookahead(c, i) for c, i in zip(chunks_norm, indices, strict=True)]))
+    return images, proprio, context, actions, torch.tensor(list(indices), dtype=torch.long)

@@ -1,0 +1,178 @@
+"""The replan gate: its calibration rule, its AUC, the runtime's use of it, and rollouts -> training -> thresholds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from svvla.client.gate import GateConfig, GateModel, TorchGate, calibrate, lookahead, roc_auc
+from svvla.client.runtime import EdgeConfig, EdgeRuntime
+from svvla.evaluation.methods import method_named
+
+from tests.test_runtime import ScriptedPlanner, StepEnv, tags
+
+TINY_GATE = GateConfig(
+    image_size=16, patch=4, dim=16, depth=1, heads=2, context_dim=3, hidden=16, cameras=("agentview",)
+)
+
+
+def test_calibrated_threshold_misses_about_the_stated_share_of_needed_replans_on_new_data() -> None:
+    rng = np.random.default_rng(0)
+    n = 4000
+    needed = rng.random(n) < 0.3
+    scores = np.where(needed, rng.beta(5, 2, n), rng.beta(2, 5, n))
+    fresh_needed = rng.random(n) < 0.3
+    fresh = np.where(fresh_needed, rng.beta(5, 2, n), rng.beta(2, 5, n))
+    previous = -1.0
+    for miss in (0.05, 0.1, 0.2, 0.4):
+        p = calibrate(scores, needed, miss)
+        assert p > previous  # a larger tolerated miss rate never lowers the threshold
+        previous = p
+        # conformal: a new exchangeable needed replan is missed with probability misses / (n + 1) <= miss
+        assert np.sum(scores[needed] <= p) / (needed.sum() + 1) <= miss
+        assert abs(np.mean(fresh[fresh_needed] <= p) - miss) < 0.03  # on new data: about the stated rate
+    assert calibrate(scores, needed, 0.0) < scores[needed].min()  # miss nothing: below every needed score
+    assert calibrate(scores, np.zeros(n, bool), 0.1) == 1.0  # nothing needed: never replan
+    with pytest.raises(ValueError):
+        calibrate(scores, needed, 1.0)
+
+
+def test_roc_auc_is_the_share_of_positive_negative_pairs_ranked_right() -> None:
+    rng = np.random.default_rng(1)
+    scores = rng.integers(0, 6, 300).astype(float)  # many ties
+    labels = rng.random(300) < 0.4
+    pos, neg = scores[labels], scores[~labels]
+    pairs = (pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean()
+    assert roc_auc(scores, labels) == pytest.approx(pairs)
+    assert roc_auc(labels.astype(float), labels) == 1.0
+    assert np.isnan(roc_auc(scores, np.zeros(300, bool)))
+
+
+def test_lookahead_repeats_the_last_action_past_the_chunk_end() -> None:
+    chunk = np.arange(5 * 7, dtype=np.float32).reshape(5, 7)
+    assert np.array_equal(lookahead(chunk, 1).reshape(4, 7), chunk[[1, 2, 3, 4]])
+    assert np.array_equal(lookahead(chunk, 3).reshape(4, 7), chunk[[3, 4, 4, 4]])
+
+
+class ScriptedGate(TorchGate):
+    """A real TorchGate whose probability is scripted by step (read from the frame), recording its inputs."""
+
+    def __init__(self, high_at: set[int]) -> None:
+        super().__init__(GateModel(TINY_GATE), {"0.2": {"0.1": 0.5}})
+        self.high_at = high_at
+        self.seen: list[tuple[int, int, float]] = []  # (step, chunk index, a_idx's tag)
+
+    def replan_probability(self, obs: Any, context: np.ndarray, chunk_norm: np.ndarray, idx: int, tau: float) -> float:
+        t = int(obs["images"]["agentview"][0, 0, 0])
+        self.seen.append((t, idx, float(chunk_norm[idx, 0])))
+        return 0.9 if t in self.high_at else 0.1
+
+
+def test_the_runtime_replans_where_the_gate_passes_its_threshold_and_never_past_the_chunk() -> None:
+    env = StepEnv(length=80)
+    planner = ScriptedPlanner()
+    gate = ScriptedGate(high_at={5, 12})
+    rt = EdgeRuntime(env, planner, gate, EdgeConfig(policy="sv", tau=0.2, gate_miss=0.1))
+    stats = rt.run_episode(seed=0)
+    assert planner.seen_steps == [0, 5, 12, 76]  # the two gated replans, then the third chunk runs out at 64
+    assert stats.replans == 2 and stats.planner_calls == 4
+    assert all(i < 64 for _, i in tags(env))  # never an index past the chunk
+    assert [s for s, _, _ in gate.seen][:4] == [1, 2, 3, 4]  # checked from the chunk's second action
+    # the gate sees the index of the action it checks and that action, normalised (bounds [-1, 1] here)
+    for step, idx, tag in gate.seen:
+        assert tag == pytest.approx(0.001 * (planner.seen_steps.index(step - idx) * 100 + 100 + idx), abs=1e-6)
+    assert stats.deviations[:4] == [0.1] * 4 and stats.deviations[4] == 0.9
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        EdgeConfig(policy="sv", tau=0.2, min_replan_gap=4),
+        EdgeConfig(policy="sv", tau=0.2, relative_check=True),
+        EdgeConfig(policy="verifier-action"),
+        EdgeConfig(policy="sv", tau=0.25),  # no head calibrated for it
+        EdgeConfig(policy="sv", tau=0.2, gate_miss=0.3),  # no threshold for that miss rate
+    ],
+)
+def test_the_runtime_refuses_a_gate_where_it_cannot_decide(config: EdgeConfig) -> None:
+    with pytest.raises(ValueError):
+        EdgeRuntime(StepEnv(length=3), ScriptedPlanner(), ScriptedGate(set()), config)
+
+
+def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> None:
+    m = method_named("sv-gate-tau0.25-miss0.2")
+    assert (m.verifier, m.tau, m.gate_miss, m.policy) == ("gate", 0.25, 0.2, "sv")
+    assert m.edge_config(5.0).gate_miss == 0.2
+    assert method_named("sv-gate").gate_miss == 0.1
+    with pytest.raises(ValueError):
+        method_named("sv-tau0.2-miss0.1")
+
+
+def test_a_saved_gate_loads_with_its_calibration_and_scores_alike(tmp_path: Path) -> None:
+    import torch
+
+    torch.manual_seed(0)
+    gate = TorchGate(GateModel(TINY_GATE), {"0.2": {"0.1": 0.37}})
+    gate.save(tmp_path / "g")
+    back = TorchGate.load(tmp_path / "g")
+    obs = {"images": {"agentview": np.full((32, 32, 3), 77, np.uint8)}, "proprio": np.ones(8, np.float32)}
+    chunk = np.linspace(-1, 1, 64 * 7, dtype=np.float32).reshape(64, 7)
+    p1 = gate.replan_probability(obs, np.ones(3), chunk, 5, 0.2)
+    assert 0.0 < p1 < 1.0
+    assert back.replan_probability(obs, np.ones(3), chunk, 5, 0.2) == pytest.approx(p1, abs=1e-6)
+    assert gate.replan_probability(obs, np.ones(3), chunk, 6, 0.2) != pytest.approx(p1, abs=1e-9)  # index matters
+    assert back.threshold(0.2, 0.1) == 0.37
+    with pytest.raises(ValueError):
+        back.threshold(0.2, 0.05)
+    with pytest.raises(ValueError):
+        back.threshold(0.12, 0.1)
+
+
+def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_path: Path) -> None:
+    from svvla.client.deviation import normalize_action
+    from svvla.protocol import Observation
+    from svvla.server.oft import OFTPlanner
+    from svvla.sim.env import TabletopEnv
+    from svvla.train.gate import GateSamples, GateTrainConfig, load_rollouts, scores, train_gate
+    from svvla.train.rollouts import RolloutConfig, collect_rollouts, downsample
+
+    planner_dir = tmp_path / "planner"
+    OFTPlanner.fresh(seed=3).save(planner_dir)
+    for name, seed in (("train", 50_000), ("cal", 60_000)):
+        cfg = RolloutConfig(tmp_path / name, planner_dir, "object", episodes=2, first_seed=seed, max_steps=10,
+                            shard_episodes=1)  # fmt: skip
+        assert len(collect_rollouts(cfg, progress=lambda _: None)) == 2
+    data = load_rollouts([tmp_path / "train"])
+    assert set(np.unique(data["seed"])) == {50_000, 50_001} and data["image_wrist"].shape[1:] == (64, 64, 3)
+    # a sample's label is the fresh plan's deviation from the stale chunk's action, recomputed here
+    planner = OFTPlanner.load(planner_dir)
+    low, high = np.asarray(planner.norm.action_low), np.asarray(planner.norm.action_high)
+    env = TabletopEnv("object", max_steps=10)
+    obs, _ = env.reset(seed=50_000)
+    chunk = planner.plan([Observation(**obs)]).actions[0]
+    obs, *_ = env.step(chunk[0])
+    first = int(np.flatnonzero(data["seed"] == 50_000)[0])
+    assert data["index"][first] == 1 and data["step"][first] == 1
+    fresh = planner.plan([Observation(**obs)]).actions[0, 0]
+    want = np.abs(normalize_action(fresh, low, high) - normalize_action(chunk[1], low, high)).sum() / 14
+    assert data["deviation"][first] == pytest.approx(want, abs=1e-5)
+    assert np.array_equal(data["image_wrist"][first], downsample(obs["images"]["wrist"], 64))
+    env.close()
+
+    gcfg = GateConfig(image_size=64, patch=16, dim=16, depth=1, heads=2, hidden=16, context_dim=data["context"].shape[1])
+    tcfg = GateTrainConfig(data=[tmp_path / "train"], calibration=[tmp_path / "cal"], out=tmp_path / "run",
+                           gate=gcfg, steps=4, batch_size=8, eval_every=2, save_every=2, log_every=2, bf16=False,
+                           val_fraction=0.5)  # fmt: skip
+    gate = TorchGate.load(train_gate(tcfg, log=lambda _: None))
+    cal = load_rollouts([tmp_path / "cal"])
+    probs, dev = scores(gate.model, GateSamples(cal, np.arange(len(cal["index"])), gcfg.taus))
+    for i, tau in enumerate(gcfg.taus):
+        needed = dev > tau
+        for miss in (0.1, 0.3):
+            p = gate.threshold(tau, miss)
+            if needed.any():  # the conformal bound on its calibration data
+                assert np.sum(probs[needed, i] <= p) / (needed.sum() + 1) <= miss
+            else:
+                assert p == 1.0

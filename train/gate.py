@@ -1,0 +1,209 @@
+"""`svvla train gate`: the replan gate (`svvla.client.gate`) on the planner's labelled rollouts.
+
+Loss: binary cross-entropy of P(E*_t > tau) for every tau of the gate's heads, plus L1 on E*_t
+itself (a dense signal that shapes the features the thresholds share). Held-out rollouts (whole
+episodes, `--val-fraction`) give the AUC per tau while it trains. At the end, the calibration
+rollouts (other seeds, never trained on) give the threshold for each (tau, miss rate) and the
+report: the gate's ROC AUC against the fresh-plan decision beside the paper-style verifier's (when
+the calibration rollouts recorded its E_t), and the share of states each threshold would replan at.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydantic import Field
+from svvla.client.gate import TAUS, GateConfig, GateModel, TorchGate, calibrate, lookahead, roc_auc
+from svvla.train.data import SampleSet
+from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop, training_record
+
+MISS_RATES = (0.05, 0.1, 0.2, 0.3, 0.4)
+CAMERAS = ("agentview", "wrist")
+
+
+class GateTrainConfig(LoopConfig):
+    """Everything that decides a gate training run."""
+
+    data: list[Path]  # `svvla data rollouts` folders
+    calibration: list[Path]  # rollout folders of other seeds, for the thresholds and the report
+    out: Path
+    gate: GateConfig | None = None
+    val_fraction: float = Field(default=0.1, ge=0, lt=1)
+    threads: int | None = None
+    lr: float = 5e-4
+    miss_rates: tuple[float, ...] = MISS_RATES
+
+
+def load_rollouts(paths: list[Path]) -> dict[str, np.ndarray]:
+    """Every shard of every rollout folder, concatenated; `episode` numbers episodes across folders."""
+    parts: list[dict[str, np.ndarray]] = []
+    for number, folder in enumerate(paths):
+        shards = sorted(Path(folder).glob("shard-*.npz"), key=lambda p: int(p.stem.split("-")[1]))
+        if not shards:
+            raise ValueError(f"{folder} holds no rollout shards (svvla data rollouts writes them)")
+        for shard in shards:
+            with np.load(shard) as z:
+                part = {k: z[k] for k in z.files if k != "success"}
+            part["episode"] = number * 1_000_000 + part["seed"].astype(np.int64)
+            parts.append(part)
+    keys = set.intersection(*(set(p) for p in parts))
+    return {k: np.concatenate([p[k] for p in parts]) for k in sorted(keys)}
+
+
+class GateSamples(SampleSet):
+    """Rollout samples as gate batches."""
+
+    def __init__(self, data: dict[str, np.ndarray], rows: np.ndarray, taus: tuple[float, ...]) -> None:
+        self.data, self.rows, self.taus = data, rows, np.asarray(taus, np.float32)
+
+    def make(self, rows: np.ndarray):
+        d = self.data
+        images = {cam: torch.from_numpy(d[f"image_{cam}"][rows]).permute(0, 3, 1, 2).float() / 255.0 for cam in CAMERAS}
+        actions = np.stack([lookahead(d["chunk"][r], int(d["index"][r])) for r in rows])
+        dev = torch.from_numpy(d["deviation"][rows].astype(np.float32))
+        inputs = (
+            images,
+            torch.from_numpy(d["proprio"][rows].astype(np.float32)),
+            torch.from_numpy(d["context"][rows].astype(np.float32)),
+            torch.from_numpy(actions),
+            torch.from_numpy(d["index"][rows].astype(np.int64)),
+        )
+        labels = (dev[:, None] > torch.from_numpy(self.taus)[None, :]).float()
+        return inputs, labels, dev
+
+
+def _loss(model: GateModel, batch) -> torch.Tensor:
+    inputs, labels, dev = batch
+    logits, estimate = model(*inputs)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits.float(), labels)
+    return bce + (estimate.float() - dev).abs().mean()
+
+
+def scores(model: GateModel, samples: GateSamples, limit: int = 100_000) -> tuple[np.ndarray, np.ndarray]:
+    """P(E*_t > tau) per tau (N, len(taus)) and the true E*_t (N,) over up to `limit` samples."""
+    probs, devs = [], []
+    with torch.no_grad():
+        for rows in samples.fixed(limit, 256):
+            inputs, _, dev = samples.make(rows)
+            logits, _ = model(*inputs)
+            probs.append(torch.sigmoid(logits.float()).numpy())
+            devs.append(dev.numpy())
+    return np.concatenate(probs), np.concatenate(devs)
+
+
+def evaluate(model: GateModel, samples: GateSamples) -> dict[str, float]:
+    probs, dev = scores(model, samples, 4096)
+    out = {}
+    for i, tau in enumerate(model.cfg.taus):
+        out[f"val_auc_tau{tau:g}"] = roc_auc(probs[:, i], dev > tau)
+    return out
+
+
+def report(model: GateModel, samples: GateSamples, miss_rates: tuple[float, ...], paper: np.ndarray | None) -> dict:
+    """Thresholds per (tau, miss rate) from the calibration samples, with AUCs and replan shares."""
+    probs, dev = scores(model, samples)
+    calibration: dict[str, dict[str, float]] = {}
+    summary: dict[str, dict] = {}
+    for i, tau in enumerate(model.cfg.taus):
+        needed = dev > tau
+        table, share = {}, {}
+        for miss in miss_rates:
+            p = calibrate(probs[:, i], needed, miss)
+            table[f"{miss:g}"] = p
+            share[f"{miss:g}"] = round(float((probs[:, i] > p).mean()), 4)
+        calibration[f"{tau:g}"] = table
+        summary[f"{tau:g}"] = {
+            "needed": round(float(needed.mean()), 4),
+            "gate_auc": round(roc_auc(probs[:, i], needed), 4),
+            "paper_verifier_auc": round(roc_auc(paper[: len(dev)], needed), 4) if paper is not None else None,
+            "replan_share_by_miss_rate": share,
+        }
+    return {"calibration": calibration, "summary": summary, "samples": len(dev)}
+
+
+def _dir_hash(paths: list[Path]) -> str:
+    h = hashlib.sha256()
+    for folder in paths:
+        for shard in sorted(Path(folder).glob("shard-*.npz")):
+            h.update(shard.read_bytes())
+    return h.hexdigest()
+
+
+def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], None] = print) -> Path:
+    """Train (or resume), calibrate and export `cfg.out/gate`; returns that folder."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    data = load_rollouts(cfg.data)
+    cal = load_rollouts(cfg.calibration)
+    size = data["image_wrist"].shape[1]
+    gcfg = cfg.gate or GateConfig(image_size=size, patch=8, context_dim=data["context"].shape[1])
+    if gcfg.image_size != size:
+        raise ValueError(f"the rollouts' frames are {size} px, the gate's image_size is {gcfg.image_size}")
+    episodes = np.unique(data["episode"])
+    rng = np.random.default_rng(cfg.seed)
+    val_eps = set(rng.choice(episodes, size=int(round(len(episodes) * cfg.val_fraction)), replace=False).tolist())
+    is_val = np.isin(data["episode"], list(val_eps))
+    train_s = GateSamples(data, np.flatnonzero(~is_val), gcfg.taus)
+    val_s = GateSamples(data, np.flatnonzero(is_val), gcfg.taus) if is_val.any() else None
+    cal_s = GateSamples(cal, np.arange(len(cal["index"])), gcfg.taus)
+    torch.manual_seed(cfg.seed)
+    model = GateModel(gcfg)
+    log(
+        f"gate {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; {len(train_s.rows)} train, "
+        f"{len(val_s.rows) if val_s else 0} validation and {len(cal_s.rows)} calibration samples; "
+        f"share needing a replan at tau 0.2: {(data['deviation'] > 0.2).mean():.3f}"
+    )
+    data_sha256, cal_sha256 = _dir_hash(cfg.data), _dir_hash(cfg.calibration)
+    target = cfg.out / "gate"
+
+    def export(history: list[dict], step: int, final: dict | None = None) -> None:
+        record = training_record(
+            cfg, command, step, history, data=[str(p) for p in cfg.data], data_sha256=data_sha256,
+            calibration_data=[str(p) for p in cfg.calibration], calibration_sha256=cal_sha256,
+            report=final["summary"] if final else None,
+        )  # fmt: skip
+        calibration = final["calibration"] if final else {}
+        export_atomic(target, lambda f: TorchGate(model, calibration).save(f, extra={"training": record}))
+
+    history = run_loop(
+        model,
+        cfg.out,
+        cfg,
+        identity={"trainer": "gate", "data_sha256": data_sha256},
+        sample=lambda r: train_s.sample(r, cfg.batch_size),
+        loss_fn=_loss,
+        evaluate=(lambda m: evaluate(m, val_s)) if val_s is not None else None,
+        log=log,
+        on_checkpoint=lambda step, history: export(history, step),
+        command=command,
+    )
+    final = report(model, cal_s, cfg.miss_rates, cal.get("verifier_deviation"))
+    export(history, cfg.steps, final)
+    for tau, row in final["summary"].items():
+        log(
+            f"tau {tau}: {row['needed']:.1%} of calibration states need a replan; AUC gate {row['gate_auc']:.3f}"
+            + (f", paper-style verifier {row['paper_verifier_auc']:.3f}" if row["paper_verifier_auc"] else "")
+            + f"; replan share by miss rate {row['replan_share_by_miss_rate']}"
+        )
+    log(f"gate checkpoint written to {target}")
+    return target
+
+
+def main_args(args, argv: list[str]) -> int:
+    """Entry from `svvla train gate`."""
+    try:
+        cfg = GateTrainConfig(calibration=args.calibration, **run_args(args))
+        train_gate(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
+    except (ValueError, OSError) as exc:
+        print(f"svvla train gate: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+__all__ = ["TAUS", "GateTrainConfig", "main_args", "train_gate"]

@@ -1,0 +1,152 @@
+"""`svvla data rollouts`: the planner's own rollouts, every state labelled with what a replan would change.
+
+The planner drives (in-process, one pass per step); it executes its chunk until a fresh plan from the
+current observation disagrees with the planned a_t by more than an execution threshold drawn per
+episode (so the states cover chunks of every age that the gate will meet), and replans there:
+`sv-self`'s rule. Every state past a chunk's first action is a sample: the observation (both
+cameras, downsampled to `image_size`, and proprio), the stale chunk's F0 and normalised actions, its
+index, and the label E*_t = ||fresh a_0 - a_t||_1 / (2 * action_dim) in the planner's normalised space.
+
+Samples go to `shard-<first seed>.npz` files of `shard_episodes` episodes each, written through a
+temporary file and a rename: an interrupted run keeps its finished shards and a rerun skips them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+EXEC_TAUS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4)
+ROLLOUT_FILE = "rollouts.json"
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    out: Path
+    planner: Path
+    suite: str = "spatial"
+    episodes: int = 50
+    first_seed: int = 50_000
+    dynamic: bool = False
+    image_size: int = 64
+    shard_episodes: int = 10
+    max_steps: int | None = None
+    verifier: Path | None = None  # also record this (paper-style) verifier's E_t at every sample, to compare
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.shard_episodes < 1 or self.first_seed < 0:
+            raise ValueError("episodes and shard_episodes must be >= 1, first_seed >= 0")
+        last = self.first_seed + self.episodes - 1
+        if not (last < 10_000 or (self.first_seed >= 50_000 and last < 90_000)):
+            raise ValueError(
+                "training rollouts use seeds 0-9999 or 50000-89999 (10000-49999 are for held-out and selection runs)"
+            )
+
+
+def downsample(image: np.ndarray, size: int) -> np.ndarray:
+    """An (H, W, 3) uint8 frame averaged down to (size, size, 3) (H a multiple of size)."""
+    h = image.shape[0]
+    if h == size:
+        return image
+    if h % size:
+        raise ValueError(f"cannot downsample {h} px to {size} px")
+    f = h // size
+    return image.reshape(size, f, size, f, 3).mean((1, 3)).round().astype(np.uint8)
+
+
+def _episode(
+    env, planner, verifier, seed: int, tau_exec: float, size: int, rows: dict[str, list]
+) -> tuple[bool, int]:
+    """One rollout; appends its samples to `rows`; (success, steps)."""
+    from svvla.client.deviation import deviation, normalize_action
+    from svvla.protocol import Observation
+
+    low, high = np.asarray(planner.norm.action_low, np.float64), np.asarray(planner.norm.action_high, np.float64)
+    obs, _ = env.reset(seed=seed)
+    chunk = context = None
+    idx, t = 0, 0
+    while True:
+        out = planner.plan([Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])])
+        fresh, fresh_ctx = out.actions[0], out.contexts[0]
+        if chunk is not None and idx < len(chunk):
+            stale = normalize_action(chunk[idx], low, high)
+            d = float(np.abs(normalize_action(fresh[0], low, high) - stale).sum() / (2 * len(stale)))
+            for cam, img in obs["images"].items():
+                rows[f"image_{cam}"].append(downsample(img, size))
+            rows["proprio"].append(np.asarray(obs["proprio"], np.float32))
+            rows["context"].append(context)
+            rows["chunk"].append(normalize_action(chunk, low, high).astype(np.float32))
+            rows["index"].append(idx)
+            rows["deviation"].append(d)
+            rows["seed"].append(seed)
+            rows["step"].append(t)
+            if verifier is not None:
+                ref = verifier.reference_action(obs["images"][verifier.camera], context)
+                rows["verifier_deviation"].append(deviation(ref, chunk[idx], low, high))
+            if d > tau_exec:
+                chunk = None
+        if chunk is None or idx >= len(chunk):
+            chunk, context, idx = fresh, fresh_ctx, 0
+        obs, _, terminated, truncated, info = env.step(chunk[idx])
+        idx += 1
+        t += 1
+        if terminated or truncated:
+            return bool(info.get("success", terminated)), t
+
+
+def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print) -> list[Path]:
+    """Record what is missing of `cfg` into `cfg.out`; the shard files."""
+    import torch
+    from svvla.server.oft import OFTPlanner
+    from svvla.sim.env import TabletopEnv
+
+    torch.set_num_threads(1)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    (cfg.out / ROLLOUT_FILE).write_text(json.dumps({k: str(v) for k, v in asdict(cfg).items()}, indent=2))
+    planner = OFTPlanner.load(cfg.planner)
+    verifier = None
+    if cfg.verifier is not None:
+        from svvla.client.verifier import TorchVerifier
+
+        verifier = TorchVerifier.load(cfg.verifier)
+        if verifier.uses_plan:
+            raise ValueError("--verifier: give a verifier that does not need the planned action")
+    env = TabletopEnv(cfg.suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
+    rng = np.random.default_rng(cfg.first_seed)
+    taus = rng.choice(EXEC_TAUS, size=cfg.episodes)  # drawn up front: a resumed run draws the same
+    shards, start, ran = [], time.perf_counter(), 0
+    try:
+        for s0 in range(0, cfg.episodes, cfg.shard_episodes):
+            path = cfg.out / f"shard-{cfg.first_seed + s0}.npz"
+            shards.append(path)
+            if path.exists():
+                continue
+            rows: dict[str, list] = {k: [] for k in ("proprio", "context", "chunk", "index", "deviation", "seed", "step")}
+            rows.update({f"image_{cam}": [] for cam in ("agentview", "wrist")})
+            if verifier is not None:
+                rows["verifier_deviation"] = []
+            wins = []
+            for e in range(s0, min(s0 + cfg.shard_episodes, cfg.episodes)):
+                ok, steps = _episode(env, planner, verifier, cfg.first_seed + e, float(taus[e]), cfg.image_size, rows)
+                wins.append(ok)
+            arrays = {k: np.asarray(v) for k, v in rows.items()}
+            arrays["success"] = np.asarray(wins)
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez_compressed(tmp, **arrays)
+            os.replace(tmp, path)
+            done = min(s0 + cfg.shard_episodes, cfg.episodes)
+            ran += len(wins)
+            left = (time.perf_counter() - start) / ran * (cfg.episodes - done)
+            progress(
+                f"{cfg.suite}{' dynamic' if cfg.dynamic else ''}: {done}/{cfg.episodes} episodes, "
+                f"{len(arrays['index'])} samples in {path.name} ({sum(wins)}/{len(wins)} succeeded); ~{left / 60:.1f} min left"
+            )
+    finally:
+        env.close()
+    return shards
