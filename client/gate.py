@@ -23,9 +23,8 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from safetensors.torch import load_file, save_file
-from torch import nn
-
 from svvla.client.verifier import TinyViT, Verifier, VerifierConfig
+from torch import nn
 
 GATE_CONFIG_FILE = "gate.json"
 GATE_WEIGHTS_FILE = "gate.safetensors"
@@ -151,8 +150,13 @@ class TorchGate(Verifier):
 
     is_gate = True
 
-    def __init__(self, model: GateModel, calibration: dict[str, dict[str, float]] | None = None,
-                 checkpoint: str | None = None, trained: bool = False) -> None:  # fmt: skip
+    def __init__(
+        self,
+        model: GateModel,
+        calibration: dict[str, dict[str, float]] | None = None,
+        checkpoint: str | None = None,
+        trained: bool = False,
+    ) -> None:
         self.model = model.eval()
         self.cfg = model.cfg
         self.camera = model.cfg.cameras[0]

@@ -11,6 +11,8 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
+import itertools
+
 import matplotlib.pyplot as plt
 from svvla.evaluation.methods import method_named
 from svvla.evaluation.tables import PAPER_COST, known_method, scene_of, summarize
@@ -96,6 +98,105 @@ def tau_sweep(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COS
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def open_loop_frontier(avg: dict[str, dict[str, float]]) -> list[tuple[float, float]]:
+    """(planner calls, success) of the open-loop methods base-k<N> no other one beats in both, by calls."""
+    points = sorted(
+        (a["planner_calls"], a["success"])
+        for m, a in avg.items()
+        if (k := known_method(m)) is not None and k.policy == "open-loop" and not k.prefetch
+    )
+    best: list[tuple[float, float]] = []
+    for calls, success in sorted(points, key=lambda p: (p[0], -p[1])):
+        if not best or success > best[-1][1]:
+            best.append((calls, success))
+    return best
+
+
+def frontier_margin(frontier: list[tuple[float, float]], calls: float, success: float) -> float | None:
+    """How far (success, 0-1) a point lies above the open-loop frontier at its number of planner calls
+    (linear between the frontier's points; past its ends, the nearest end's success); None without one."""
+    if not frontier:
+        return None
+    xs, ys = [c for c, _ in frontier], [s for _, s in frontier]
+    if calls <= xs[0]:
+        return success - ys[0]
+    if calls >= xs[-1]:
+        return success - ys[-1]
+    for (x0, y0), (x1, y1) in itertools.pairwise(frontier):
+        if x0 <= calls <= x1:
+            return success - (y0 + (y1 - y0) * (calls - x0) / (x1 - x0) if x1 > x0 else max(y0, y1))
+    return None
+
+
+def frontier(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST) -> Path | None:
+    """Success against planner calls per episode: the open-loop methods base-k<N> as a line (the
+    frontier any verification must lie beyond), sv-self swept over tau as a line, every other method
+    a marker. None when no open-loop method was run."""
+    avg = _averages(rows, cost)
+    loop = sorted(
+        (
+            (known_method(m).horizon or 64, m)
+            for m in avg
+            if (k := known_method(m)) and k.policy == "open-loop" and not k.prefetch
+        ),
+    )
+    if not loop:
+        return None
+    fig, ax = plt.subplots(figsize=(7.6, 4.4))
+    xs = [avg[m]["planner_calls"] for _, m in loop]
+    ys = [100 * avg[m]["success"] for _, m in loop]
+    ax.plot(xs, ys, "o-", color="0.45", label="open loop base-k<N>")
+    for (k, _), x, y in zip(loop, xs, ys, strict=True):
+        ax.annotate(str(k), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color="0.35")
+    selfs = sorted(
+        (method_named(m).tau, m)
+        for m in avg
+        if (k := known_method(m)) and k.verifier == "self" and k.verify_every == 1 and k.horizon is None
+    )
+    if selfs:
+        ax.plot(
+            [avg[m]["planner_calls"] for _, m in selfs],
+            [100 * avg[m]["success"] for _, m in selfs],
+            "s--",
+            color="tab:green",
+            label="sv-self (fresh plan as reference), τ sweep",
+        )
+        for tau, m in selfs:
+            ax.annotate(
+                f"τ {tau:g}",
+                (avg[m]["planner_calls"], 100 * avg[m]["success"]),
+                textcoords="offset points",
+                xytext=(4, -10),
+                fontsize=7,
+                color="tab:green",
+            )
+    shown = {m for _, m in loop} | {m for _, m in selfs}
+    colours = plt.get_cmap("tab10").colors
+    for i, (m, a) in enumerate((m, a) for m, a in avg.items() if m not in shown):
+        ax.scatter(
+            a["planner_calls"],
+            100 * a["success"],
+            s=46,
+            color=colours[(i + 3) % 10],
+            marker=MARKERS[(i // 10 + 1) % len(MARKERS)],
+            label=m,
+            edgecolors="black",
+            linewidths=0.4,
+            zorder=3,
+        )
+    ax.set_xscale("log")
+    ax.set_xlabel("planner calls per episode (log scale)")
+    ax.set_ylabel("success, average over suites (%)")
+    ax.set_ylim(-3, 103)
+    ax.set_title(title)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 

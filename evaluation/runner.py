@@ -204,12 +204,16 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
 
 
 def write_plots(rows: list[dict[str, Any]], out: Path) -> list[Path]:
-    """Success vs speed-up and the tau sweep, one of each per scene label."""
-    from svvla.evaluation.plots import success_vs_speedup, tau_sweep
+    """Success vs speed-up, success vs planner calls (with the open-loop frontier) and the tau sweep,
+    one of each per scene label."""
+    from svvla.evaluation.plots import frontier, success_vs_speedup, tau_sweep
 
     paths = []
     for scene, part in by_scene(rows).items():
         paths.append(success_vs_speedup(part, out / f"success_vs_speedup-{scene}.png", f"{scene} scenes"))
+        calls = frontier(part, out / f"frontier-{scene}.png", f"success against planner calls, {scene} scenes")
+        if calls is not None:
+            paths.append(calls)
         sweep = tau_sweep(part, out / f"tau_sweep-{scene}.png", f"τ sweep, {scene} scenes")
         if sweep is not None:
             paths.append(sweep)

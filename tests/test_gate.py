@@ -141,8 +141,9 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
     planner_dir = tmp_path / "planner"
     OFTPlanner.fresh(seed=3).save(planner_dir)
     for name, seed in (("train", 50_000), ("cal", 60_000)):
-        cfg = RolloutConfig(tmp_path / name, planner_dir, "object", episodes=2, first_seed=seed, max_steps=10,
-                            shard_episodes=1)  # fmt: skip
+        cfg = RolloutConfig(
+            tmp_path / name, planner_dir, "object", episodes=2, first_seed=seed, max_steps=10, shard_episodes=1
+        )
         assert len(collect_rollouts(cfg, progress=lambda _: None)) == 2
     data = load_rollouts([tmp_path / "train"])
     assert set(np.unique(data["seed"])) == {50_000, 50_001} and data["image_wrist"].shape[1:] == (64, 64, 3)
@@ -161,10 +162,22 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
     assert np.array_equal(data["image_wrist"][first], downsample(obs["images"]["wrist"], 64))
     env.close()
 
-    gcfg = GateConfig(image_size=64, patch=16, dim=16, depth=1, heads=2, hidden=16, context_dim=data["context"].shape[1])
-    tcfg = GateTrainConfig(data=[tmp_path / "train"], calibration=[tmp_path / "cal"], out=tmp_path / "run",
-                           gate=gcfg, steps=4, batch_size=8, eval_every=2, save_every=2, log_every=2, bf16=False,
-                           val_fraction=0.5)  # fmt: skip
+    gcfg = GateConfig(
+        image_size=64, patch=16, dim=16, depth=1, heads=2, hidden=16, context_dim=data["context"].shape[1]
+    )
+    tcfg = GateTrainConfig(
+        data=[tmp_path / "train"],
+        calibration=[tmp_path / "cal"],
+        out=tmp_path / "run",
+        gate=gcfg,
+        steps=4,
+        batch_size=8,
+        eval_every=2,
+        save_every=2,
+        log_every=2,
+        bf16=False,
+        val_fraction=0.5,
+    )
     gate = TorchGate.load(train_gate(tcfg, log=lambda _: None))
     cal = load_rollouts([tmp_path / "cal"])
     probs, dev = scores(gate.model, GateSamples(cal, np.arange(len(cal["index"])), gcfg.taus))
@@ -176,3 +189,31 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
                 assert np.sum(probs[needed, i] <= p) / (needed.sum() + 1) <= miss
             else:
                 assert p == 1.0
+
+
+def _rows(method: str, successes: int, calls: float, n: int = 10) -> list[dict[str, Any]]:
+    return [
+        {"scene": "static", "suite": "object", "method": method, "seed": 20_000 + i, "success": i < successes,
+         "steps": 60, "planner_calls": calls, "verifier_calls": 0.0 if method.startswith("base") else 59.0}
+        for i in range(n)
+    ]  # fmt: skip
+
+
+def test_the_frontier_figure_and_margin_come_from_a_small_results_file(tmp_path: Path) -> None:
+    from svvla.evaluation.plots import _averages, frontier, frontier_margin, open_loop_frontier
+
+    rows = (
+        _rows("base-k1", 9, 60.0) + _rows("base-k8", 9, 8.0) + _rows("base-k16", 6, 4.0) + _rows("base-k64", 3, 1.5)
+        + _rows("base-k3", 7, 20.0)  # beaten by base-k8 in both: not on the frontier
+        + _rows("sv-self", 9, 3.0) + _rows("sv-self-tau0.3", 5, 2.0) + _rows("sv-gate", 8, 4.0)
+    )  # fmt: skip
+    avg = _averages(rows, (1.373, 0.081))
+    line = open_loop_frontier(avg)
+    assert line == [(1.5, 0.3), (4.0, 0.6), (8.0, 0.9)]  # base-k1 adds calls without success
+    assert frontier_margin(line, 4.0, 0.8) == pytest.approx(0.2)
+    assert frontier_margin(line, 6.0, 0.75) == pytest.approx(0.0)  # halfway between 0.6 and 0.9
+    assert frontier_margin(line, 1.0, 0.2) == pytest.approx(-0.1)  # left of the line: its first point
+    assert frontier_margin([], 1.0, 0.2) is None
+    path = frontier(rows, tmp_path / "f.png", "test")
+    assert path is not None and path.stat().st_size > 10_000
+    assert frontier([r for r in rows if not r["method"].startswith("base")], tmp_path / "g.png", "t") is None

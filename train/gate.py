@@ -147,7 +147,7 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
         raise ValueError(f"the rollouts' frames are {size} px, the gate's image_size is {gcfg.image_size}")
     episodes = np.unique(data["episode"])
     rng = np.random.default_rng(cfg.seed)
-    val_eps = set(rng.choice(episodes, size=int(round(len(episodes) * cfg.val_fraction)), replace=False).tolist())
+    val_eps = set(rng.choice(episodes, size=round(len(episodes) * cfg.val_fraction), replace=False).tolist())
     is_val = np.isin(data["episode"], list(val_eps))
     train_s = GateSamples(data, np.flatnonzero(~is_val), gcfg.taus)
     val_s = GateSamples(data, np.flatnonzero(is_val), gcfg.taus) if is_val.any() else None
@@ -164,10 +164,16 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
 
     def export(history: list[dict], step: int, final: dict | None = None) -> None:
         record = training_record(
-            cfg, command, step, history, data=[str(p) for p in cfg.data], data_sha256=data_sha256,
-            calibration_data=[str(p) for p in cfg.calibration], calibration_sha256=cal_sha256,
+            cfg,
+            command,
+            step,
+            history,
+            data=[str(p) for p in cfg.data],
+            data_sha256=data_sha256,
+            calibration_data=[str(p) for p in cfg.calibration],
+            calibration_sha256=cal_sha256,
             report=final["summary"] if final else None,
-        )  # fmt: skip
+        )
         calibration = final["calibration"] if final else {}
         export_atomic(target, lambda f: TorchGate(model, calibration).save(f, extra={"training": record}))
 

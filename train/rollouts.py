@@ -60,9 +60,7 @@ def downsample(image: np.ndarray, size: int) -> np.ndarray:
     return image.reshape(size, f, size, f, 3).mean((1, 3)).round().astype(np.uint8)
 
 
-def _episode(
-    env, planner, verifier, seed: int, tau_exec: float, size: int, rows: dict[str, list]
-) -> tuple[bool, int]:
+def _episode(env, planner, verifier, seed: int, tau_exec: float, size: int, rows: dict[str, list]) -> tuple[bool, int]:
     """One rollout; appends its samples to `rows`; (success, steps)."""
     from svvla.client.deviation import deviation, normalize_action
     from svvla.protocol import Observation
@@ -127,13 +125,15 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
             shards.append(path)
             if path.exists():
                 continue
-            rows: dict[str, list] = {k: [] for k in ("proprio", "context", "chunk", "index", "deviation", "seed", "step")}
+            rows: dict[str, list] = {
+                k: [] for k in ("proprio", "context", "chunk", "index", "deviation", "seed", "step")
+            }
             rows.update({f"image_{cam}": [] for cam in ("agentview", "wrist")})
             if verifier is not None:
                 rows["verifier_deviation"] = []
             wins = []
             for e in range(s0, min(s0 + cfg.shard_episodes, cfg.episodes)):
-                ok, steps = _episode(env, planner, verifier, cfg.first_seed + e, float(taus[e]), cfg.image_size, rows)
+                ok, _steps = _episode(env, planner, verifier, cfg.first_seed + e, float(taus[e]), cfg.image_size, rows)
                 wins.append(ok)
             arrays = {k: np.asarray(v) for k, v in rows.items()}
             arrays["success"] = np.asarray(wins)
@@ -145,7 +145,8 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
             left = (time.perf_counter() - start) / ran * (cfg.episodes - done)
             progress(
                 f"{cfg.suite}{' dynamic' if cfg.dynamic else ''}: {done}/{cfg.episodes} episodes, "
-                f"{len(arrays['index'])} samples in {path.name} ({sum(wins)}/{len(wins)} succeeded); ~{left / 60:.1f} min left"
+                f"{len(arrays['index'])} samples in {path.name} ({sum(wins)}/{len(wins)} succeeded); "
+                f"~{left / 60:.1f} min left"
             )
     finally:
         env.close()
