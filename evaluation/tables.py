@@ -59,7 +59,10 @@ def summarize(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST
             "planner_ms": mean("planner_ms"),
             "transport_ms": mean("transport_ms"),
             "verifier_ms": mean("verifier_ms"),
+            # the paper's per-call costs, with the checks the method actually made (its schedule)
             "projected_s": mean("planner_calls") * cost[0] + mean("verifier_calls") * cost[1],
+            # the paper's planner cost, with this edge's measured verifier time
+            "projected_edge_s": mean("planner_calls") * cost[0] + mean("verifier_ms") / 1000.0,
         }
     for (suite, _method), s in out.items():
         base = out.get((suite, "base-k8"))
@@ -154,18 +157,28 @@ def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -
         "",
         f"### Table 2 ({scene}): calls and inference time per episode (all suites)",
         "",
-        "| method | planner calls | verifier calls | steps | steps per planner call | hold steps | planner ms "
-        "| transport ms | verifier ms | projected s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "Costs three ways: planner calls; measured time on this machine (planner, transport, verifier); and "
+        f"projected time, at the paper's {cost[0]} s per planner call and {cost[1]} s per check for the checks the "
+        f"method made, and at {cost[0]} s per planner call with this edge's measured verifier time.",
+        "",
+        "| method | planner calls | base-k8 calls / calls | verifier calls | steps | steps per planner call "
+        "| hold steps | planner ms | transport ms | verifier ms | projected s (paper costs) "
+        "| projected s (edge verifier) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     pooled: dict[str, dict] = {}
     for m in methods:
         eps = [r for r in rows if r["method"] == m]
-        st = pooled[m] = summarize([{**r, "suite": "all"} for r in eps], cost)[("all", m)]
+        pooled[m] = summarize([{**r, "suite": "all"} for r in eps], cost)[("all", m)]
+    base_calls = pooled["base-k8"]["planner_calls"] if "base-k8" in pooled else None
+    for m in methods:
+        st = pooled[m]
+        ratio = base_calls / st["planner_calls"] if base_calls and st["planner_calls"] else None
         lines.append(
-            f"| {m} | {st['planner_calls']:.1f} | {st['verifier_calls']:.1f} | {st['steps']:.1f} | "
+            f"| {m} | {st['planner_calls']:.1f} | {_fmt(ratio)}× | {st['verifier_calls']:.1f} | {st['steps']:.1f} | "
             f"{st['steps_per_call']:.1f} | {st['hold_steps']:.1f} | {st['planner_ms']:.0f} | "
-            f"{st['transport_ms']:.0f} | {st['verifier_ms']:.0f} | {st['projected_s']:.2f} |"
+            f"{st['transport_ms']:.0f} | {st['verifier_ms']:.0f} | {st['projected_s']:.2f} | "
+            f"{st['projected_edge_s']:.2f} |"
         )
     specs = {m: known_method(m) for m in methods}
     verified = [m for m in methods if specs[m] is not None and specs[m].verifier is not None]
