@@ -1,5 +1,5 @@
-"""Per-step costs on this machine, side by side in one run: verifier step vs planner call, and the
-environment's control step (physics + both 128x128 renders).
+"""Per-step costs on this machine, side by side in one run: verifier step, replan-gate step and planner
+call, and the environment's control step (physics + both 128x128 renders).
 
     python bench/latency.py [--n 300]
 
@@ -36,6 +36,7 @@ def main() -> int:
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
+    from svvla.client.gate import GateConfig, GateModel, TorchGate
     from svvla.client.verifier import TorchVerifier, VerifierConfig
     from svvla.protocol import Observation
     from svvla.server.oft import OFTPlanner
@@ -48,9 +49,12 @@ def main() -> int:
     planner = OFTPlanner.fresh(seed=0)
     cfg = VerifierConfig(context_dim=planner.spec().context_dim)
     verifier = TorchVerifier.fresh(cfg)
+    torch.manual_seed(0)
+    gate = TorchGate(GateModel(GateConfig(image_size=64, patch=8, context_dim=cfg.context_dim)))  # the trained size
     observation = Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])
     context = planner.plan([observation]).contexts[0]
     image = obs["images"]["agentview"]
+    chunk = np.clip(planner.plan([observation]).actions[0], -1, 1)
 
     def env_step() -> None:
         env.step(rng.uniform(-0.3, 0.3, 7))
@@ -68,6 +72,9 @@ def main() -> int:
         results.setdefault("verifier_ms", []).extend(
             timed(lambda: verifier.reference_action(image, context), args.n // 3)
         )
+        results.setdefault("gate_ms", []).extend(
+            timed(lambda: gate.replan_probability(obs, context, chunk, 5, 0.2), args.n // 3)
+        )
         results.setdefault("planner_ms", []).extend(timed(lambda: planner.plan([observation]), max(args.n // 30, 5)))
         results.setdefault("env_step_ms", []).extend(timed(env_step, args.n // 3))
         timed(control_step, args.n // 3, warmup=0)
@@ -78,21 +85,25 @@ def main() -> int:
         for k, v in results.items()
     }
     ratio = stats["planner_ms"]["p50"] / stats["verifier_ms"]["p50"]
+    gate_ratio = stats["gate_ms"]["p50"] / stats["verifier_ms"]["p50"]
     params = {
         "verifier": sum(p.numel() for p in verifier.model.parameters()),
+        "gate": sum(p.numel() for p in gate.model.parameters()),
         "planner": sum(p.numel() for p in planner.model.parameters()),
     }
     if args.json:
-        print(json.dumps({**stats, "planner_over_verifier_p50": round(ratio, 2), "parameters": params}))
+        out = {**stats, "planner_over_verifier_p50": round(ratio, 2), "gate_over_verifier_p50": round(gate_ratio, 2)}
+        print(json.dumps({**out, "parameters": params}))
         return 0
     for k, v in stats.items():
         print(f"{k:12s} p50 {v['p50']:8.3f} ms   p99 {v['p99']:8.3f} ms   (n={v['n']})")
     print(
-        f"planner / verifier (p50): {ratio:.1f}x   parameters: verifier {params['verifier']:,}, "
-        f"planner {params['planner']:,}"
+        f"planner / verifier (p50): {ratio:.1f}x   gate / verifier (p50): {gate_ratio:.2f}x   parameters: "
+        f"verifier {params['verifier']:,}, gate {params['gate']:,}, planner {params['planner']:,}"
     )
     print("verifier_ms: back to back (warm caches); verifier_in_loop_ms: right after an env step, as in the")
-    print("control loop, where this VM's caches and clocks are cold again. Goals: verifier <= 2 ms; env step <= 10 ms")
+    print("control loop, where this VM's caches and clocks are cold again.")
+    print("Goals: verifier <= 2 ms; gate (two cameras) <= 5 ms; env step <= 10 ms")
     return 0
 
 
