@@ -83,7 +83,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--verifier",
         type=Path,
         default=None,
-        help="verifier checkpoint (default: the shipped one if present, else untrained)",
+        help="verifier or replan-gate checkpoint (default: the shipped gate, else the shipped verifier, else an "
+        "untrained verifier)",
+    )
+    p.add_argument(
+        "--miss-rate",
+        type=float,
+        default=0.1,
+        help="replan gate: the share of needed replans its calibrated threshold may miss (default 0.1)",
     )
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
     p.add_argument("--dynamic", action="store_true", help="dynamic scene: one seeded perturbation per episode")
@@ -146,10 +153,17 @@ def _connect(args: argparse.Namespace) -> tuple[PlannerClient, LocalPlanner | No
 
 
 def _load_verifier(path: Path | None, context_dim: int):
+    """The checker `--verifier` names (a verifier or a replan gate), else the shipped gate, else the
+    shipped verifier, else an untrained verifier (said out loud)."""
+    from svvla.client.gate import TorchGate
     from svvla.client.verifier import TorchVerifier, VerifierConfig
     from svvla.server.defaults import default_verifier_checkpoint
 
-    path = path or default_verifier_checkpoint()
+    path = path or default_verifier_checkpoint("gate") or default_verifier_checkpoint()
+    if path is not None and TorchGate.is_gate_folder(path):
+        gate = TorchGate.load(path)
+        gate.check_context(context_dim)
+        return gate, f"replan gate {path}"
     if path is not None:
         verifier = TorchVerifier.load(path)
         verifier.check_context(context_dim)
@@ -169,7 +183,15 @@ def _check_compatible(env: Any, info: Any, verifier: Any) -> None:
                 f"svvla-edge: planner {info.server_id} expects {cam} images of {tuple(shape)}, "
                 f"the environment renders {rendered.get(cam)} (see --image-size)"
             )
-    if verifier is not None:
+    if getattr(verifier, "is_gate", False):
+        for cam in verifier.cfg.cameras:
+            shape = rendered.get(cam)
+            if shape is None or shape[0] % verifier.cfg.image_size:
+                raise SystemExit(
+                    f"svvla-edge: the replan gate reads {cam} images reduced to {verifier.cfg.image_size} px, "
+                    f"the environment renders {shape}"
+                )
+    elif verifier is not None:
         shape = rendered.get(verifier.camera)
         if shape is None or shape[0] != verifier.cfg.image_size:
             raise SystemExit(
@@ -256,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
             min_replan_gap=args.min_replan_gap,
             gripper_check=args.gripper_check,
             relative_check=args.relative_check,
+            gate_miss=args.miss_rate,
             plan_timeout=args.plan_timeout,
         )
         if args.realtime and args.policy == "verifier-action":
@@ -340,6 +363,7 @@ def main(argv: list[str] | None = None) -> int:
             + (f" task {args.task!r}" if args.task else "")
             + f", policy {args.policy}"
             + (f", tau {args.tau}" if args.policy == "sv" else "")
+            + (f", miss rate {args.miss_rate}" if args.policy == "sv" and getattr(verifier, "is_gate", False) else "")
             + (f", horizon {edge_config.horizon}" if args.policy != "sv" or args.execute_horizon else "")
             + f", chunk {args.chunk}"
             + (f", real time at {args.hz:g} Hz{' with prefetch' if args.prefetch else ''}" if args.realtime else ""),

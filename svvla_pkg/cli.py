@@ -126,6 +126,11 @@ def _checkpoints(args: argparse.Namespace) -> int:
             manifest = pack(args.root, args.planner, args.verifier, reports, evaluations, ablations)
             size = manifest["total_bytes"] / 2**20
             print(f"packed into {args.root}: {size:.2f} MiB, results {sorted(manifest['results'])}")
+        elif args.action == "add-gate":
+            from svvla.train.ship import add_gate
+
+            manifest = add_gate(args.root, args.gate)
+            print(f"{args.root}: replan gate added; {', '.join(manifest['models'])} listed")
         elif args.action == "results":
             evaluations = {k: Path(v) for k, v in (item.split("=", 1) for item in args.eval)}
             manifest = record_results(args.root, evaluations)
@@ -300,6 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     for action, text in (
         ("pack", "copy trained models in and write the manifest"),
         ("results", "record svvla eval folders in the manifest, the models untouched"),
+        ("add-gate", "ship a trained replan gate (verifier-gate/) and list it in the manifest"),
         ("verify", "check the manifest"),
     ):
         sub = ship_actions.add_parser(action, help=text)
@@ -310,6 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
             sub.add_argument(
                 "--report", action="append", default=[], metavar="NAME=FILE", help="svvla-edge --report JSON"
             )
+        if action == "add-gate":
+            sub.add_argument("--gate", type=Path, required=True, help="exported gate folder (svvla train gate)")
         if action in ("pack", "results"):
             sub.add_argument(
                 "--eval", action="append", default=[], metavar="NAME=DIR", help="an svvla eval folder (results.jsonl)"

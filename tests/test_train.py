@@ -332,6 +332,30 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
     pack(root, planner, verifier, {"base_k8": report}, {"main": evaluation})
     assert not (root / "verifier-no-context").exists() and sorted(verify(root)["models"]) == ["planner", "verifier"]
 
+    # a replan gate joins the packed models with its record; verify checks its files; a new pack drops it
+    from svvla.client.gate import GateConfig, GateModel, TorchGate
+    from svvla.train.ship import add_gate
+
+    gate_dir = tmp_path / "gate"
+    TorchGate(
+        GateModel(GateConfig(image_size=16, patch=4, dim=16, depth=1, heads=2, hidden=8)), {"0.2": {"0.1": 0.4}}
+    ).save(gate_dir, extra={"training": {"command": "svvla train gate ...", "seed": 0, "data": []}})
+    added = add_gate(root, gate_dir)
+    assert sorted(verify(root)["models"]) == ["planner", "verifier", "verifier-gate"]
+    assert added["models"]["verifier-gate"]["training"]["command"] == "svvla train gate ..."
+    assert added["models"]["planner"] == manifest["models"]["planner"]
+    assert TorchGate.load(root / "verifier-gate").threshold(0.2, 0.1) == 0.4
+    gate_weights = root / "verifier-gate" / "gate.safetensors"
+    gate_blob = bytearray(gate_weights.read_bytes())
+    gate_blob[-1] ^= 0xFF
+    gate_weights.write_bytes(bytes(gate_blob))
+    with pytest.raises(ValueError, match=r"gate\.safetensors"):
+        verify(root)
+    with pytest.raises(ValueError, match="not an exported replan gate"):
+        add_gate(root, tmp_path)
+    pack(root, planner, verifier, {"base_k8": report}, {"main": evaluation})
+    assert not (root / "verifier-gate").exists() and sorted(verify(root)["models"]) == ["planner", "verifier"]
+
     weights = root / "planner" / "model.safetensors"
     blob = bytearray(weights.read_bytes())
     blob[-1] ^= 0xFF

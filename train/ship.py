@@ -59,8 +59,41 @@ def evaluation_record(folder: Path) -> dict[str, Any]:
     return {"commands": commands.read_text().splitlines() if commands.exists() else [], "results": out}
 
 
+GATE = "verifier-gate"  # the replan gate's folder and manifest name
+
+
 def _meta_file(name: str) -> str:
-    return "config.json" if name == "planner" else "verifier.json"
+    return {"planner": "config.json", GATE: "gate.json"}.get(name, "verifier.json")
+
+
+def add_gate(root: Path, gate: Path) -> dict[str, Any]:
+    """Copy an exported replan gate to `root/verifier-gate` and list it in the manifest (replacing an
+    earlier one), with its training record and its rollouts' settings; the other models untouched."""
+    from svvla.client.gate import TorchGate
+    from svvla.train.rollouts import ROLLOUT_FILE
+
+    if not TorchGate.is_gate_folder(gate):
+        raise ValueError(f"{gate} is not an exported replan gate (no gate.json)")
+    path = root / MANIFEST
+    manifest = json.loads(path.read_text())
+    target = root / GATE
+    if target.resolve() != gate.resolve():
+        shutil.rmtree(target, ignore_errors=True)
+        shutil.copytree(gate, target)
+    files = {p.name: {"sha256": _sha256(p), "bytes": p.stat().st_size} for p in sorted(target.iterdir())}
+    entry: dict[str, Any] = {"path": GATE, "files": files, "training": _record(target, "gate.json")}
+    folders = [Path(d) for d in entry["training"].get("data", []) + entry["training"].get("calibration_data", [])]
+    settings = {str(d): json.loads((d / ROLLOUT_FILE).read_text()) for d in folders if (d / ROLLOUT_FILE).is_file()}
+    if settings:
+        entry["data_collection"] = settings
+    manifest["models"][GATE] = entry
+    manifest["total_bytes"] = sum(f["bytes"] for e in manifest["models"].values() for f in e["files"].values())
+    if manifest["total_bytes"] > SIZE_LIMIT:
+        raise ValueError(f"checkpoints would be {manifest['total_bytes'] / 2**20:.1f} MiB, over the limit")
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+    os.replace(tmp, path)
+    return manifest
 
 
 def pack(
@@ -90,6 +123,7 @@ def pack(
     root.mkdir(parents=True, exist_ok=True)
     for variant in set(known) - set(ablations):
         shutil.rmtree(root / verifier_folder(variant), ignore_errors=True)
+    shutil.rmtree(root / GATE, ignore_errors=True)  # a new pack lists no gate until `add_gate` adds one
     models = [("planner", planner), ("verifier", verifier)]
     models += [(verifier_folder(v), source) for v, source in sorted(ablations.items())]
     entries: dict[str, Any] = {}
@@ -160,6 +194,11 @@ def verify(root: Path) -> dict[str, Any]:
     variant_of = {verifier_folder(v): v for v in VARIANTS}
     for name, entry in manifest["models"].items():
         if name == "planner":
+            continue
+        if name == GATE:
+            from svvla.client.gate import TorchGate
+
+            TorchGate.load(root / entry["path"])
             continue
         if name not in variant_of:
             raise ValueError(f"the manifest lists an unknown model {name!r}")
