@@ -81,9 +81,11 @@ class _Bench:
     """The planner server (own process), a client, and the environments and verifiers episodes need."""
 
     def __init__(self, cfg: EvalConfig, progress: Callable[[str], None]) -> None:
+        import torch
         from svvla.client import PlannerClient
         from svvla.client.local_planner import LocalPlanner
 
+        torch.set_num_threads(1)  # the edge verifier shares the cores with the simulator and the server
         self.cfg, self.progress = cfg, progress
         extra = ["--checkpoint", str(cfg.planner)] if cfg.planner else []
         if cfg.planner_latency_ms > 0:
