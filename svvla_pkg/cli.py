@@ -48,6 +48,9 @@ def _data_rollouts(args: argparse.Namespace) -> int:
             image_size=args.image_size,
             max_steps=args.max_steps,
             verifier=args.verifier,
+            gate=args.gate,
+            gate_tau=args.gate_tau,
+            gate_miss=args.gate_miss,
         )
         collect_rollouts(config, progress=lambda line: print(line, flush=True))
     except (ValueError, OSError) as exc:
@@ -216,6 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
     rollouts.add_argument(
         "--verifier", type=Path, default=None, help="also record this verifier's E_t at every state (to compare)"
     )
+    rollouts.add_argument("--gate", type=Path, default=None, help="a replan gate decides the replans (DAgger)")
+    rollouts.add_argument("--gate-tau", type=float, default=0.2, help="with --gate: its tau")
+    rollouts.add_argument("--gate-miss", type=float, default=0.3, help="with --gate: its calibrated miss rate")
     rollouts.add_argument("--out", type=Path, required=True, help="folder; rerunning resumes it")
     rollouts.set_defaults(run=_data_rollouts)
 

@@ -3,7 +3,9 @@
 The planner drives (in-process, one pass per step); it executes its chunk until a fresh plan from the
 current observation disagrees with the planned a_t by more than an execution threshold drawn per
 episode (so the states cover chunks of every age that the gate will meet), and replans there:
-`sv-self`'s rule. Every state past a chunk's first action is a sample: the observation (both
+`sv-self`'s rule. With `gate`, a trained replan gate decides the replans instead (the fresh plans
+still label every state): the states a gate's own decisions lead to, for its next round of training.
+Every state past a chunk's first action is a sample: the observation (both
 cameras, downsampled to `image_size`, and proprio), the stale chunk's F0 and normalised actions, its
 index, and the label E*_t = ||fresh a_0 - a_t||_1 / (2 * action_dim) in the planner's normalised space.
 
@@ -38,6 +40,9 @@ class RolloutConfig:
     shard_episodes: int = 10
     max_steps: int | None = None
     verifier: Path | None = None  # also record this (paper-style) verifier's E_t at every sample, to compare
+    gate: Path | None = None  # a trained replan gate decides the replans instead (a DAgger round for the gate)
+    gate_tau: float = 0.2
+    gate_miss: float = 0.3
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.shard_episodes < 1 or self.first_seed < 0:
@@ -60,8 +65,11 @@ def downsample(image: np.ndarray, size: int) -> np.ndarray:
     return image.reshape(size, f, size, f, 3).mean((1, 3)).round().astype(np.uint8)
 
 
-def _episode(env, planner, verifier, seed: int, tau_exec: float, size: int, rows: dict[str, list]) -> tuple[bool, int]:
-    """One rollout; appends its samples to `rows`; (success, steps)."""
+def _episode(
+    env, planner, verifier, gate, seed: int, tau_exec: float, size: int, rows: dict[str, list]
+) -> tuple[bool, int]:
+    """One rollout; appends its samples to `rows`; (success, steps). `gate`: (TorchGate, tau, threshold)
+    decides the replans instead of the fresh plan's deviation."""
     from svvla.client.deviation import deviation, normalize_action
     from svvla.protocol import Observation
 
@@ -87,7 +95,13 @@ def _episode(env, planner, verifier, seed: int, tau_exec: float, size: int, rows
             if verifier is not None:
                 ref = verifier.reference_action(obs["images"][verifier.camera], context)
                 rows["verifier_deviation"].append(deviation(ref, chunk[idx], low, high))
-            if d > tau_exec:
+            if gate is not None:
+                model, tau, threshold = gate
+                chunk_norm = rows["chunk"][-1]
+                replan = model.replan_probability(obs, context, chunk_norm, idx, tau) > threshold
+            else:
+                replan = d > tau_exec
+            if replan:
                 chunk = None
         if chunk is None or idx >= len(chunk):
             chunk, context, idx = fresh, fresh_ctx, 0
@@ -115,6 +129,12 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
         verifier = TorchVerifier.load(cfg.verifier)
         if verifier.uses_plan:
             raise ValueError("--verifier: give a verifier that does not need the planned action")
+    gate = None
+    if cfg.gate is not None:
+        from svvla.client.gate import TorchGate
+
+        model = TorchGate.load(cfg.gate)
+        gate = (model, cfg.gate_tau, model.threshold(cfg.gate_tau, cfg.gate_miss))
     env = TabletopEnv(cfg.suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
     rng = np.random.default_rng(cfg.first_seed)
     taus = rng.choice(EXEC_TAUS, size=cfg.episodes)  # drawn up front: a resumed run draws the same
@@ -133,7 +153,8 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
                 rows["verifier_deviation"] = []
             wins = []
             for e in range(s0, min(s0 + cfg.shard_episodes, cfg.episodes)):
-                ok, _steps = _episode(env, planner, verifier, cfg.first_seed + e, float(taus[e]), cfg.image_size, rows)
+                seed, tau = cfg.first_seed + e, float(taus[e])
+                ok, _steps = _episode(env, planner, verifier, gate, seed, tau, cfg.image_size, rows)
                 wins.append(ok)
             arrays = {k: np.asarray(v) for k, v in rows.items()}
             arrays["success"] = np.asarray(wins)
