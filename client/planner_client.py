@@ -14,6 +14,8 @@ import logging
 import os
 import threading
 import time
+import warnings
+import weakref
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -78,6 +80,10 @@ class _ServerGone(PlannerUnavailable):
     """The server asked went away before answering; another one may take the request."""
 
 
+def _warn_unclosed(prefix: str) -> None:
+    warnings.warn(f"PlannerClient {prefix} was never closed (use close() or a with block)", ResourceWarning, 2)
+
+
 class PlannerClient(PlanSource):
     """Blocking and future-based access to one model's planner servers."""
 
@@ -111,9 +117,12 @@ class PlannerClient(PlanSource):
         self._cancelled: set[str] = set()
         self._lost: set[str] = set()
         self._prefix = f"{os.getpid()}-{id(self) & 0xFFFF:x}"
+        # indirect=False: zenoh calls the (short, non-blocking) handler on its own thread instead of a
+        # Python thread of its making, which is not a daemon and would keep an unclosed client's process alive
         self._liveliness = self._session.liveliness().declare_subscriber(
-            keys.alive_pattern(model), self._on_liveliness, history=True
+            keys.alive_pattern(model), zenoh.handlers.Callback(self._on_liveliness, indirect=False), history=True
         )
+        self._finalizer = weakref.finalize(self, _warn_unclosed, self._prefix)
         self._executor = ThreadPoolExecutor(max_workers=max_async, thread_name_prefix="svvla-plan")
         self._closed = False
 
@@ -348,6 +357,7 @@ class PlannerClient(PlanSource):
         if self._closed:
             return
         self._closed = True
+        self._finalizer.detach()
         with self._lock:
             pending = list(self._tokens)
         for rid in pending:

@@ -195,3 +195,21 @@ def test_a_local_planner_does_not_outlive_a_killed_parent(tmp_path: Path) -> Non
         time.sleep(0.2)
     os.kill(server, signal.SIGKILL)
     pytest.fail("the planner server outlived its SIGKILLed parent")
+
+
+def test_a_script_that_never_closes_its_client_still_exits(server_process) -> None:
+    """A library must not hold a process open: the client's threads may not block interpreter exit."""
+    _, endpoint, server_id = server_process
+    script = (
+        "import sys\n"
+        "from svvla.client import PlannerClient\n"
+        f"c = PlannerClient(connect=[{endpoint!r}], server_id={server_id!r})\n"
+        "c.wait_for_server(timeout=60)\n"
+        "print(c.info().model, flush=True)\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-W", "always::ResourceWarning", "-c", script], capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "oft"
+    assert "was never closed" in done.stderr  # said, not hidden
