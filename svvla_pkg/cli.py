@@ -166,7 +166,9 @@ def _add_run_args(parser: argparse.ArgumentParser, steps: int, lr: float) -> Non
     parser.add_argument("--save-every", type=int, default=250)
     parser.add_argument("--log-every", type=int, default=25)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    parser.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    precision = parser.add_mutually_exclusive_group()
+    precision.add_argument("--fp32", action="store_true", help="no bf16 autocast (default where bf16 is not native)")
+    precision.add_argument("--bf16", action="store_true", help="bf16 autocast (default with AMX or AVX512-BF16)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -489,6 +489,18 @@ def test_train_planner_command_line_passes_every_recipe_flag(data: Path, tmp_pat
     assert record["invocations"][0]["command"] == record["command"]
 
 
+@pytest.mark.parametrize("flag", ["--fp32", "--bf16", None])
+def test_training_precision_is_the_cpus_native_one_unless_forced(flag: str | None) -> None:
+    from svvla.cli import build_parser
+    from svvla.train.loop import native_bf16, precision
+
+    argv = ["train", "gate", "--data", "d", "--calibration", "c", "--out", "o"] + ([flag] if flag else [])
+    args = build_parser().parse_args(argv)
+    assert precision(args) == {"--fp32": False, "--bf16": True, None: native_bf16()}[flag]
+    with pytest.raises(SystemExit):  # not both
+        build_parser().parse_args([*argv[:8], "--fp32", "--bf16"])
+
+
 def test_a_grown_planner_starts_as_its_source_and_then_learns(data: Path, tmp_path: Path) -> None:
     from svvla.cli import main
 

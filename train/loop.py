@@ -40,6 +40,29 @@ class LoopConfig(BaseModel):
     bf16: bool = True
 
 
+def native_bf16() -> bool:
+    """Whether this CPU computes bf16 natively (AMX or AVX-512 BF16): there bf16 autocast speeds training
+    up; elsewhere (AVX2 only) oneDNN emulates it, measured ~13x slower than fp32. Linux reads the CPU
+    flags; other systems ask oneDNN."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), None)
+    except OSError:
+        flags = None
+    if flags is not None:
+        return "amx_bf16" in flags or "avx512_bf16" in flags
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def precision(args: Any) -> bool:
+    """bf16 autocast or not: `--bf16` / `--fp32` when given, else what this CPU does natively."""
+    if getattr(args, "bf16", False):
+        return True
+    if getattr(args, "fp32", False):
+        return False
+    return native_bf16()
+
+
 def run_args(args: Any) -> dict[str, Any]:
     """The fields of a trainer config that come from the common command-line flags."""
     return {
@@ -49,7 +72,7 @@ def run_args(args: Any) -> dict[str, Any]:
         "batch_size": args.batch_size,
         "lr": args.lr,
         "seed": args.seed,
-        "bf16": not args.fp32,
+        "bf16": precision(args),
         "val_fraction": args.val_fraction,
         "eval_every": args.eval_every,
         "save_every": args.save_every,
@@ -177,6 +200,8 @@ def run_loop(
             state_path,
         )
 
+    native = "native on this CPU" if native_bf16() else "not native on this CPU: slow, --fp32 avoids it"
+    log(f"precision: {f'bf16 autocast ({native})' if cfg.bf16 else 'fp32'}")
     model.train()
     start, start_step, ema = time.perf_counter(), step, None
     while step < cfg.steps:
