@@ -49,7 +49,7 @@ class EdgeConfig:
     chunk: int = 64  # at most this many actions of each plan are used
     execute_horizon: int | None = None  # actions executed per chunk at most (default: chunk); sv replans after them
     verify_every: int = 1  # sv: check every N-th action of a chunk (the paper's official code: 8)
-    min_replan_gap: int = 0  # sv: a chunk younger than this many actions executes a'_t instead of replanning
+    min_replan_gap: int = 0  # sv: a chunk younger than this many actions executes a'_t instead of replanning; a gate does not check it
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
     gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
     relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
@@ -145,8 +145,8 @@ class EdgeRuntime:
         self._high = np.asarray(self.info.action_high, np.float64)
         self._gate_p: float | None = None  # a replan gate's calibrated threshold on P(E*_t > tau)
         if getattr(verifier, "is_gate", False):
-            if config.policy != "sv" or config.min_replan_gap or config.verifier_gripper or config.gripper_check:
-                raise ValueError("a replan gate decides replans only: policy 'sv' without gap, -vgrip or -gripcheck")
+            if config.policy != "sv" or config.verifier_gripper or config.gripper_check:
+                raise ValueError("a replan gate decides replans only: policy 'sv' without -vgrip or -gripcheck")
             if config.relative_check:
                 raise ValueError("a replan gate has no reference action for relative_check")
             self._gate_p = verifier.threshold(config.tau, config.gate_miss)  # type: ignore[union-attr]
@@ -244,6 +244,8 @@ class EdgeRuntime:
         if self._gate_p is not None:
             if chunk is None:
                 raise ValueError("a replan gate needs the chunk being checked")
+            if age < self.config.min_replan_gap:  # a replan from nearly the same observation: the same plan
+                return planned
             return self._gate(obs, chunk, context, idx, t, stats)
         ref = self.reference(obs, context, t, stats, planned)
         cfg = self.config

@@ -86,10 +86,20 @@ def test_the_runtime_replans_where_the_gate_passes_its_threshold_and_never_past_
     assert stats.deviations[:4] == [0.1] * 4 and stats.deviations[4] == 0.9
 
 
+def test_a_gated_chunk_younger_than_the_replan_gap_is_not_checked() -> None:
+    env = StepEnv(length=30)
+    planner = ScriptedPlanner()
+    gate = ScriptedGate(high_at={2, 5, 6})
+    stats = EdgeRuntime(env, planner, gate, EdgeConfig(policy="sv", tau=0.2, min_replan_gap=3)).run_episode(seed=0)
+    # step 2 (index 2) is too young to gate; step 5 (index 5) replans; step 6 is index 1 of the new chunk: not gated
+    assert planner.seen_steps == [0, 5] and stats.replans == 1
+    assert [s for s, _, _ in gate.seen][:3] == [3, 4, 5] and 6 not in [s for s, _, _ in gate.seen]
+    assert all(i >= 3 for _, i, _ in gate.seen)
+
+
 @pytest.mark.parametrize(
     "config",
     [
-        EdgeConfig(policy="sv", tau=0.2, min_replan_gap=4),
         EdgeConfig(policy="sv", tau=0.2, relative_check=True),
         EdgeConfig(policy="verifier-action"),
         EdgeConfig(policy="sv", tau=0.25),  # no head calibrated for it
