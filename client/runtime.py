@@ -49,7 +49,8 @@ class EdgeConfig:
     chunk: int = 64  # at most this many actions of each plan are used
     execute_horizon: int | None = None  # actions executed per chunk at most (default: chunk); sv replans after them
     verify_every: int = 1  # sv: check every N-th action of a chunk (the paper's official code: 8)
-    min_replan_gap: int = 0  # sv: a chunk younger than this many actions executes a'_t instead of replanning; a gate does not check it
+    # sv: a chunk younger than this many actions executes a'_t instead of replanning (a replan gate leaves it unchecked)
+    min_replan_gap: int = 0
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
     gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
     relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
