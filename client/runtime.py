@@ -51,6 +51,9 @@ class EdgeConfig:
     verify_every: int = 1  # sv: check every N-th action of a chunk (the paper's official code: 8)
     # sv: a chunk younger than this many actions executes a'_t instead of replanning (a replan gate leaves it unchecked)
     min_replan_gap: int = 0
+    # sv: after a replan of a chunk no older than the current gap, double the gap (1, 2, 4, ... up to this
+    # many actions; 0: off) and make no check of a chunk younger than it; a chunk that outlives it resets it
+    replan_backoff: int = 0
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
     gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
     relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
@@ -72,6 +75,8 @@ class EdgeConfig:
             raise ValueError("verify_every must lie in [1, chunk]")
         if not 0 <= self.min_replan_gap <= self.chunk:
             raise ValueError("min_replan_gap must lie in [0, chunk]")
+        if not 0 <= self.replan_backoff <= self.chunk:
+            raise ValueError("replan_backoff must lie in [0, chunk]")
         if self.relative_check and self.policy != "sv":
             raise ValueError("relative_check is a way of checking: it needs policy 'sv'")
         if not 0.0 <= self.gate_miss < 1.0:
@@ -152,6 +157,7 @@ class EdgeRuntime:
                 raise ValueError("a replan gate has no reference action for relative_check")
             self._gate_p = verifier.threshold(config.tau, config.gate_miss)  # type: ignore[union-attr]
         self._chunk_norm: tuple[np.ndarray, np.ndarray] | None = None  # (chunk, normalised), for the gate
+        self._gap = 1  # replan_backoff: the youngest chunk age that is checked
         self.sinks = sinks
         self.events: list[dict[str, Any]] = []
         self._t0 = time.perf_counter()  # events carry seconds since the episode began
@@ -242,6 +248,16 @@ class EdgeRuntime:
         """Algorithm 1's check of the planned action at step t (chunk index `idx`, `age` actions of the
         chunk executed): the action to execute (planned, or a'_t for a chunk too young to replan), or
         None to replan. A replan gate needs the `chunk` itself (it reads the next actions too)."""
+        if self.config.replan_backoff and age < self._gap:  # replans here have kept coming back: wait
+            return planned
+        out = self._check(obs, planned, context, idx, age, t, stats, chunk)
+        if out is None and self.config.replan_backoff:
+            self._gap = min(2 * self._gap, self.config.replan_backoff) if age <= self._gap else 1
+        return out
+
+    def _check(self, obs: Mapping[str, Any], planned: np.ndarray, context: np.ndarray, idx: int, age: int, t: int,
+               stats: EpisodeStats, chunk: np.ndarray | None) -> np.ndarray | None:  # fmt: skip
+        """`verify` without the backoff: the gate's or the verifier's verdict."""
         if self._gate_p is not None:
             if chunk is None:
                 raise ValueError("a replan gate needs the chunk being checked")
@@ -342,6 +358,7 @@ class EdgeRuntime:
         self._t0 = time.perf_counter()
         self._reference = None
         self._bias = None
+        self._gap = 1  # replan_backoff: the youngest chunk age that is checked
         obs, info = self.env.reset(seed=seed)
         stats = EpisodeStats(
             seed=seed,

@@ -23,6 +23,7 @@ class Method:
     relative_check: bool = False  # E_t: the change of a'_t - a_t since the chunk's first action
     prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
     gate_miss: float = 0.1  # verifier "gate": the miss rate of its calibrated replan threshold
+    replan_backoff: int = 0  # sv: double the replan gap after each quick replan, up to this many actions
     verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
     missing: str | None = None  # why the method cannot run yet
 
@@ -37,6 +38,7 @@ class Method:
             gripper_check=self.gripper_check,
             relative_check=self.relative_check,
             gate_miss=self.gate_miss,
+            replan_backoff=self.replan_backoff,
             plan_timeout=plan_timeout,
         )
 
@@ -73,11 +75,12 @@ METHODS: dict[str, Method] = {
 # replan after K actions even without a deviation: a clock with early cancel); sv-plan-..., sv-no-image-...,
 # sv-no-context-..., sv-self-... the same with that verifier variant; sv-gripcheck-... E_t on the gripper command alone;
 # sv-rel-... E_t relative to the verifier's disagreement with the chunk's first action; sv-gate-tau0.2-miss0.2 the
-# replan gate at that tau with its threshold calibrated for that miss rate (-miss: the gate only).
+# replan gate at that tau with its threshold calibrated for that miss rate (-miss: the gate only); -backoff8 doubles
+# the replan gap after each quick replan, up to 8 actions (replans that keep coming back cost no more than base-k8).
 _SV_GRID = re.compile(
     r"sv(?P<variant>-plan|-no-image|-no-context|-self|-gate)?(?P<grip>-gripcheck)?(?P<rel>-rel)?"
     r"(?:-tau(?P<tau>0?\.\d+))?(?:-miss(?P<miss>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?"
-    r"(?:-gap(?P<gap>\d+))?(?:-k(?P<k>[1-9]\d*))?"
+    r"(?:-gap(?P<gap>\d+))?(?:-backoff(?P<backoff>[1-9]\d*))?(?:-k(?P<k>[1-9]\d*))?"
 )
 
 
@@ -115,8 +118,8 @@ def method_named(name: str) -> Method:
         known = ", ".join(METHODS)
         raise ValueError(
             f"unknown method {name!r}; known: {known}, base-k<N>, or "
-            "sv[-plan|-no-image|-no-context|-self|-gate][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>-gap<G>-k<K> "
-            "(any of the parts), "
+            "sv[-plan|-no-image|-no-context|-self|-gate][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>-gap<G>"
+            "-backoff<B>-k<K> (any of the parts), "
             "any of them with -vgrip and then +prefetch"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
@@ -128,7 +131,7 @@ def method_named(name: str) -> Method:
         raise ValueError(f"method {name!r}: -miss sets the replan gate's miss rate (sv-gate-...)")
     if not 0.0 < tau < 1.0:
         raise ValueError(f"method {name!r}: tau must lie in (0, 1)")
-    if gap > 64 or every > 64 or (k or 0) > 64:
+    if gap > 64 or every > 64 or (k or 0) > 64 or int(grid["backoff"] or 0) > 64:
         raise ValueError(f"method {name!r}: verify-every, gap and k must not exceed the chunk (64)")
     base = METHODS["sv" + (grid["variant"] or "")]
     return replace(
@@ -141,6 +144,7 @@ def method_named(name: str) -> Method:
         gripper_check=bool(grid["grip"]),
         relative_check=bool(grid["rel"]),
         gate_miss=miss,
+        replan_backoff=int(grid["backoff"]) if grid["backoff"] else 0,
     )
 
 

@@ -203,20 +203,33 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
 
 def _rows(method: str, successes: int, calls: float, n: int = 10) -> list[dict[str, Any]]:
     return [
-        {"scene": "static", "suite": "object", "method": method, "seed": 20_000 + i, "success": i < successes,
-         "steps": 60, "planner_calls": calls, "verifier_calls": 0.0 if method.startswith("base") else 59.0}
+        {
+            "scene": "static",
+            "suite": "object",
+            "method": method,
+            "seed": 20_000 + i,
+            "success": i < successes,
+            "steps": 60,
+            "planner_calls": calls,
+            "verifier_calls": 0.0 if method.startswith("base") else 59.0,
+        }
         for i in range(n)
-    ]  # fmt: skip
+    ]
 
 
 def test_the_frontier_figure_and_margin_come_from_a_small_results_file(tmp_path: Path) -> None:
     from svvla.evaluation.plots import _averages, frontier, frontier_margin, open_loop_frontier
 
     rows = (
-        _rows("base-k1", 9, 60.0) + _rows("base-k8", 9, 8.0) + _rows("base-k16", 6, 4.0) + _rows("base-k64", 3, 1.5)
+        _rows("base-k1", 9, 60.0)
+        + _rows("base-k8", 9, 8.0)
+        + _rows("base-k16", 6, 4.0)
+        + _rows("base-k64", 3, 1.5)
         + _rows("base-k3", 7, 20.0)  # beaten by base-k8 in both: not on the frontier
-        + _rows("sv-self", 9, 3.0) + _rows("sv-self-tau0.3", 5, 2.0) + _rows("sv-gate", 8, 4.0)
-    )  # fmt: skip
+        + _rows("sv-self", 9, 3.0)
+        + _rows("sv-self-tau0.3", 5, 2.0)
+        + _rows("sv-gate", 8, 4.0)
+    )
     avg = _averages(rows, (1.373, 0.081))
     line = open_loop_frontier(avg)
     assert line == [(1.5, 0.3), (4.0, 0.6), (8.0, 0.9)]  # base-k1 adds calls without success
@@ -227,3 +240,30 @@ def test_the_frontier_figure_and_margin_come_from_a_small_results_file(tmp_path:
     path = frontier(rows, tmp_path / "f.png", "test")
     assert path is not None and path.stat().st_size > 10_000
     assert frontier([r for r in rows if not r["method"].startswith("base")], tmp_path / "g.png", "t") is None
+
+
+def test_backoff_doubles_the_gap_after_quick_replans_and_resets_when_a_chunk_outlives_it() -> None:
+    # the gate wants a replan at every check up to step 20, then never again until step 40
+    env = StepEnv(length=45)
+    planner = ScriptedPlanner()
+    gate = ScriptedGate(high_at=set(range(21)) | {40})
+    config = EdgeConfig(policy="sv", tau=0.2, replan_backoff=8)
+    stats = EdgeRuntime(env, planner, gate, config).run_episode(seed=0)
+    # replans at ages 1, 2, 4, 8, 8 (steps 1, 3, 7, 15, 23 is past 20: 15 + 8 = 23 is not flagged), then the
+    # chunk of step 15 lives on; at step 40 (age 25 > gap 8) a replan is made and resets the gap
+    assert planner.seen_steps == [0, 1, 3, 7, 15, 40]
+    assert stats.replans == 5
+    checked = [s for s, _, _ in gate.seen]
+    assert 2 not in checked and 4 not in checked and 8 not in checked  # too young for the gap at the time
+    assert (
+        EdgeRuntime(
+            StepEnv(length=45),
+            ScriptedPlanner(),
+            ScriptedGate(high_at=set(range(21))),
+            EdgeConfig(policy="sv", tau=0.2),
+        )
+        .run_episode(seed=0)
+        .replans
+        == 20
+    )  # without it: every step
+    assert method_named("sv-gate-miss0.2-backoff8").edge_config(5.0).replan_backoff == 8
