@@ -97,6 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="step at --hz of wall time while the planner computes")
     p.add_argument("--hz", type=float, default=20.0, help="control rate of --realtime")
     p.add_argument("--prefetch", action="store_true", help="--realtime: ask for the next chunk before this one ends")
+    p.add_argument(
+        "--keep-moving",
+        action="store_true",
+        help="--realtime sv: after a deviation, go on with the chunk until the new one arrives (instead of holding)",
+    )
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--plan-timeout", type=float, default=5.0, help="seconds to wait for one chunk")
     p.add_argument("--server-id", default=None, help="use this planner server only")
@@ -285,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--realtime runs policies sv and open-loop")
         if args.prefetch and not args.realtime:
             raise ValueError("--prefetch needs --realtime")
+        if args.keep_moving and not (args.realtime and args.policy == "sv"):
+            raise ValueError("--keep-moving needs --realtime and policy sv")
         if args.planner is not None and (args.connect or args.config):
             raise ValueError("--planner starts a local planner; it does not go with --connect/--config")
         if args.planner is not None and not (args.planner / "config.json").is_file():
@@ -354,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
                 edge_config,
                 info,
                 tuple(sinks),
-                realtime=RealtimeConfig(hz=args.hz, prefetch=args.prefetch),
+                realtime=RealtimeConfig(hz=args.hz, prefetch=args.prefetch, keep_moving=args.keep_moving),
             )
         else:
             runtime = EdgeRuntime(env, client, verifier if uses_verifier else None, edge_config, info, tuple(sinks))

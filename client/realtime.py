@@ -10,7 +10,9 @@ not shorter than the horizon itself, whose reply would start past the horizon, u
 for the observation it was asked with; when it arrives, the actions for the steps the robot has
 executed since then are skipped (it starts at index = moves since the request), and it replaces the
 rest of the current chunk. Cancel-on-deviation stays: when E_t > tau the chunk is dropped, an
-in-flight request (asked from an older observation) is cancelled, and a fresh one goes out.
+in-flight request (asked from an older observation) is cancelled, and a fresh one goes out. With
+`keep_moving` the chunk is not dropped but executed on, unchecked, until the new one arrives and takes
+over at the index the robot has reached; past the chunk's end the robot holds as always.
 """
 
 from __future__ import annotations
@@ -34,6 +36,9 @@ class RealtimeConfig:
     hz: float = 20.0
     prefetch: bool = False
     lead_steps: int | None = None  # prefetch this many steps before the chunk's end (None: measured latency + 1)
+    # sv: on a deviation, ask for a new chunk but keep executing the current one (unchecked) until it arrives,
+    # then start the new one where the robot is (index = moves since the request); hold only past its end
+    keep_moving: bool = False
 
     def __post_init__(self) -> None:
         if self.hz <= 0:
@@ -128,17 +133,23 @@ class RealtimeRuntime(EdgeRuntime):
                 if chunk is not None and idx >= limit:
                     chunk, reason = None, "exhausted"
                 override: np.ndarray | None = None
-                if chunk is not None and cfg.policy == "sv" and idx > first and idx % cfg.verify_every == 0:
+                checking = not (rt.keep_moving and pending is not None and pending.reason == "deviation")
+                due = idx > first and idx % cfg.verify_every == 0
+                if chunk is not None and cfg.policy == "sv" and checking and due:
                     assert context is not None
                     override = self.verify(obs, chunk[idx], context, idx, idx - first, t, stats, chunk=chunk)
                     if override is None:
-                        chunk, reason = None, "deviation"
+                        reason = "deviation"
+                        if rt.keep_moving:  # go on with this chunk while the new one is computed
+                            override = chunk[idx]
+                        else:
+                            chunk = None
                         if pending is not None:  # asked from an older observation than this one
                             self.planner.cancel(pending.future)
                             pending = None
                 # 3. ask: nothing to execute, or (prefetch) the chunk ends within the lead
                 if pending is None:
-                    if chunk is None:
+                    if chunk is None or reason == "deviation":
                         ask = reason or ("start" if stats.planner_calls == 0 and stats.faults == 0 else "retry")
                     elif rt.prefetch and limit - idx <= self._lead(latency) < limit:
                         ask = "prefetch"  # (a reply slower than the whole horizon would start past it: unusable)

@@ -22,6 +22,7 @@ class Method:
     gripper_check: bool = False  # E_t compares the gripper command alone
     relative_check: bool = False  # E_t: the change of a'_t - a_t since the chunk's first action
     prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
+    keep_moving: bool = False  # real-time sv only: on a deviation, go on with the chunk until the new one arrives
     gate_miss: float = 0.1  # verifier "gate": the miss rate of its calibrated replan threshold
     replan_backoff: int = 0  # sv: double the replan gap after each quick replan, up to this many actions
     verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
@@ -90,14 +91,21 @@ _BASE_K = re.compile(r"base-k(?P<k>[1-9]\d*)")
 
 VGRIP = "-vgrip"
 PREFETCH = "+prefetch"
+MOVING = "+moving"
 
 
 def method_named(name: str) -> Method:
     """The method a name stands for: a listed one, base-k<N>, or a point of sv's tau x verify-every x
     gap grid; any of them with `-vgrip` (the gripper command of every executed action from the (full)
-    verifier) and then `+prefetch` (real time: ask for the next chunk before this one runs out)."""
+    verifier) and then `+prefetch` (real time: ask for the next chunk before this one runs out), and then
+    `+moving` (real time, sv: go on with the chunk while the replan after a deviation is computed)."""
     if name in METHODS:
         return METHODS[name]
+    if name.endswith(MOVING) and len(name) > len(MOVING):
+        base = method_named(name[: -len(MOVING)])
+        if base.policy != "sv" or base.keep_moving:
+            raise ValueError(f"method {name!r}: +moving goes on with a chunk after a deviation: sv methods only")
+        return replace(base, name=name, keep_moving=True)
     if name.endswith(PREFETCH) and len(name) > len(PREFETCH):
         base = method_named(name[: -len(PREFETCH)])
         if base.prefetch or base.policy == "verifier-action":
@@ -120,7 +128,7 @@ def method_named(name: str) -> Method:
             f"unknown method {name!r}; known: {known}, base-k<N>, or "
             "sv[-plan|-no-image|-no-context|-self|-gate][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>-gap<G>"
             "-backoff<B>-k<K> (any of the parts), "
-            "any of them with -vgrip and then +prefetch"
+            "any of them with -vgrip and then +prefetch or +moving"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
     every = int(grid["every"]) if grid["every"] else 1
@@ -155,8 +163,8 @@ def resolve(names: list[str], realtime: bool = False) -> list[Method]:
         m = method_named(name)
         if m.missing:
             raise ValueError(f"method {name!r} cannot run: {m.missing}")
-        if m.prefetch and not realtime:
-            raise ValueError(f"method {name!r} runs only with --realtime (prefetching hides real latency)")
+        if (m.prefetch or m.keep_moving) and not realtime:
+            raise ValueError(f"method {name!r} runs only with --realtime (it hides real latency)")
         if realtime and m.verifier == "self":
             raise ValueError(f"method {name!r} checks with a planner pass per step: no real-time variant")
         if realtime and m.policy == "verifier-action":

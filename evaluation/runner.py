@@ -126,7 +126,7 @@ class _Bench:
         edge = method.edge_config(cfg.plan_timeout)
         env = self.envs[suite]
         if cfg.realtime:
-            realtime = RealtimeConfig(prefetch=method.prefetch)
+            realtime = RealtimeConfig(prefetch=method.prefetch, keep_moving=method.keep_moving)
             runtime: EdgeRuntime = RealtimeRuntime(env, self.client, verifier, edge, self.info, realtime=realtime)
         else:
             runtime = EdgeRuntime(env, self.client, verifier, edge, self.info)

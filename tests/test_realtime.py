@@ -121,3 +121,25 @@ def test_realtime_config_is_validated() -> None:
     with pytest.raises(ValueError, match="real-time"):
         RealtimeRuntime(StepEnv(5), SlowPlanner(), ScriptedVerifier(set()), EdgeConfig(policy="verifier-action"))
     np.testing.assert_equal(RealtimeConfig().hz, 20.0)
+
+
+def test_keep_moving_goes_on_with_the_chunk_after_a_deviation_and_aligns_the_new_one() -> None:
+    env, planner = StepEnv(length=60), SlowPlanner()
+    cfg = EdgeConfig(policy="sv", tau=0.3)
+    probe = RealtimeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ))
+    probe.run_episode(0)
+    start = first_steps(env)[1][0]  # where the first chunk begins to execute
+    deviated = start + 5
+    env, planner = StepEnv(length=60), SlowPlanner()
+    verifier = ScriptedVerifier(deviate_at={deviated, deviated + 1, deviated + 2})
+    rt = RealtimeRuntime(env, planner, verifier, cfg, realtime=RealtimeConfig(hz=HZ, keep_moving=True))
+    stats = rt.run_episode(0)
+    executed = tags(env)
+    assert planner.seen_steps[:2] == [0, deviated]  # the replan was asked at the deviation
+    assert stats.replans == 1  # the steps after it are not checked while the new chunk is computed
+    assert deviated + 1 not in verifier.steps and deviated + 2 not in verifier.steps
+    step, index = first_steps(env)[2]
+    # it went on with chunk 1 without a single still step, and chunk 2 starts where the robot is
+    assert all(c == 1 for c, _ in executed[deviated:step]) and step > deviated + 3
+    assert index == moves_between(env, deviated, step)
+    assert [i for c, i in executed[start:step]] == list(range(step - start))  # chunk 1 in order, none skipped
