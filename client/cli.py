@@ -7,6 +7,7 @@ loopback in its own process (the embedded default) and says so.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import logging
@@ -61,6 +62,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="sv: never replan a chunk younger than G actions; a rejected action executes the verifier's a'_t "
         "(default 0: every rejection replans, as in the paper)",
+    )
+    p.add_argument(
+        "--replan-backoff",
+        type=int,
+        default=None,
+        help="sv: after a quick replan double the replan gap, up to B actions (default: 16 with a replan gate, "
+        "0 with a verifier, as in the paper)",
     )
     p.add_argument(
         "--gripper-check",
@@ -284,6 +292,7 @@ def main(argv: list[str] | None = None) -> int:
             gripper_check=args.gripper_check,
             relative_check=args.relative_check,
             gate_miss=args.miss_rate,
+            replan_backoff=args.replan_backoff or 0,
             plan_timeout=args.plan_timeout,
         )
         if args.realtime and args.policy == "verifier-action":
@@ -340,6 +349,10 @@ def main(argv: list[str] | None = None) -> int:
             f"trained checkpoint {info.checkpoint}" if info.trained else "UNTRAINED (freshly initialised)"
         )
         verifier, verifier_what = _load_verifier(args.verifier, info.context_dim)
+        if args.replan_backoff is None and getattr(verifier, "is_gate", False):
+            from svvla.client.gate import GATE_BACKOFF
+
+            edge_config = dataclasses.replace(edge_config, replan_backoff=GATE_BACKOFF)
         env = TabletopEnv(
             args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic
         )

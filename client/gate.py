@@ -33,6 +33,8 @@ TAUS: tuple[float, ...] = (0.1, 0.15, 0.2, 0.25, 0.3)
 LOOKAHEAD = 4
 """The stale chunk's actions a_t .. a_{t+3} the gate sees (the last one repeated at the chunk's end)."""
 MAX_INDEX = 64
+GATE_BACKOFF = 16
+"""The replan backoff a gate runs with by default (`EdgeConfig.replan_backoff`): chosen on the selection seeds."""
 
 
 class GateConfig(BaseModel):

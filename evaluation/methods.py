@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, replace
 
+from svvla.client.gate import GATE_BACKOFF
 from svvla.client.runtime import EdgeConfig
 
 
@@ -61,8 +62,9 @@ METHODS: dict[str, Method] = {
         Method("sv-plan", "sv", tau=0.2, verifier="plan"),  # extension: the verifier sees the planned a_t
         # bound: a fresh plan per check as the reference, i.e. a verifier that knows what a replan would do
         Method("sv-self", "sv", tau=0.2, verifier="self"),
-        # the replan gate: P(a fresh plan differs by > tau) against its threshold calibrated for a 10% miss rate
-        Method("sv-gate", "sv", tau=0.2, verifier="gate"),
+        # the replan gate: P(a fresh plan differs by > tau) against its threshold calibrated for a 10% miss rate,
+        # with the replan gap doubling after quick replans up to 16 actions (svvla-edge's default with a gate)
+        Method("sv-gate", "sv", tau=0.2, verifier="gate", replan_backoff=GATE_BACKOFF),
         Method("base-k8+prefetch", "open-loop", horizon=8, prefetch=True),
         Method("base-k64+prefetch", "open-loop", horizon=64, prefetch=True),
         Method("sv+prefetch", "sv", tau=0.2, verifier="full", prefetch=True),
@@ -152,7 +154,7 @@ def method_named(name: str) -> Method:
         gripper_check=bool(grid["grip"]),
         relative_check=bool(grid["rel"]),
         gate_miss=miss,
-        replan_backoff=int(grid["backoff"]) if grid["backoff"] else 0,
+        replan_backoff=int(grid["backoff"]) if grid["backoff"] else base.replan_backoff,
     )
 
 
