@@ -136,8 +136,17 @@ def _checkpoints(args: argparse.Namespace) -> int:
             print(f"{args.root}: replan gate added; {', '.join(manifest['models'])} listed")
         elif args.action == "results":
             evaluations = {k: Path(v) for k, v in (item.split("=", 1) for item in args.eval)}
-            manifest = record_results(args.root, evaluations)
-            print(f"{args.root}: results {sorted(manifest['results'])}")
+            if evaluations or not args.markdown:
+                manifest = record_results(args.root, evaluations)
+                print(f"{args.root}: results {sorted(manifest['results'])}")
+            if args.markdown:
+                import json
+
+                from svvla.evaluation.report import write_docs
+
+                manifest = json.loads((args.root / "manifest.json").read_text())
+                for path in write_docs(args.root.resolve().parent, manifest):
+                    print(f"wrote {path}")
         else:
             manifest = verify(args.root)
             print(f"{args.root}: every file matches its manifest; {', '.join(manifest['models'])} load")
@@ -326,6 +335,10 @@ def build_parser() -> argparse.ArgumentParser:
             )
         if action == "add-gate":
             sub.add_argument("--gate", type=Path, required=True, help="exported gate folder (svvla train gate)")
+        if action == "results":
+            sub.add_argument(
+                "--markdown", action="store_true", help="write docs/results.md and the README's headline from it"
+            )
         if action in ("pack", "results"):
             sub.add_argument(
                 "--eval", action="append", default=[], metavar="NAME=DIR", help="an svvla eval folder (results.jsonl)"

@@ -54,6 +54,9 @@ def evaluation_record(folder: Path) -> dict[str, Any]:
                 "interval95": [round(x, 4) for x in st["interval"]],
                 "planner_calls": round(st["planner_calls"], 2),
                 "verifier_calls": round(st["verifier_calls"], 2),
+                "steps": round(st["steps"], 2),
+                "hold_steps": round(st["hold_steps"], 2),
+                "verifier_ms": round(st["verifier_ms"], 2),
             }
     commands = folder / "commands.txt"
     return {"commands": commands.read_text().splitlines() if commands.exists() else [], "results": out}

@@ -1,0 +1,123 @@
+"""`docs/results.md` and the README's headline table, written from the manifest's recorded evaluations.
+
+Nothing here is typed in: every figure comes from `checkpoints/manifest.json`'s `results` (what
+`svvla checkpoints results --eval NAME=DIR` recorded from an `svvla eval` folder), and a test checks
+that the committed files equal what `write_docs` renders.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+from svvla.evaluation.tables import PAPER_COST, wilson
+
+HEADLINE_RECORD = "heldout"  # the manifest record the README's headline table comes from
+HEADLINE_METHODS = ("base-k8", "base-k64", "sv", "sv-gate", "sv-self")
+NOTES = {
+    "base-k8": "open loop, replan every 8 actions (the paper's BASE)",
+    "base-k64": "open loop, the whole chunk",
+    "sv": "the paper's verifier, tau 0.2",
+    "sv-gate": "**the replan gate (the default)**",
+    "sv-self": "bound: a fresh plan as reference",
+}
+BEGIN, END = "<!-- results:begin (svvla checkpoints results --markdown) -->", "<!-- results:end -->"
+
+
+def pooled(per_suite: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """One method's per-suite summaries pooled over suites (episode-weighted means, Wilson interval)."""
+    n = sum(s["episodes"] for s in per_suite.values())
+    wins = round(sum(s["success"] * s["episodes"] for s in per_suite.values()))
+
+    def mean(key: str) -> float | None:
+        if not all(key in s for s in per_suite.values()):
+            return None  # recorded before this figure was kept
+        return sum(s[key] * s["episodes"] for s in per_suite.values()) / n
+
+    return {
+        "episodes": n,
+        "success": wins / n,
+        "interval95": wilson(wins, n),
+        **{k: mean(k) for k in ("planner_calls", "verifier_calls", "steps", "hold_steps", "verifier_ms")},
+    }
+
+
+def _f(x: float | None, spec: str) -> str:
+    return "—" if x is None else format(x, spec)
+
+
+def scene_table(methods: dict[str, dict[str, dict[str, Any]]], notes: dict[str, str] | None = None) -> list[str]:
+    """Markdown rows for one scene of one record: success per suite and pooled, and the costs."""
+    suites = sorted({s for per in methods.values() for s in per})
+    base = pooled(methods["base-k8"]) if "base-k8" in methods else None
+    head = "| method | " + " | ".join(suites) + " | success [95%] | planner calls | base-k8 calls / calls "
+    head += "| verifier calls | steps | of which still | projected s (paper costs) | projected s (edge verifier) |"
+    lines = [head, "|---|" + "---|" * (len(suites) + 9)]
+    for method, per in methods.items():
+        p = pooled(per)
+        lo, hi = p["interval95"]
+        calls, checks = p["planner_calls"], p["verifier_calls"]
+        ratio = base["planner_calls"] / calls if base and calls else None
+        paper = calls * PAPER_COST[0] + checks * PAPER_COST[1]
+        edge = calls * PAPER_COST[0] + p["verifier_ms"] / 1000 if p["verifier_ms"] is not None else None
+        name = f"{method} ({notes[method]})" if notes and method in notes else method
+        cells = [f"{per[s]['success']:.0%}" if s in per else "—" for s in suites]
+        lines.append(
+            f"| {name} | " + " | ".join(cells) + f" | {p['success']:.1%} [{lo:.1%}, {hi:.1%}] | {calls:.1f} | "
+            f"{_f(ratio, '.2f')}× | {checks:.1f} | {_f(p['steps'], '.1f')} | {_f(p['hold_steps'], '.1f')} | "
+            f"{paper:.1f} | {_f(edge, '.1f')} |"
+        )
+    return lines
+
+
+def results_markdown(manifest: dict[str, Any]) -> str:
+    """docs/results.md: every recorded evaluation of the shipped models, scene by scene."""
+    out = [
+        "# Results of the shipped models",
+        "",
+        "Written by `svvla checkpoints results --markdown` from `checkpoints/manifest.json`; do not edit by hand.",
+        f"Costs: planner calls per episode; projected time per episode at the paper's {PAPER_COST[0]} s per planner",
+        f"call and {PAPER_COST[1]} s per check for the checks the method made; and at {PAPER_COST[0]} s per planner",
+        "call with this edge's measured verifier (or gate) time. Steps count every control step of an episode,",
+        "the still ones (no valid action: waiting for a plan in real time) among them.",
+    ]
+    for name, record in manifest.get("results", {}).items():
+        out += ["", f"## Evaluation `{name}`", ""]
+        if "results" not in record:  # an svvla-edge --report summary
+            out += ["```json", json.dumps(record.get("summary", {}), indent=1), "```"]
+            continue
+        for scene, methods in record["results"].items():
+            out += [f"### {scene.capitalize()} scenes", "", *scene_table(methods), ""]
+        if record.get("commands"):
+            out += ["Commands:", "", "```", *record["commands"], "```"]
+    return "\n".join(out).rstrip() + "\n"
+
+
+def headline_markdown(manifest: dict[str, Any]) -> str:
+    """The README's headline: the held-out record's main methods, one table per scene."""
+    record = manifest.get("results", {}).get(HEADLINE_RECORD)
+    if record is None:
+        return f"(no `{HEADLINE_RECORD}` evaluation recorded in the manifest yet)\n"
+    out = []
+    for scene, methods in record["results"].items():
+        picked = {m: methods[m] for m in HEADLINE_METHODS if m in methods}
+        episodes = sum(s["episodes"] for s in next(iter(picked.values())).values()) if picked else 0
+        out += [f"**{scene.capitalize()} scenes**, held-out seeds ({episodes} episodes a row):", ""]
+        out += [*scene_table(picked, NOTES), ""]
+    return "\n".join(out)
+
+
+def write_docs(repo: Path, manifest: dict[str, Any]) -> list[Path]:
+    """Write docs/results.md and the README block between the results markers; the paths written."""
+    results = repo / "docs" / "results.md"
+    results.write_text(results_markdown(manifest))
+    readme = repo / "README.md"
+    text = readme.read_text()
+    block = f"{BEGIN}\n{headline_markdown(manifest)}{END}"
+    pattern = re.compile(re.escape(BEGIN) + ".*?" + re.escape(END), re.S)
+    if not pattern.search(text):
+        raise ValueError(f"{readme} has no results markers ({BEGIN} ... {END})")
+    readme.write_text(pattern.sub(lambda _: block, text))
+    return [results, readme]
