@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -213,3 +214,17 @@ def test_a_script_that_never_closes_its_client_still_exits(server_process) -> No
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "oft"
     assert "was never closed" in done.stderr  # said, not hidden
+
+
+def test_a_local_planner_whose_port_was_taken_meanwhile_starts_on_another() -> None:
+    from svvla.client.local_planner import LocalPlanner
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with LocalPlanner(port=port, server_id="retry-test") as local:
+            assert local.port != port and local.process is not None and local.process.poll() is None
+            with PlannerClient(connect=[local.endpoint], server_id="retry-test") as client:
+                client.wait_for_server(timeout=60)
+                assert client.info().model == "oft"
