@@ -384,6 +384,7 @@ def main(argv: list[str] | None = None) -> int:
             + f", policy {args.policy}"
             + (f", tau {args.tau}" if args.policy == "sv" else "")
             + (f", miss rate {args.miss_rate}" if args.policy == "sv" and getattr(verifier, "is_gate", False) else "")
+            + (f", replan backoff {edge_config.replan_backoff}" if edge_config.replan_backoff else "")
             + (f", horizon {edge_config.horizon}" if args.policy != "sv" or args.execute_horizon else "")
             + f", chunk {args.chunk}"
             + (f", real time at {args.hz:g} Hz{' with prefetch' if args.prefetch else ''}" if args.realtime else ""),
