@@ -206,3 +206,20 @@ def test_header_is_plain_msgpack() -> None:
     """Any msgpack library can read the header; arrays are the only extension."""
     header = decode_payload(encode(Cancel(request_id="abc")))
     assert header == {"protocol_version": 1, "kind": "cancel", "request_id": "abc"}
+
+
+def test_the_protocol_doc_names_every_message_kind() -> None:
+    """An independent client must not have to guess the `kind` tags."""
+    from pathlib import Path
+
+    from svvla.protocol import messages
+
+    kinds = {
+        cls.__name__: cls.model_fields["kind"].default
+        for cls in vars(messages).values()
+        if isinstance(cls, type) and issubclass(cls, messages.BaseModel) and "kind" in getattr(cls, "model_fields", {})
+    }
+    assert len(kinds) >= 5
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "protocol.md").read_text()
+    for name, kind in kinds.items():
+        assert f"| `{name}` | `{kind}` |" in doc, name
