@@ -1,92 +1,49 @@
-"""`EdgeRuntime`: Algorithm 1 of the paper against any gymnasium-style environment.
+"""`EdgeRuntime`: Algorithm 1 of the paper against any gymnasium-style environment, in one loop.
 
-Per step: with no chunk, or the chunk used up, plan and execute its first action. Otherwise
-(policy `sv`) ask the verifier for a'_t from the current image and F0, compute E_t, and either
-execute the planned a_t (E_t <= tau) or drop the rest of the chunk, replan from the current
-observation and execute the new chunk's first action (`verify_every` N > 1 checks only every N-th
-action, as the paper's official code does with 8; `min_replan_gap` G > 0 never replans a chunk
-younger than G actions: a rejected action of such a chunk is replaced by the verifier's a'_t, since
-a plan made from nearly the same observation would be the same plan). With `verifier_gripper` the
-gripper command of every executed action is the verifier's (its wrist-camera view of the fingers
-is closer to now than the plan), and E_t compares the other dimensions; with `gripper_check` E_t
-compares the gripper command alone (a plan that closes on nothing, or carries what has slipped);
-with `relative_check` E_t compares a'_t - a_t with its value at the chunk's first action, so that a
-verifier that disagrees with every fresh plan in some state does not replan there step after step.
-Policy `open-loop` executes `execute_horizon` actions of each chunk (BASE in the paper); given to
-`sv`, it caps a chunk's run, so that sv is a clock with early cancel-on-deviation.
-`verifier-action` executes the verifier's a'_t instead of the planned action and replans only when
-the chunk is used up (the paper's "w/o replanning" ablation). When the planner fails, the robot
-holds still (zero motion, gripper as it was) and the runtime retries next step; it never executes
-an action past the end of the chunk it holds.
+Per step: with no chunk, or the chunk used up, ask for a plan and execute its first action. Otherwise
+(policy `sv`) check the planned a_t — with the paper's verifier (a'_t from the current image and F0,
+E_t against tau) or with a replan gate (P(a fresh plan differs) against its calibrated threshold) —
+and either execute it or drop the rest of the chunk, ask for a new plan from the current observation
+and execute its first action. The per-step decisions are `StepRule`'s (`client/step_rule.py`):
+`verify_every`, `min_replan_gap` (a rejected step of a young chunk executes a'_t), `replan_backoff`,
+the execution horizon, and the paper's no-replanning ablation (`verifier-action`).
+
+Pacing is a parameter of the same loop. Paused (the default, as in the paper): a request blocks, the
+environment waits, the chunk starts at its index 0. Wall clock (`realtime`, `RealtimeRuntime`): the
+environment steps at `hz` whatever the planner does; requests go out on a background thread; a step
+with no valid action holds still; a chunk is planned for the observation it was asked with, so on
+arrival the actions for the steps the robot has executed since are skipped (index = moves since the
+request), and it replaces the rest of the current chunk. `prefetch` asks `lead` steps before the
+chunk ends (from the measured latency unless fixed; not when the lead is not shorter than the
+horizon, whose reply would start past it); a deviation drops the chunk and cancels an in-flight
+request asked from an older observation; with `keep_moving` the chunk is executed on, unchecked,
+until the new one arrives. The safety rules are the loop's, not a mode's: never an action past the
+end of the chunk held; hold still (zero motion, gripper as it was) when no valid action is left;
+give the episode up after `max_consecutive_faults` failed requests in a row while holding.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
+from svvla.client.config import EdgeConfig, Policy, RealtimeConfig
 from svvla.client.deviation import action_gap, deviation, normalize_action
-from svvla.client.errors import PlannerException
+from svvla.client.errors import PlannerCancelled, PlannerException
 from svvla.client.plan_source import PlanSource, ReceivedPlan
+from svvla.client.step_rule import ChunkState, StepRule
 from svvla.client.verifier import Verifier
 from svvla.protocol import ServerInfo
 
 log = logging.getLogger(__name__)
 
-Policy = Literal["sv", "open-loop", "verifier-action"]
-
-
-@dataclass(frozen=True)
-class EdgeConfig:
-    """How the edge executes chunks."""
-
-    policy: Policy = "sv"
-    tau: float = 0.2
-    chunk: int = 64  # at most this many actions of each plan are used
-    execute_horizon: int | None = None  # actions executed per chunk at most (default: chunk); sv replans after them
-    verify_every: int = 1  # sv: check every N-th action of a chunk (the paper's official code: 8)
-    # sv: a chunk younger than this many actions executes a'_t instead of replanning (a replan gate leaves it unchecked)
-    min_replan_gap: int = 0
-    # sv: after a replan of a chunk no older than the current gap, double the gap (1, 2, 4, ... up to this
-    # many actions; 0: off) and make no check of a chunk younger than it; a chunk that outlives it resets it
-    replan_backoff: int = 0
-    verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
-    gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
-    relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
-    gate_miss: float = 0.1  # a replan gate: the miss rate its calibrated replan threshold was chosen for
-    plan_timeout: float = 5.0
-    max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
-    gripper_index: int = 6
-
-    def __post_init__(self) -> None:
-        if self.policy not in ("sv", "open-loop", "verifier-action"):
-            raise ValueError(f"policy must be 'sv', 'open-loop' or 'verifier-action', not {self.policy!r}")
-        if not 0.0 < self.tau < 1.0:
-            raise ValueError("tau must lie in (0, 1)")
-        if self.chunk < 1:
-            raise ValueError("chunk must be >= 1")
-        if self.execute_horizon is not None and not 1 <= self.execute_horizon <= self.chunk:
-            raise ValueError("execute_horizon must lie in [1, chunk]")
-        if not 1 <= self.verify_every <= self.chunk:
-            raise ValueError("verify_every must lie in [1, chunk]")
-        if not 0 <= self.min_replan_gap <= self.chunk:
-            raise ValueError("min_replan_gap must lie in [0, chunk]")
-        if not 0 <= self.replan_backoff <= self.chunk:
-            raise ValueError("replan_backoff must lie in [0, chunk]")
-        if self.relative_check and self.policy != "sv":
-            raise ValueError("relative_check is a way of checking: it needs policy 'sv'")
-        if not 0.0 <= self.gate_miss < 1.0:
-            raise ValueError("gate_miss must lie in [0, 1)")
-        if self.gripper_check and self.verifier_gripper:
-            raise ValueError("gripper_check compares the gripper alone; verifier_gripper leaves it out: pick one")
-
-    @property
-    def horizon(self) -> int:
-        return self.execute_horizon or self.chunk
+__all__ = ["EdgeConfig", "EdgeRuntime", "EpisodeStats", "Policy", "RealtimeConfig", "summarize"]
 
 
 @dataclass
@@ -124,8 +81,42 @@ class EpisodeStats:
 EventSink = Callable[[dict[str, Any]], None]
 
 
+@dataclass
+class _Request:
+    """A plan asked for and not yet received."""
+
+    future: Future
+    asked_at: int  # step whose observation the request carries
+    moves_at_ask: int  # moves executed before it
+    reason: str
+    sent: float
+
+
+@dataclass
+class Episode:
+    """Everything one episode's loop carries from step to step."""
+
+    obs: Any
+    stats: EpisodeStats
+    t: int = 0
+    moves: int = 0  # actions executed (not holds)
+    chunk: np.ndarray | None = None
+    context: np.ndarray | None = None
+    idx: int = 0
+    first: int = 0
+    gap: int = 1  # replan backoff
+    last_action: np.ndarray | None = None
+    faults_in_row: int = 0
+    pending: _Request | None = None
+    latency_s: float | None = None  # EMA of request-to-arrival seconds (wall clock)
+
+    def state(self) -> ChunkState:
+        return ChunkState(held=self.chunk is not None, idx=self.idx, first=self.first, gap=self.gap)
+
+
 class EdgeRuntime:
-    """Run episodes of `env` with chunks from `planner`, checked step by step by `verifier`."""
+    """Run episodes of `env` with chunks from `planner`, checked step by step by `verifier` (a reference-
+    action verifier or a replan gate); paused, or on the wall clock with `realtime`."""
 
     def __init__(
         self,
@@ -135,15 +126,19 @@ class EdgeRuntime:
         config: EdgeConfig,
         info: ServerInfo | None = None,
         sinks: tuple[EventSink, ...] = (),
+        realtime: RealtimeConfig | None = None,
     ) -> None:
         if config.policy in ("sv", "verifier-action") and verifier is None:
             raise ValueError(f"policy {config.policy!r} needs a verifier")
         if config.verifier_gripper and verifier is None:
             raise ValueError("verifier_gripper needs a verifier")
+        if realtime is not None and config.policy == "verifier-action":
+            raise ValueError("the real-time runtime runs policies 'sv' and 'open-loop'")
         self.env = env
         self.planner = planner
         self.verifier = verifier
         self.config = config
+        self.realtime = realtime
         self.info = info or planner.info()
         if config.chunk > self.info.chunk_size:
             raise ValueError(f"chunk {config.chunk} exceeds the planner's chunk size {self.info.chunk_size}")
@@ -156,8 +151,8 @@ class EdgeRuntime:
             if config.relative_check:
                 raise ValueError("a replan gate has no reference action for relative_check")
             self._gate_p = verifier.threshold(config.tau, config.gate_miss)  # type: ignore[union-attr]
+        self.rule = StepRule(config, corrects=self._gate_p is None)
         self._chunk_norm: tuple[np.ndarray, np.ndarray] | None = None  # (chunk, normalised), for the gate
-        self._gap = 1  # replan_backoff: the youngest chunk age that is checked
         self.sinks = sinks
         self.events: list[dict[str, Any]] = []
         self._t0 = time.perf_counter()  # events carry seconds since the episode began
@@ -170,156 +165,194 @@ class EdgeRuntime:
         for sink in self.sinks:
             sink(event)
 
+    # ---- the loop ------------------------------------------------------------------------------
+
     def run_episode(self, seed: int, on_frame: Callable[[Mapping[str, Any]], None] | None = None) -> EpisodeStats:
         cfg = self.config
-        obs, stats = self.start_episode(seed)
-        chunk: np.ndarray | None = None
-        context: np.ndarray | None = None
-        idx = 0
-        last_action = np.zeros(self.info.action_dim, np.float32)
-        last_action[cfg.gripper_index] = -1.0
-        consecutive_faults = 0
+        ep = self.start_episode(seed)
         start = time.perf_counter()
-        t = 0
-        while True:
-            if on_frame is not None:
-                on_frame(obs)
-            need_plan: str | None = None
-            override: np.ndarray | None = None
-            if chunk is None:
-                need_plan = "start" if stats.planner_calls == 0 else "retry"
-            elif idx >= cfg.horizon:
-                need_plan = "exhausted"
-            elif cfg.policy == "verifier-action":  # ablation: the verifier's own action, never a replan
-                assert context is not None
-                override = self.to_action(self.reference(obs, context, t, stats, chunk[idx]))
-            elif cfg.policy == "sv" and idx % cfg.verify_every == 0:
-                assert context is not None
-                override = self.verify(obs, chunk[idx], context, idx, idx, t, stats, chunk=chunk)
-                if override is None:
-                    need_plan = "deviation"
-
-            if need_plan is not None:
-                chunk, context, idx = None, None, 0
-                try:
-                    plan = self.planner.plan(obs, timeout=cfg.plan_timeout)
-                except PlannerException as exc:
-                    stats.faults += 1
-                    consecutive_faults += 1
-                    self.emit("planner_fault", t, error=type(exc).__name__, message=str(exc))
+        try:
+            while True:
+                if on_frame is not None:
+                    on_frame(ep.obs)
+                self._receive(ep)  # a reply that has arrived replaces what is left of the chunk
+                reason: str | None = None
+                override: np.ndarray | None = None
+                use = self.rule.use(ep.state())
+                if self.rule.exhausted(ep.state()):
+                    ep.chunk, reason = None, "exhausted"
+                elif use == "reference":  # ablation: the verifier's own action, never a replan
+                    override = self.to_action(self.reference(ep, ep.chunk[ep.idx]))  # type: ignore[index]
+                elif use == "check":
+                    override, reason = self._check(ep)
+                self._ask(ep, reason)
+                if ep.chunk is None:  # no valid action: hold still, keep the gripper as it was
+                    if ep.faults_in_row >= cfg.max_consecutive_faults:
+                        ep.stats.aborted = f"{ep.faults_in_row} planner faults in a row"
+                        break
+                    action = self.hold_action(ep.last_action)
+                    ep.stats.hold_steps += 1
+                    self.emit("hold", ep.t)
                 else:
-                    consecutive_faults = 0
-                    self.count_plan(plan, t, stats)
-                    chunk, context = plan.actions[: cfg.chunk], plan.context
-                    self.start_chunk(obs, chunk[0], context, t, stats)
-                    self.emit(
-                        "chunk_received",
-                        t,
-                        reason=need_plan,
-                        request_id=plan.request_id,
-                        server_id=plan.server_id,
-                        rtt_ms=round(plan.rtt_ms, 3),
-                    )
-
-            if chunk is None:  # no valid plan: hold still, keep the gripper as it was
-                if consecutive_faults >= cfg.max_consecutive_faults:
-                    stats.aborted = f"{consecutive_faults} planner faults in a row"
+                    action = ep.chunk[ep.idx] if override is None else override
+                    if cfg.verifier_gripper:
+                        action = self.with_verifier_gripper(action, ep)
+                    ep.idx += 1
+                    ep.moves += 1
+                ep.last_action = np.asarray(action, np.float32)
+                ep.obs, ended = self.step_env(action, ep.t, ep.stats)
+                ep.t += 1
+                if ended:
                     break
-                action = self.hold_action(last_action)
-                stats.hold_steps += 1
-                self.emit("hold", t)
-            else:
-                action = chunk[idx] if override is None else override
-                if cfg.verifier_gripper:
-                    assert context is not None
-                    action = self.with_verifier_gripper(action, obs, context, t, stats)
-                idx += 1
-            last_action = np.asarray(action, np.float32)
-            obs, ended = self.step_env(action, t, stats)
-            t += 1
-            if ended:
-                break
-        return self.finish_episode(stats, t, start)
+                if self.realtime is not None:  # wait for the next tick of the wall clock
+                    delay = start + ep.t / self.realtime.hz - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+        finally:
+            if ep.pending is not None:
+                self.planner.cancel(ep.pending.future)
+        return self.finish_episode(ep.stats, ep.t, start)
 
-    # ---- pieces the real-time runtime shares ---------------------------------------------------
-
-    def verify(self, obs: Mapping[str, Any], planned: np.ndarray, context: np.ndarray, idx: int, age: int, t: int,
-               stats: EpisodeStats, chunk: np.ndarray | None = None) -> np.ndarray | None:  # fmt: skip
-        """Algorithm 1's check of the planned action at step t (chunk index `idx`, `age` actions of the
-        chunk executed): the action to execute (planned, or a'_t for a chunk too young to replan), or
-        None to replan. A replan gate needs the `chunk` itself (it reads the next actions too)."""
-        if self.config.replan_backoff and age < self._gap:  # replans here have kept coming back: wait
-            return planned
-        out = self._check(obs, planned, context, idx, age, t, stats, chunk)
-        if out is None and self.config.replan_backoff:
-            self._gap = min(2 * self._gap, self.config.replan_backoff) if age <= self._gap else 1
-        return out
-
-    def _check(self, obs: Mapping[str, Any], planned: np.ndarray, context: np.ndarray, idx: int, age: int, t: int,
-               stats: EpisodeStats, chunk: np.ndarray | None) -> np.ndarray | None:  # fmt: skip
-        """`verify` without the backoff: the gate's or the verifier's verdict."""
+    def _check(self, ep: Episode) -> tuple[np.ndarray | None, str | None]:
+        """This step's check: (the action to execute instead of the planned one, the reason to ask for a
+        plan). A replan drops the chunk, or with `keep_moving` goes on with it while the new one comes."""
+        assert ep.chunk is not None and ep.context is not None
+        if self.realtime is not None and self.realtime.keep_moving and ep.pending is not None:
+            if ep.pending.reason == "deviation":  # the replan is on its way: go on unchecked
+                return None, None
+        state = ep.state()
+        planned = ep.chunk[ep.idx]
         if self._gate_p is not None:
-            if chunk is None:
-                raise ValueError("a replan gate needs the chunk being checked")
-            if age < self.config.min_replan_gap:  # a replan from nearly the same observation: the same plan
-                return planned
-            return self._gate(obs, chunk, context, idx, t, stats)
-        ref = self.reference(obs, context, t, stats, planned)
-        cfg = self.config
-        skip = cfg.gripper_index if cfg.verifier_gripper else None
-        only = cfg.gripper_index if cfg.gripper_check else None
-        e_t = deviation(ref, planned, self._low, self._high, skip=skip, only=only, offset=self._bias)
-        stats.deviations.append(e_t)
-        stats.verify_steps.append(t)
-        if e_t <= self.config.tau:
-            self.emit("step_accepted", t, index=idx, deviation=e_t)
-            return planned
-        if age < self.config.min_replan_gap:
-            stats.fallbacks += 1
-            self.emit("verifier_fallback", t, index=idx, deviation=e_t, tau=self.config.tau)
-            return self.to_action(ref)
-        stats.replans += 1
-        self.emit("deviation_replan", t, index=idx, deviation=e_t, tau=self.config.tau)
-        return None
+            score, threshold, ref = self._gate_score(ep), self._gate_p, None
+        else:
+            ref = self.reference(ep, planned)
+            skip = self.config.gripper_index if self.config.verifier_gripper else None
+            only = self.config.gripper_index if self.config.gripper_check else None
+            score = deviation(ref, planned, self._low, self._high, skip=skip, only=only, offset=self._bias)
+            threshold = self.config.tau
+        ep.stats.deviations.append(score)
+        ep.stats.verify_steps.append(ep.t)
+        verdict = self.rule.judge(score, threshold, state)
+        if verdict == "accept":
+            self.emit("step_accepted", ep.t, index=ep.idx, deviation=score)
+            return None, None
+        if verdict == "correct":
+            assert ref is not None
+            ep.stats.fallbacks += 1
+            self.emit("verifier_fallback", ep.t, index=ep.idx, deviation=score, tau=threshold)
+            return self.to_action(ref), None
+        ep.stats.replans += 1
+        ep.gap = self.rule.gap_after_replan(state)
+        self.emit("deviation_replan", ep.t, index=ep.idx, deviation=score, tau=threshold)
+        if ep.pending is not None:  # asked from an older observation than this one
+            self.planner.cancel(ep.pending.future)
+            ep.pending = None
+        if self.realtime is not None and self.realtime.keep_moving:
+            return planned, "deviation"
+        ep.chunk = None
+        return None, "deviation"
 
-    def _gate(
-        self, obs: Mapping[str, Any], chunk: np.ndarray, context: np.ndarray, idx: int, t: int, stats: EpisodeStats
-    ) -> np.ndarray | None:
-        """The gate's check: P(a fresh plan now differs from chunk[idx] by more than tau) against its
-        calibrated threshold; chunk[idx] to execute, or None to replan. The scores go to `deviations`."""
-        assert self._gate_p is not None and self.verifier is not None
-        if self._chunk_norm is None or self._chunk_norm[0] is not chunk:
-            self._chunk_norm = (chunk, normalize_action(chunk, self._low, self._high))
+    def _gate_score(self, ep: Episode) -> float:
+        """The replan gate's P(a fresh plan now differs from chunk[idx] by more than tau)."""
+        assert self.verifier is not None and ep.chunk is not None
+        if self._chunk_norm is None or self._chunk_norm[0] is not ep.chunk:
+            self._chunk_norm = (ep.chunk, normalize_action(ep.chunk, self._low, self._high))
         v0 = time.perf_counter()
-        p = self.verifier.replan_probability(obs, context, self._chunk_norm[1], idx, self.config.tau)  # type: ignore[attr-defined]
-        stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
-        stats.verifier_calls += 1
-        stats.deviations.append(p)
-        stats.verify_steps.append(t)
-        if p <= self._gate_p:
-            self.emit("step_accepted", t, index=idx, deviation=p)
-            return chunk[idx]
-        stats.replans += 1
-        self.emit("deviation_replan", t, index=idx, deviation=p, tau=self._gate_p)
-        return None
+        p = self.verifier.replan_probability(ep.obs, ep.context, self._chunk_norm[1], ep.idx, self.config.tau)  # type: ignore[attr-defined]
+        ep.stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
+        ep.stats.verifier_calls += 1
+        return p
 
-    def start_chunk(
-        self, obs: Mapping[str, Any], first: np.ndarray, context: np.ndarray, t: int, stats: EpisodeStats
-    ) -> None:
+    def _ask(self, ep: Episode, reason: str | None) -> None:
+        """Ask for a plan when there is none to execute, after a deviation, or (prefetch) when the chunk
+        ends within the lead. Paused: the request blocks and its chunk starts now."""
+        if ep.pending is not None:
+            return
+        horizon = self.config.horizon
+        if ep.chunk is None or reason == "deviation":
+            ask = reason or ("start" if ep.stats.planner_calls == 0 and ep.stats.faults == 0 else "retry")
+        elif self.realtime is not None and self.realtime.prefetch and horizon - ep.idx <= self._lead(ep) < horizon:
+            ask = "prefetch"  # (a reply slower than the whole horizon would start past it: unusable)
+        else:
+            return
+        timeout = self.config.plan_timeout
+        if self.realtime is None:
+            future: Future = Future()
+            try:
+                future.set_result(self.planner.plan(ep.obs, timeout=timeout))
+            except PlannerException as exc:
+                future.set_exception(exc)
+            ep.pending = _Request(future, ep.t, ep.moves, ask, time.perf_counter())
+            self._receive(ep)
+        else:
+            ep.pending = _Request(
+                self.planner.plan_async(ep.obs, timeout=timeout), ep.t, ep.moves, ask, time.perf_counter()
+            )
+            self.emit("plan_requested", ep.t, reason=ask)
+
+    def _lead(self, ep: Episode) -> int:
+        assert self.realtime is not None
+        if self.realtime.lead_steps is not None:
+            return self.realtime.lead_steps
+        if ep.latency_s is None:
+            return 1
+        return math.ceil(ep.latency_s * self.realtime.hz) + 1
+
+    def _receive(self, ep: Episode) -> None:
+        """Take a reply that has arrived: a fault (counted), a cancelled request (nothing), a chunk too
+        late to use (paid for), or the new chunk, started at the index the robot has reached."""
+        done = ep.pending
+        if done is None or not done.future.done():
+            return
+        ep.pending = None
+        try:
+            plan = done.future.result()
+        except PlannerCancelled:
+            return
+        except PlannerException as exc:
+            ep.stats.faults += 1
+            ep.faults_in_row += 1
+            self.emit("planner_fault", ep.t, error=type(exc).__name__, message=str(exc))
+            return
+        ep.faults_in_row = 0
+        waited = time.perf_counter() - done.sent
+        ep.latency_s = waited if ep.latency_s is None else 0.7 * ep.latency_s + 0.3 * waited
+        offset = ep.moves - done.moves_at_ask  # actions the robot has executed since its observation
+        if offset >= self.config.horizon:
+            self.count_plan(plan, ep.t, ep.stats, used=False)  # paid for, though too late to use
+            self.emit("chunk_stale", ep.t, request_id=plan.request_id, skipped=offset)
+            return
+        self.count_plan(plan, ep.t, ep.stats)
+        ep.chunk, ep.context, ep.idx, ep.first = plan.actions[: self.config.chunk], plan.context, offset, offset
+        self.start_chunk(ep)
+        fields = {"asked_at": done.asked_at, "start_index": offset} if self.realtime is not None else {}
+        self.emit(
+            "chunk_received",
+            ep.t,
+            reason=done.reason,
+            request_id=plan.request_id,
+            server_id=plan.server_id,
+            rtt_ms=round(plan.rtt_ms, 3),
+            **fields,
+        )
+
+    # ---- pieces --------------------------------------------------------------------------------
+
+    def start_chunk(self, ep: Episode) -> None:
         """A chunk starts executing at step t with action `first`. With `relative_check`, remember how far
         the verifier is from it now: nothing is stale yet, so that gap is the verifier's own disagreement
         with the planner in this state, which later checks subtract (one verifier call per chunk)."""
         self._bias = None
         if self.config.relative_check:
-            ref = self.reference(obs, context, t, stats, first)
-            self._bias = action_gap(ref, first, self._low, self._high)
+            assert ep.chunk is not None
+            first = ep.chunk[ep.idx]
+            self._bias = action_gap(self.reference(ep, first), first, self._low, self._high)
 
-    def reference(
-        self, obs: Mapping[str, Any], context: np.ndarray, t: int, stats: EpisodeStats, planned: np.ndarray
-    ) -> np.ndarray:
+    def reference(self, ep: Episode, planned: np.ndarray) -> np.ndarray:
         """The verifier's normalised a'_t for step t, this F0 and the planned a_t (env units; a plan-aware
         verifier sees it): one call however many uses it has."""
-        assert self.verifier is not None
+        assert self.verifier is not None and ep.context is not None
+        obs, context, t, stats = ep.obs, ep.context, ep.t, ep.stats
         if self._reference is not None and self._reference[0] == t and self._reference[1] is context:
             return self._reference[2]
         v0 = time.perf_counter()
@@ -330,13 +363,11 @@ class EdgeRuntime:
         self._reference = (t, context, ref)
         return ref
 
-    def with_verifier_gripper(
-        self, action: np.ndarray, obs: Mapping[str, Any], context: np.ndarray, t: int, stats: EpisodeStats
-    ) -> np.ndarray:
+    def with_verifier_gripper(self, action: np.ndarray, ep: Episode) -> np.ndarray:
         """`action` with the gripper command the verifier gives for step t."""
         g = self.config.gripper_index
         out = np.array(action, np.float32)
-        out[g] = self.to_action(self.reference(obs, context, t, stats, action))[g]
+        out[g] = self.to_action(self.reference(ep, action))[g]
         return out
 
     def to_action(self, reference: np.ndarray) -> np.ndarray:
@@ -352,13 +383,19 @@ class EdgeRuntime:
         if used:
             stats.chunk_steps.append(t)
 
-    def start_episode(self, seed: int) -> tuple[Any, EpisodeStats]:
-        """Reset the environment and the event log; the first observation and empty stats."""
+    def hold_action(self, last_action: np.ndarray | None) -> np.ndarray:
+        """Hold still: no motion, the gripper as it was (open before the first action)."""
+        action = np.zeros(self.info.action_dim, np.float32)
+        action[self.config.gripper_index] = -1.0 if last_action is None else last_action[self.config.gripper_index]
+        return action
+
+    def start_episode(self, seed: int) -> Episode:
+        """Reset the environment and the event log; the episode's starting state."""
         self.events = []
         self._t0 = time.perf_counter()
         self._reference = None
         self._bias = None
-        self._gap = 1  # replan_backoff: the youngest chunk age that is checked
+        self._chunk_norm = None
         obs, info = self.env.reset(seed=seed)
         stats = EpisodeStats(
             seed=seed,
@@ -366,18 +403,12 @@ class EdgeRuntime:
             instruction=str(obs.get("instruction", "")),
             suite=str(info.get("suite", "")),
         )
-        return obs, stats
+        return Episode(obs=obs, stats=stats)
 
-    def hold_action(self, last_action: np.ndarray) -> np.ndarray:
-        """Hold still: no motion, the gripper as it was."""
-        action = np.zeros_like(last_action)
-        action[self.config.gripper_index] = last_action[self.config.gripper_index]
-        return action
-
-    def finish_episode(self, stats: EpisodeStats, t: int, start: float, **fields: Any) -> EpisodeStats:
+    def finish_episode(self, stats: EpisodeStats, t: int, start: float) -> EpisodeStats:
         stats.steps = t
         stats.wall_s = time.perf_counter() - start
-        self.emit("episode_end", t, success=stats.success, aborted=stats.aborted, **fields)
+        self.emit("episode_end", t, success=stats.success, aborted=stats.aborted)
         return stats
 
     def step_env(self, action: np.ndarray, t: int, stats: EpisodeStats) -> tuple[Any, bool]:

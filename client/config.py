@@ -1,0 +1,75 @@
+"""How the edge executes chunks (`EdgeConfig`): one schema the runtime, `svvla-edge` and `svvla eval` share."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+Policy = Literal["sv", "open-loop", "verifier-action"]
+
+
+@dataclass(frozen=True)
+class EdgeConfig:
+    """How the edge executes chunks."""
+
+    policy: Policy = "sv"
+    tau: float = 0.2
+    chunk: int = 64  # at most this many actions of each plan are used
+    execute_horizon: int | None = None  # actions executed per chunk at most (default: chunk); sv replans after them
+    verify_every: int = 1  # sv: check every N-th action of a chunk (the paper's official code: 8)
+    # sv: a chunk younger than this many actions executes a'_t instead of replanning (a replan gate leaves it unchecked)
+    min_replan_gap: int = 0
+    # sv: after a replan of a chunk no older than the current gap, double the gap (1, 2, 4, ... up to this
+    # many actions; 0: off) and make no check of a chunk younger than it; a chunk that outlives it resets it
+    replan_backoff: int = 0
+    verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
+    gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
+    relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
+    gate_miss: float = 0.1  # a replan gate: the miss rate its calibrated replan threshold was chosen for
+    plan_timeout: float = 5.0
+    max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
+    gripper_index: int = 6
+
+    def __post_init__(self) -> None:
+        if self.policy not in ("sv", "open-loop", "verifier-action"):
+            raise ValueError(f"policy must be 'sv', 'open-loop' or 'verifier-action', not {self.policy!r}")
+        if not 0.0 < self.tau < 1.0:
+            raise ValueError("tau must lie in (0, 1)")
+        if self.chunk < 1:
+            raise ValueError("chunk must be >= 1")
+        if self.execute_horizon is not None and not 1 <= self.execute_horizon <= self.chunk:
+            raise ValueError("execute_horizon must lie in [1, chunk]")
+        if not 1 <= self.verify_every <= self.chunk:
+            raise ValueError("verify_every must lie in [1, chunk]")
+        if not 0 <= self.min_replan_gap <= self.chunk:
+            raise ValueError("min_replan_gap must lie in [0, chunk]")
+        if not 0 <= self.replan_backoff <= self.chunk:
+            raise ValueError("replan_backoff must lie in [0, chunk]")
+        if self.relative_check and self.policy != "sv":
+            raise ValueError("relative_check is a way of checking: it needs policy 'sv'")
+        if not 0.0 <= self.gate_miss < 1.0:
+            raise ValueError("gate_miss must lie in [0, 1)")
+        if self.gripper_check and self.verifier_gripper:
+            raise ValueError("gripper_check compares the gripper alone; verifier_gripper leaves it out: pick one")
+
+    @property
+    def horizon(self) -> int:
+        return self.execute_horizon or self.chunk
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    """Wall-clock pacing: the environment steps at `hz` whatever the planner does."""
+
+    hz: float = 20.0
+    prefetch: bool = False
+    lead_steps: int | None = None  # prefetch this many steps before the chunk's end (None: measured latency + 1)
+    # sv: on a deviation, ask for a new chunk but keep executing the current one (unchecked) until it arrives,
+    # then start the new one where the robot is (index = moves since the request); hold only past its end
+    keep_moving: bool = False
+
+    def __post_init__(self) -> None:
+        if self.hz <= 0:
+            raise ValueError("hz must be positive")
+        if self.lead_steps is not None and self.lead_steps < 1:
+            raise ValueError("lead_steps must be >= 1")

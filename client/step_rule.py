@@ -1,0 +1,81 @@
+"""The edge's per-step decision, as one pure object: what to do with the chunk held this step.
+
+`StepRule` knows nothing of planners, verifiers, clocks or environments: given where the episode
+stands (`ChunkState`) it says whether the chunk is used up, whether this step's action is checked,
+how a check's score is judged (accept, correct with the verifier's a'_t, replan), and how the
+replan backoff moves. `EdgeRuntime` runs the same rule under any pacing (paused or wall clock).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from svvla.client.config import EdgeConfig
+
+Use = Literal["none", "execute", "check", "reference"]
+"""What a step does with the chunk it holds: nothing (none held, or used up), execute the planned
+action, check it first, or execute the verifier's a'_t instead (the no-replanning ablation)."""
+
+Verdict = Literal["accept", "correct", "replan"]
+
+
+@dataclass(frozen=True)
+class ChunkState:
+    """Where the chunk held this step stands (`held` False: none)."""
+
+    held: bool
+    idx: int = 0  # index of the action due now
+    first: int = 0  # index it started executing at (a late chunk in real time skips what ran meanwhile)
+    gap: int = 1  # replan backoff: the youngest age that is checked
+
+    @property
+    def age(self) -> int:
+        """Actions of this chunk executed so far."""
+        return self.idx - self.first
+
+
+class StepRule:
+    """Algorithm 1's decisions, and the options beyond it, for one `EdgeConfig`."""
+
+    def __init__(self, config: EdgeConfig, corrects: bool = True) -> None:
+        """`corrects`: the checker gives a reference action a young chunk's rejected step can execute
+        (the paper's verifier); a replan gate gives none, so it leaves chunks younger than the gap unchecked."""
+        self.config = config
+        self.corrects = corrects
+
+    def exhausted(self, s: ChunkState) -> bool:
+        """The chunk held has no action left within the execution horizon."""
+        return s.held and s.idx >= self.config.horizon
+
+    def use(self, s: ChunkState) -> Use:
+        cfg = self.config
+        if not s.held or self.exhausted(s):
+            return "none"
+        if s.idx <= s.first:  # a chunk's first action runs as planned: it was planned for now
+            return "execute"
+        if cfg.policy == "verifier-action":
+            return "reference"
+        if cfg.policy != "sv" or s.idx % cfg.verify_every:
+            return "execute"
+        if cfg.replan_backoff and s.age < s.gap:
+            return "execute"
+        if not self.corrects and s.age < cfg.min_replan_gap:
+            return "execute"
+        return "check"
+
+    def judge(self, score: float, threshold: float, s: ChunkState) -> Verdict:
+        """A check's verdict: its score against the threshold; a rejected step of a chunk younger than
+        the replan gap executes the reference action instead, where the checker gives one."""
+        if score <= threshold:
+            return "accept"
+        if self.corrects and s.age < self.config.min_replan_gap:
+            return "correct"
+        return "replan"
+
+    def gap_after_replan(self, s: ChunkState) -> int:
+        """The replan backoff's next gap: doubled (up to `replan_backoff`) after a replan made as soon as
+        the gap allowed, back to 1 after a chunk that outlived it."""
+        if not self.config.replan_backoff:
+            return 1
+        return min(2 * s.gap, self.config.replan_backoff) if s.age <= s.gap else 1

@@ -1,0 +1,59 @@
+"""The edge's per-step decision (`StepRule`): pure, so every branch is checked without a loop."""
+
+from __future__ import annotations
+
+import pytest
+from svvla.client.config import EdgeConfig
+from svvla.client.step_rule import ChunkState, StepRule
+
+
+def test_nothing_to_do_without_a_chunk_or_past_the_horizon() -> None:
+    rule = StepRule(EdgeConfig(policy="sv", execute_horizon=8))
+    assert rule.use(ChunkState(held=False)) == "none" and not rule.exhausted(ChunkState(held=False))
+    assert rule.use(ChunkState(held=True, idx=8)) == "none" and rule.exhausted(ChunkState(held=True, idx=8))
+    assert rule.use(ChunkState(held=True, idx=7)) == "check" and not rule.exhausted(ChunkState(held=True, idx=7))
+    # a late chunk (real time) is checked against the horizon by index, not by age
+    assert rule.exhausted(ChunkState(held=True, idx=8, first=6))
+
+
+@pytest.mark.parametrize(
+    ("config", "state", "use"),
+    [
+        (EdgeConfig(policy="sv"), ChunkState(True, idx=0), "execute"),  # a chunk's first action: planned for now
+        (EdgeConfig(policy="sv"), ChunkState(True, idx=5, first=5), "execute"),  # a late chunk's first
+        (EdgeConfig(policy="sv"), ChunkState(True, idx=1), "check"),
+        (EdgeConfig(policy="sv", verify_every=4), ChunkState(True, idx=3), "execute"),
+        (EdgeConfig(policy="sv", verify_every=4), ChunkState(True, idx=4), "check"),
+        (EdgeConfig(policy="open-loop"), ChunkState(True, idx=3), "execute"),
+        (EdgeConfig(policy="verifier-action"), ChunkState(True, idx=3), "reference"),
+        (EdgeConfig(policy="verifier-action"), ChunkState(True, idx=0), "execute"),
+        (EdgeConfig(policy="sv", replan_backoff=8), ChunkState(True, idx=3, gap=4), "execute"),  # younger than gap
+        (EdgeConfig(policy="sv", replan_backoff=8), ChunkState(True, idx=4, gap=4), "check"),
+        (EdgeConfig(policy="sv", min_replan_gap=3), ChunkState(True, idx=2), "check"),  # checked: may correct
+    ],
+)
+def test_what_a_step_does_with_its_chunk(config: EdgeConfig, state: ChunkState, use: str) -> None:
+    assert StepRule(config).use(state) == use
+
+
+def test_a_checker_without_reference_actions_leaves_young_chunks_unchecked() -> None:
+    rule = StepRule(EdgeConfig(policy="sv", min_replan_gap=3), corrects=False)
+    assert rule.use(ChunkState(True, idx=2)) == "execute" and rule.use(ChunkState(True, idx=3)) == "check"
+
+
+def test_verdicts() -> None:
+    verifier = StepRule(EdgeConfig(policy="sv", min_replan_gap=3))
+    gate = StepRule(EdgeConfig(policy="sv", min_replan_gap=3), corrects=False)
+    young, old = ChunkState(True, idx=2), ChunkState(True, idx=3)
+    assert verifier.judge(0.2, 0.2, young) == "accept"  # at the threshold: accepted (E_t <= tau)
+    assert verifier.judge(0.3, 0.2, young) == "correct" and verifier.judge(0.3, 0.2, old) == "replan"
+    assert gate.judge(0.3, 0.2, young) == "replan"  # no a'_t to correct with
+
+
+def test_the_backoff_doubles_after_quick_replans_and_resets_after_a_long_chunk() -> None:
+    rule = StepRule(EdgeConfig(policy="sv", replan_backoff=8))
+    assert rule.gap_after_replan(ChunkState(True, idx=1, gap=1)) == 2
+    assert rule.gap_after_replan(ChunkState(True, idx=4, gap=4)) == 8
+    assert rule.gap_after_replan(ChunkState(True, idx=8, gap=8)) == 8  # capped
+    assert rule.gap_after_replan(ChunkState(True, idx=9, gap=8)) == 1  # it outlived the gap
+    assert StepRule(EdgeConfig(policy="sv")).gap_after_replan(ChunkState(True, idx=1)) == 1  # off
