@@ -11,16 +11,16 @@ budget="${1:-small}"
 out="${2:-runs/reproduce-$budget}"
 shift $(( $# > 2 ? 2 : $# ))
 case "$budget" in
-  small) episodes=2; limit=(--max-steps 40) ;;
-  full) episodes=50; limit=() ;;
+  small) episodes=2; limit=(--max-steps 40); rt_limit=(--max-steps 40) ;;
+  full) episodes=50; limit=(); rt_limit=(--max-steps 800) ;;  # real time: long enough that stalls cut nothing
   *) echo "usage: scripts/reproduce.sh small|full [OUT] [svvla eval flags]" >&2; exit 2 ;;
 esac
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 svvla=.venv/bin/svvla
 [ -x "$svvla" ] || svvla=svvla
-all=base-k8,base-k64,sv,sv-tau0.1,sv-tau0.4,sv-every4,sv-every8,sv-no-context,sv-no-image,sv-no-replan
-common=(--suites spatial,object,goal --episodes "$episodes" --out "$out" "${limit[@]}" "$@")
-"$svvla" eval --methods "$all" "${common[@]}"
-"$svvla" eval --methods "$all" --dynamic "${common[@]}"
-"$svvla" eval --methods base-k8,base-k8+prefetch,sv,sv+prefetch --realtime --planner-latency-ms 1373 "${common[@]}"
+all=base-k8,base-k64,sv,sv-tau0.1,sv-tau0.4,sv-every4,sv-every8,sv-no-context,sv-no-image,sv-no-replan,sv-gate,sv-self
+common=(--suites spatial,object,goal --episodes "$episodes" --out "$out" "$@")
+"$svvla" eval --methods "$all" "${limit[@]}" "${common[@]}"
+"$svvla" eval --methods "$all" --dynamic "${limit[@]}" "${common[@]}"
+"$svvla" eval --methods base-k8,base-k8+prefetch,sv,sv+prefetch,sv-gate --realtime --planner-latency-ms 1373 "${rt_limit[@]}" "${common[@]}"
 echo "reproduce.sh: tables and figures in $out"

@@ -7,8 +7,8 @@ import subprocess
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-METHODS = 10  # scripts/reproduce.sh: every static/dynamic method
-REALTIME_METHODS = 4
+METHODS = 12  # scripts/reproduce.sh: every static/dynamic method
+REALTIME_METHODS = 5
 
 
 def test_reproduce_small_writes_every_table_and_figure(tmp_path: Path) -> None:
@@ -33,6 +33,7 @@ def test_reproduce_small_writes_every_table_and_figure(tmp_path: Path) -> None:
     assert tables.count("### Table 3") == 3 and tables.count("| sv-no-replan |") == 6  # Tables 1-3, twice
     for scene in scenes:
         assert (out / f"success_vs_speedup-{scene}.png").read_bytes()[:4] == b"\x89PNG"
+        assert (out / f"frontier-{scene}.png").read_bytes()[:4] == b"\x89PNG"  # base-k8 and base-k64 ran
         assert any(p.name.startswith(f"episode-{scene}-") and p.suffix == ".png" for p in out.iterdir())
     assert (out / "tau_sweep-static.png").exists() and (out / "tau_sweep-dynamic.png").exists()
     # rerunning resumes: nothing new is run
