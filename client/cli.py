@@ -100,6 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.1,
         help="replan gate: the share of needed replans its calibrated threshold may miss (default 0.1)",
     )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set any EdgeConfig field by name (e.g. --set gate_miss=0.2 --set verify_every=4), after the flags",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
     p.add_argument("--dynamic", action="store_true", help="dynamic scene: one seeded perturbation per episode")
     p.add_argument("--realtime", action="store_true", help="step at --hz of wall time while the planner computes")
@@ -353,6 +360,10 @@ def main(argv: list[str] | None = None) -> int:
             from svvla.client.gate import GATE_BACKOFF
 
             edge_config = dataclasses.replace(edge_config, replan_backoff=GATE_BACKOFF)
+        if args.set:
+            from svvla.client.config import parse_settings
+
+            edge_config = dataclasses.replace(edge_config, **parse_settings(args.set))
         env = TabletopEnv(
             args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic
         )

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import dataclass, fields
+from typing import Any, Literal
 
 Policy = Literal["sv", "open-loop", "verifier-action"]
 
@@ -73,3 +73,35 @@ class RealtimeConfig:
             raise ValueError("hz must be positive")
         if self.lead_steps is not None and self.lead_steps < 1:
             raise ValueError("lead_steps must be >= 1")
+
+
+SETTABLE = {f.name: f for f in fields(EdgeConfig) if f.name not in ("plan_timeout",)}
+"""EdgeConfig fields `--set key=value` reaches (the plan timeout has its own flag)."""
+
+
+def parse_settings(items: list[str]) -> dict[str, Any]:
+    """`key=value` strings -> EdgeConfig field values, typed by the field's default (int, float, bool,
+    str, or an int that may be `none`); a clear error for an unknown key or a value of the wrong kind."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in SETTABLE:
+            raise ValueError(f"--set {item!r}: want key=value with key one of {', '.join(sorted(SETTABLE))}")
+        default = SETTABLE[key].default
+        text = raw.strip()
+        try:
+            if isinstance(default, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                value: Any = text.lower() in ("true", "1")
+            elif isinstance(default, int) or (default is None and key == "execute_horizon"):
+                value = None if text.lower() == "none" else int(text)
+            elif isinstance(default, float):
+                value = float(text)
+            else:
+                value = text
+        except ValueError:
+            raise ValueError(f"--set {item!r}: {key} takes a {type(default).__name__}") from None
+        out[key] = value
+    return out

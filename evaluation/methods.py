@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, replace
+from typing import Any
 
+from svvla.client.config import parse_settings
 from svvla.client.gate import GATE_BACKOFF
 from svvla.client.runtime import EdgeConfig
 
@@ -28,8 +30,13 @@ class Method:
     replan_backoff: int = 0  # sv: double the replan gap after each quick replan, up to this many actions
     verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
     missing: str | None = None  # why the method cannot run yet
+    overrides: tuple[tuple[str, Any], ...] = ()  # EdgeConfig fields set by name (`--set key=value`)
 
     def edge_config(self, plan_timeout: float) -> EdgeConfig:
+        """The runtime's config for this method; `overrides` (from `--set`) win over the name's settings."""
+        return replace(self._named_config(plan_timeout), **dict(self.overrides))
+
+    def _named_config(self, plan_timeout: float) -> EdgeConfig:
         return EdgeConfig(
             policy=self.policy,  # type: ignore[arg-type]
             tau=self.tau,
@@ -103,6 +110,9 @@ def method_named(name: str) -> Method:
     `+moving` (real time, sv: go on with the chunk while the replan after a deviation is computed)."""
     if name in METHODS:
         return METHODS[name]
+    if name.endswith("]") and "[" in name:  # a method with --set overrides, as result rows name it
+        base_name, _, label = name[:-1].partition("[")
+        return with_settings(method_named(base_name), parse_settings(label.split(",")))
     if name.endswith(MOVING) and len(name) > len(MOVING):
         base = method_named(name[: -len(MOVING)])
         if base.policy != "sv" or base.keep_moving:
@@ -156,6 +166,17 @@ def method_named(name: str) -> Method:
         gate_miss=miss,
         replan_backoff=int(grid["backoff"]) if grid["backoff"] else base.replan_backoff,
     )
+
+
+def with_settings(method: Method, settings: dict[str, Any]) -> Method:
+    """`method` with EdgeConfig fields overridden; its name says so (`sv-gate[gate_miss=0.2]`), so rows of
+    the plain method and of the overridden one never mix. The combination is validated here."""
+    if not settings:
+        return method
+    label = ",".join(f"{k}={v}" for k, v in settings.items())
+    out = replace(method, name=f"{method.name}[{label}]", overrides=tuple(settings.items()))
+    out.edge_config(1.0)  # EdgeConfig refuses what does not go together
+    return out
 
 
 def resolve(names: list[str], realtime: bool = False) -> list[Method]:

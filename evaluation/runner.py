@@ -10,7 +10,7 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ class EvalConfig:
     dynamic: bool = False  # one seeded perturbation per episode (svvla.sim.dynamic)
     realtime: bool = False  # the simulator steps at 20 Hz of wall time while the planner computes
     planner_latency_ms: float = 0.0  # the server takes at least this long per pass (paper: 1373)
+    settings: dict[str, Any] = field(default_factory=dict)  # EdgeConfig overrides for every method (`--set`)
 
     @property
     def scene(self) -> str:
@@ -131,7 +132,8 @@ class _Bench:
         else:
             runtime = EdgeRuntime(env, self.client, verifier, edge, self.info)
         stats = runtime.run_episode(seed, on_frame=on_frame)
-        return {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json(), "seed": seed}
+        row = {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json(), "seed": seed}
+        return {**row, "config": asdict(edge)}  # what it ran with: tables read it, not a re-parsed name
 
     def _self_verifier(self, suite: str) -> Any:
         """A fresh plan per check from this suite's environment (`sv-self`)."""
@@ -154,7 +156,9 @@ class _Bench:
 def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
     """Run what is missing from `cfg.out/results.jsonl`, then write `tables.md`, the plots and one
     episode's timeline and video; returns the tables path."""
-    methods: list[Method] = resolve(cfg.methods, realtime=cfg.realtime)
+    from svvla.evaluation.methods import with_settings
+
+    methods: list[Method] = [with_settings(m, cfg.settings) for m in resolve(cfg.methods, realtime=cfg.realtime)]
     cfg.out.mkdir(parents=True, exist_ok=True)
     if cfg.command:
         with open(cfg.out / "commands.txt", "a") as f:

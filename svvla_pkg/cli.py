@@ -78,6 +78,7 @@ def _train_gate(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from svvla.client.config import parse_settings
     from svvla.evaluation.runner import EvalConfig, run_eval
 
     try:
@@ -101,6 +102,7 @@ def _eval(args: argparse.Namespace) -> int:
             realtime=args.realtime,
             video=not args.no_video,
             planner_latency_ms=args.planner_latency_ms,
+            settings=parse_settings(args.set),
         )
         from svvla.sim.tasks import SUITES
 
@@ -298,6 +300,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--verifier-no-context", type=Path, default=None, help="for sv-no-context")
     ev.add_argument("--verifier-no-image", type=Path, default=None, help="for sv-no-image")
     ev.add_argument("--verifier-plan", type=Path, default=None, help="for sv-plan (a plan-aware verifier)")
+    ev.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an EdgeConfig field for every method (e.g. gate_miss=0.2); the method's name says so",
+    )
     ev.add_argument("--gate", type=Path, default=None, help="for sv-gate (a replan gate, `svvla train gate`)")
     ev.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
     ev.add_argument(
