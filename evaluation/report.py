@@ -14,7 +14,7 @@ from typing import Any
 
 from svvla.evaluation.tables import PAPER_COST, wilson
 
-HEADLINE_RECORD = "heldout"  # the manifest record the README's headline table comes from
+HEADLINE_RECORDS = ("heldout", "heldout-realtime")  # the manifest records the README's headline comes from
 HEADLINE_METHODS = ("base-k8", "base-k64", "sv", "sv-gate", "sv-self")
 NOTES = {
     "base-k8": "open loop, replan every 8 actions (the paper's BASE)",
@@ -89,24 +89,33 @@ def results_markdown(manifest: dict[str, Any]) -> str:
             out += ["```json", json.dumps(record.get("summary", {}), indent=1), "```"]
             continue
         for scene, methods in record["results"].items():
-            out += [f"### {scene.capitalize()} scenes", "", *scene_table(methods), ""]
+            out += [f"### {_scene_title(scene)}", "", *scene_table(methods), ""]
         if record.get("commands"):
             out += ["Commands:", "", "```", *record["commands"], "```"]
     return "\n".join(out).rstrip() + "\n"
 
 
 def headline_markdown(manifest: dict[str, Any]) -> str:
-    """The README's headline: the held-out record's main methods, one table per scene."""
-    record = manifest.get("results", {}).get(HEADLINE_RECORD)
-    if record is None:
-        return f"(no `{HEADLINE_RECORD}` evaluation recorded in the manifest yet)\n"
+    """The README's headline: the held-out records' main methods, one table per scene."""
+    records = [manifest.get("results", {}).get(name) for name in HEADLINE_RECORDS]
+    if not any(records):
+        return f"(no {' or '.join(HEADLINE_RECORDS)} evaluation recorded in the manifest yet)\n"
     out = []
-    for scene, methods in record["results"].items():
-        picked = {m: methods[m] for m in HEADLINE_METHODS if m in methods}
-        episodes = sum(s["episodes"] for s in next(iter(picked.values())).values()) if picked else 0
-        out += [f"**{scene.capitalize()} scenes**, held-out seeds ({episodes} episodes a row):", ""]
-        out += [*scene_table(picked, NOTES), ""]
+    for record in filter(None, records):
+        for scene, methods in record["results"].items():
+            picked = {m: methods[m] for m in HEADLINE_METHODS if m in methods}
+            if not picked:
+                continue
+            episodes = sum(s["episodes"] for s in next(iter(picked.values())).values())
+            out += [f"**{_scene_title(scene)}**, held-out seeds ({episodes} episodes a row):", ""]
+            out += [*scene_table(picked, NOTES), ""]
     return "\n".join(out)
+
+
+def _scene_title(scene: str) -> str:
+    """'dynamic' -> 'Dynamic scenes'; 'dynamic-realtime-1373ms' -> 'Dynamic scenes in real time (planner >= 1373ms)'."""
+    kind, _, latency = scene.partition("-realtime-")
+    return f"{kind.capitalize()} scenes" + (f" in real time at 20 Hz (planner ≥ {latency} per pass)" if latency else "")
 
 
 def write_docs(repo: Path, manifest: dict[str, Any]) -> list[Path]:
