@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import itertools
@@ -149,9 +150,18 @@ def frontier(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST
     fig, ax = plt.subplots(figsize=(7.6, 4.4))
     xs = [avg[m]["planner_calls"] for _, m in loop]
     ys = [100 * avg[m]["success"] for _, m in loop]
-    ax.plot(xs, ys, "o-", color="0.45", label="open loop base-k<N>")
+    ax.scatter(xs, ys, color="0.45", s=22, zorder=2, label="open loop base-k<N> (N beside each)")
     for (k, _), x, y in zip(loop, xs, ys, strict=True):
         ax.annotate(str(k), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color="0.35")
+    line = open_loop_frontier(avg)
+    ax.plot(
+        [c for c, _ in line],
+        [100 * s for _, s in line],
+        "-",
+        color="0.45",
+        lw=1.5,
+        label="open-loop frontier (none beats it in both)",
+    )
     selfs = sorted(
         (method_named(m).tau, m)
         for m in avg
@@ -189,6 +199,10 @@ def frontier(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST
             zorder=3,
         )
     ax.set_xscale("log")
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(
+        matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}" if v in (2, 3, 5, 20, 30, 50) else "")
+    )
     ax.set_xlabel("planner calls per episode (log scale)")
     ax.set_ylabel("success, average over suites (%)")
     ax.set_ylim(-3, 103)
