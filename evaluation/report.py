@@ -17,10 +17,10 @@ from svvla.evaluation.tables import PAPER_COST, wilson
 HEADLINE_RECORDS = ("heldout", "heldout-realtime")  # the manifest records the README's headline comes from
 HEADLINE_METHODS = ("base-k8", "base-k64", "sv", "sv-gate", "sv-self")
 NOTES = {
-    "base-k8": "open loop, replan every 8 actions (the paper's BASE)",
+    "base-k8": "open loop, replan every 8 actions: the paper's BASE",
     "base-k64": "open loop, the whole chunk",
     "sv": "the paper's verifier, tau 0.2",
-    "sv-gate": "**the replan gate (the default)**",
+    "sv-gate": "**the replan gate, the default**",
     "sv-self": "bound: a fresh plan as reference",
 }
 BEGIN, END = "<!-- results:begin (svvla checkpoints results --markdown) -->", "<!-- results:end -->"
@@ -54,7 +54,7 @@ def scene_table(methods: dict[str, dict[str, dict[str, Any]]], notes: dict[str, 
     base = pooled(methods["base-k8"]) if "base-k8" in methods else None
     head = "| method | " + " | ".join(suites) + " | success [95%] | planner calls | base-k8 calls / calls "
     head += "| verifier calls | steps | of which still | projected s (paper costs) | projected s (edge verifier) |"
-    lines = [head, "|---|" + "---|" * (len(suites) + 9)]
+    lines = [head, "|---|" + "---|" * (len(suites) + 8)]
     for method, per in methods.items():
         p = pooled(per)
         lo, hi = p["interval95"]
