@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+from svvla.protocol.actions import normalize
 
 
 def normalize_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """Environment units -> [-1, 1] with the planner's q01/q99 bounds (inverse of OFT's unnormalise)."""
-    span = np.maximum(high - low, 1e-8)
-    return np.clip(2.0 * (np.asarray(action, np.float64) - low) / span - 1.0, -1.0, 1.0)
+    """Environment units -> [-1, 1] with the planner's q01/q99 bounds, in float64 (`svvla.protocol.actions`)."""
+    return normalize(np.asarray(action, np.float64), low, high)
 
 
 def action_gap(reference: np.ndarray, planned: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:

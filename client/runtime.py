@@ -40,6 +40,7 @@ from svvla.client.plan_source import PlanSource, ReceivedPlan
 from svvla.client.step_rule import ChunkState, StepRule
 from svvla.client.verifier import Verifier
 from svvla.protocol import ServerInfo
+from svvla.protocol.actions import unnormalize
 
 log = logging.getLogger(__name__)
 
@@ -372,8 +373,7 @@ class EdgeRuntime:
 
     def to_action(self, reference: np.ndarray) -> np.ndarray:
         """The verifier's normalised a'_t in the environment's action units."""
-        ref = np.clip(reference, -1.0, 1.0)
-        return (0.5 * (ref + 1.0) * (self._high - self._low) + self._low).astype(np.float32)
+        return unnormalize(reference, self._low, self._high)
 
     def count_plan(self, plan: ReceivedPlan, t: int, stats: EpisodeStats, used: bool = True) -> None:
         """A chunk that arrived at step t: its call and its time (and, `used`, that it starts there)."""

@@ -20,6 +20,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from safetensors.torch import load_file, save_file
 from svvla.protocol import Observation
+from svvla.protocol.actions import unnormalize
 from svvla.server.planner import PlanBatch, Planner, PlannerSpec
 from torch import nn
 
@@ -321,8 +322,7 @@ class OFTPlanner(Planner):
 
     def unnormalize(self, actions: np.ndarray) -> np.ndarray:
         """OFT's a = 0.5 (x + 1)(q99 - q01) + q01, after clipping x to [-1, 1]."""
-        x = np.clip(actions, -1.0, 1.0)
-        return (0.5 * (x + 1.0) * (self._high - self._low) + self._low).astype(np.float32)
+        return unnormalize(actions, self._low, self._high)
 
     @torch.inference_mode()
     def plan(self, observations: Sequence[Observation]) -> PlanBatch:

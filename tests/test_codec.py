@@ -223,3 +223,16 @@ def test_the_protocol_doc_names_every_message_kind() -> None:
     doc = (Path(__file__).resolve().parent.parent / "docs" / "protocol.md").read_text()
     for name, kind in kinds.items():
         assert f"| `{name}` | `{kind}` |" in doc, name
+
+
+def test_action_normalisation_round_trips_and_clips() -> None:
+    from svvla.protocol.actions import normalize, unnormalize
+
+    low, high = np.array([-0.5, 0.0, 1.0]), np.array([0.5, 2.0, 1.0])  # the last dimension never moves
+    a = np.array([[0.25, 1.5, 1.0], [-0.5, 0.0, 1.0]])
+    x = normalize(a, low, high)
+    np.testing.assert_allclose(x[:, :2], [[0.5, 0.5], [-1.0, -1.0]])
+    assert np.all(np.isfinite(x)) and np.all(np.abs(x) <= 1.0)
+    np.testing.assert_allclose(unnormalize(x, low, high)[:, :2], a[:, :2], atol=1e-6)
+    assert unnormalize(np.array([[3.0, -3.0, 0.0]]), low, high).tolist() == [[0.5, 0.0, 1.0]]  # clipped first
+    assert unnormalize(x.astype(np.float32), low.astype(np.float32), high.astype(np.float32)).dtype == np.float32

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from svvla.protocol.actions import normalize as actions_normalize
 from svvla.sim.record import dataset_file
 
 
@@ -124,7 +125,8 @@ def action_bounds(demos: list[Demo], min_span: float = 0.5) -> tuple[np.ndarray,
 
 
 def normalize(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    return np.clip(2.0 * (actions - low) / (high - low) - 1.0, -1.0, 1.0).astype(np.float32)
+    """Training targets in the planner's normalised space, float32 (`svvla.protocol.actions`)."""
+    return actions_normalize(actions, low, high).astype(np.float32)
 
 
 def chunk_targets(demo: Demo, t: int, k: int) -> np.ndarray:
