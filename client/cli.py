@@ -120,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--plan-timeout", type=float, default=5.0, help="seconds to wait for one chunk")
     p.add_argument("--server-id", default=None, help="use this planner server only")
+    p.add_argument("--model", default="oft", help="the planner model the servers serve (a plugin's name for its own)")
     p.add_argument(
         "--wait-for-planner",
         type=float,
@@ -140,7 +141,10 @@ def _connect(args: argparse.Namespace) -> tuple[PlannerClient, LocalPlanner | No
     """A client to the requested planner, or to a local one started here."""
     if args.connect or args.config:
         client = PlannerClient(
-            session=session_config_from_args(args), server_id=args.server_id, timeout=args.plan_timeout
+            model=args.model,
+            session=session_config_from_args(args),
+            server_id=args.server_id,
+            timeout=args.plan_timeout,
         )
         try:
             client.wait_for_server(timeout=args.wait_for_planner)
@@ -149,13 +153,19 @@ def _connect(args: argparse.Namespace) -> tuple[PlannerClient, LocalPlanner | No
             raise SystemExit(f"svvla-edge: {exc} at {', '.join(args.connect) or args.config}") from None
         return client, None
     if args.planner is None:
-        probe = PlannerClient(connect=[DEFAULT_ENDPOINT], server_id=args.server_id, timeout=args.plan_timeout)
+        probe = PlannerClient(
+            model=args.model, connect=[DEFAULT_ENDPOINT], server_id=args.server_id, timeout=args.plan_timeout
+        )
         try:
             sid = probe.wait_for_server(timeout=1.5)
             print(f"using planner {sid!r} found at {DEFAULT_ENDPOINT}", flush=True)
             return probe, None
         except PlannerUnavailable:
             probe.close()
+    if args.model != "oft":
+        raise SystemExit(
+            f"svvla-edge: no {args.model!r} planner at {DEFAULT_ENDPOINT}; the local one serves oft (--connect)"
+        )
     local = LocalPlanner(["--checkpoint", str(args.planner)] if args.planner else []).start()
     why = f"serving {args.planner}" if args.planner else f"no planner reachable at {DEFAULT_ENDPOINT}"
     print(

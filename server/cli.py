@@ -21,7 +21,11 @@ log = logging.getLogger("svvla.server")
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="svvla-planner-server", description=__doc__)
-    p.add_argument("--model", choices=["oft"], default="oft", help="planner model family")
+    p.add_argument(
+        "--model",
+        default="oft",
+        help="planner: oft (built in), a name from the svvla.planners entry points, or module:Class",
+    )
     p.add_argument(
         "--checkpoint",
         type=Path,
@@ -65,6 +69,15 @@ def load_planner(model: str, checkpoint: Path | None, device: str, seed: int, mo
 
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit(f"--device {device}: CUDA is not available on this machine")
+    if model != "oft":
+        from svvla.server import plugins
+
+        if model_config is not None:
+            raise ValueError("--model-config sizes the built-in oft planner only")
+        planner = plugins.load(model, checkpoint, device, seed)
+        spec = planner.spec()
+        state = f"trained checkpoint {spec.checkpoint}" if spec.trained else "UNTRAINED"
+        return planner, f"{spec.model} from {model} ({state})"
     if checkpoint is not None and model_config is not None:
         raise ValueError("--model-config sizes a fresh model; a checkpoint brings its own config")
     path = checkpoint or (None if model_config else default_planner_checkpoint())
@@ -132,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         where = "listening on " + ", ".join(session.listen)
     else:
         where = "connected to " + (", ".join(session.connect) or f"the endpoints of {args.config}")
-    print(f"svvla planner '{args.model}' server_id={server_id} ready, {where}; model: {what}", flush=True)
+    print(f"svvla planner '{service.model}' server_id={server_id} ready, {where}; model: {what}", flush=True)
     stop.wait()
     service.stop()
     print(
