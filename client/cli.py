@@ -24,10 +24,9 @@ from svvla.client.local_planner import LocalPlanner
 from svvla.client.planner_client import PlannerClient
 from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
 from svvla.client.runtime import EdgeConfig, EdgeRuntime, EpisodeStats, summarize
-from svvla.protocol.session import add_session_args, session_config_from_args
+from svvla.protocol.session import DEFAULT_ENDPOINT, add_session_args, session_config_from_args
 from svvla.sim.tasks import SUITES
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 log = logging.getLogger("svvla.edge")
 
 

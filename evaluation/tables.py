@@ -181,7 +181,12 @@ def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -
             f"{st['projected_edge_s']:.2f} |"
         )
     specs = {m: known_method(m) for m in methods}
-    verified = [m for m in methods if specs[m] is not None and specs[m].verifier is not None]
+    configs = {m: next((r["config"] for r in rows if r["method"] == m and r.get("config")), None) for m in methods}
+    verified = [
+        m
+        for m in methods
+        if (configs[m] or {}).get("policy") in ("sv", "verifier-action") or (specs[m] is not None and specs[m].verifier)
+    ]
     if verified:
         ref = averages.get("sv")
         lines += [
@@ -193,12 +198,14 @@ def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for m in verified:
-            spec, st, avg = specs[m], pooled[m], averages[m]
-            assert spec is not None
+            st, avg = pooled[m], averages[m]
+            # what the rows ran with; rows written before they carried their config: what the name says
+            spec = configs[m] or {k: getattr(specs[m], k) for k in ("policy", "tau", "verify_every", "min_replan_gap")}
             delta = None if ref is None or avg is None else 100 * (avg - ref)
-            own = "every step" if spec.policy == "verifier-action" else f"{st['fallbacks']:.1f}"  # a'_t executed
+            own = "every step" if spec["policy"] == "verifier-action" else f"{st['fallbacks']:.1f}"  # a'_t executed
             lines.append(
-                f"| {m} | {spec.tau if spec.policy == 'sv' else '—'} | {spec.verify_every} | {spec.min_replan_gap} | "
+                f"| {m} | {spec['tau'] if spec['policy'] == 'sv' else '—'} | {spec['verify_every']} | "
+                f"{spec['min_replan_gap']} | "
                 f"{_fmt(avg, '.1%')} | {_fmt(delta, '+.1f')} | {st['replans']:.1f} | {own} | "
                 f"{st['steps_per_call']:.1f} | {_fmt(speedups[m])}× |"
             )

@@ -11,6 +11,9 @@ from typing import Literal
 
 import zenoh
 
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where a planner server listens and an edge looks when neither is told otherwise."""
+
 Mode = Literal["peer", "client", "router"]
 
 

@@ -11,11 +11,10 @@ import threading
 from pathlib import Path
 
 import zenoh
-from svvla.protocol.session import add_session_args, session_config_from_args
+from svvla.protocol.session import DEFAULT_ENDPOINT, add_session_args, session_config_from_args
 from svvla.server.padded import PaddedPlanner
 from svvla.server.service import PlannerService, ServiceConfig
 
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 log = logging.getLogger("svvla.server")
 
 
@@ -116,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     server_id = args.server_id or f"{os.uname().nodename.split('.')[0]}-{os.getpid()}"
     try:
-        default_listen = () if args.connect or args.config else (DEFAULT_LISTEN,)  # a config file has its own
+        default_listen = () if args.connect or args.config else (DEFAULT_ENDPOINT,)  # a config file has its own
         session = session_config_from_args(args, listen=default_listen)
         config = ServiceConfig(
             server_id=server_id,

@@ -31,3 +31,27 @@ def test_a_method_with_settings_is_named_for_them_and_validated() -> None:
     assert with_settings(method_named("base-k8"), {}) is method_named("base-k8")
     with pytest.raises(ValueError):
         with_settings(method_named("sv"), {"replan_backoff": 100})  # past the chunk: EdgeConfig refuses
+
+
+def test_tables_read_the_config_rows_ran_with_not_the_name() -> None:
+    from dataclasses import asdict
+
+    from svvla.evaluation.tables import markdown
+
+    ran = asdict(with_settings(method_named("sv-gate"), {"tau": 0.3, "verify_every": 2}).edge_config(5.0))
+    rows = [
+        {
+            "scene": "static",
+            "suite": "goal",
+            "method": "sv-gate",
+            "seed": s,
+            "success": True,
+            "steps": 40,
+            "planner_calls": 3,
+            "verifier_calls": 20,
+            "config": ran,
+        }
+        for s in range(3)
+    ]
+    table3 = [line for line in markdown(rows).splitlines() if line.startswith("| sv-gate | ")][-1]
+    assert table3.startswith("| sv-gate | 0.3 | 2 | 0 | 100.0%")  # the name alone would say tau 0.2, every 1
