@@ -11,7 +11,7 @@ from svvla.client.gate import GateConfig, GateModel, TorchGate, calibrate, looka
 from svvla.client.runtime import EdgeConfig, EdgeRuntime
 from svvla.evaluation.methods import method_named
 
-from tests.test_runtime import ScriptedPlanner, StepEnv, tags
+from tests.fakes import ScriptedPlanner, StepEnv, tags
 
 TINY_GATE = GateConfig(
     image_size=16, patch=4, dim=16, depth=1, heads=2, context_dim=3, hidden=16, cameras=("agentview",)

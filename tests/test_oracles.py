@@ -14,7 +14,7 @@ from svvla.evaluation.methods import resolve
 from svvla.evaluation.oracles import PlannerVerifier
 from svvla.protocol import ServerInfo, ServerTiming
 
-from tests.test_runtime import K, info
+from tests.fakes import K, info
 
 INFO = info()  # test_runtime's: bounds [-1, 1], so normalised and env units agree
 

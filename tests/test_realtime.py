@@ -12,7 +12,7 @@ from svvla.client.plan_source import ReceivedPlan
 from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
 from svvla.client.runtime import EdgeConfig
 
-from tests.test_runtime import ScriptedPlanner, ScriptedVerifier, StepEnv, tags
+from tests.fakes import ScriptedPlanner, ScriptedVerifier, StepEnv, tags
 
 HZ = 50.0
 DELAY = 0.2  # seconds per plan: 10 ticks at 50 Hz
