@@ -9,6 +9,7 @@ layer, or that layer's full token sequence (`context_mode="tokens"`).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import zlib
@@ -265,8 +266,11 @@ class OFTPlanner(Planner):
         meta = cls._meta(path)
         model = OFTModel(OFTConfig.model_validate(meta["config"]))
         model.load_state_dict(load_file(path / WEIGHTS_FILE, device="cpu"))
+        # edges are told which model this is (folder name and weights hash), not where it lies on the server
+        digest = hashlib.sha256((path / WEIGHTS_FILE).read_bytes()).hexdigest()[:16]
+        identity = f"{path.resolve().name} (weights sha256 {digest})"
         return cls(
-            model, Normalization.model_validate(meta["normalization"]), device, trained=True, checkpoint=str(path)
+            model, Normalization.model_validate(meta["normalization"]), device, trained=True, checkpoint=identity
         )
 
     def save(self, path: str | Path, extra: dict | None = None) -> None:

@@ -260,3 +260,15 @@ def test_film_conditioning_reads_word_order() -> None:
     with torch.inference_mode():
         cond = planner.model.instruction_mlp(planner.model.word_embed(words).flatten(1))
     assert not torch.allclose(cond[0], cond[1])
+
+
+def test_a_loaded_planner_tells_edges_its_name_and_weights_hash_not_its_path(tmp_path) -> None:
+    import hashlib
+
+    from svvla.server.oft import WEIGHTS_FILE, OFTPlanner
+
+    folder = tmp_path / "deep" / "where" / "my-planner"
+    OFTPlanner.fresh(seed=1).save(folder)
+    named = OFTPlanner.load(folder).spec().checkpoint
+    digest = hashlib.sha256((folder / WEIGHTS_FILE).read_bytes()).hexdigest()[:16]
+    assert named == f"my-planner (weights sha256 {digest})" and str(tmp_path) not in named
