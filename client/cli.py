@@ -23,7 +23,7 @@ from svvla.client.errors import PlannerUnavailable
 from svvla.client.local_planner import LocalPlanner
 from svvla.client.planner_client import PlannerClient
 from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
-from svvla.client.runtime import EdgeConfig, EdgeRuntime, EpisodeStats, summarize
+from svvla.client.runtime import EdgeConfig, EdgeRuntime, EpisodeStats, episode_means
 from svvla.protocol.session import DEFAULT_ENDPOINT, add_session_args, session_config_from_args
 from svvla.sim.tasks import SUITES
 
@@ -231,7 +231,7 @@ def _check_compatible(env: Any, info: Any, verifier: Any) -> None:
 
 def _write_report(path: Path, config: dict[str, Any], episodes: list[EpisodeStats]) -> None:
     """`{config, episodes, summary}` as JSON, replaced atomically so a reader never sees half a file."""
-    report = {"config": config, "episodes": [e.to_json() for e in episodes], "summary": summarize(episodes)}
+    report = {"config": config, "episodes": [e.to_json() for e in episodes], "summary": episode_means(episodes)}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(report, indent=2))
@@ -434,7 +434,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\ninterrupted: {len(episodes)} of {args.episodes} episodes finished", flush=True)
         if episodes:
             untrained = not info.trained or (uses_verifier and not verifier.trained)
-            _print_summary(summarize(episodes), planner_what, verifier_what, args.policy, untrained)
+            _print_summary(episode_means(episodes), planner_what, verifier_what, args.policy, untrained)
         if args.report is not None and episodes:
             print(f"report written to {args.report}")
     finally:

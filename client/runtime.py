@@ -44,7 +44,7 @@ from svvla.protocol.actions import unnormalize
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EdgeConfig", "EdgeRuntime", "EpisodeStats", "Policy", "RealtimeConfig", "summarize"]
+__all__ = ["EdgeConfig", "EdgeRuntime", "EpisodeStats", "Policy", "RealtimeConfig", "episode_means"]
 
 
 @dataclass
@@ -424,7 +424,7 @@ class EdgeRuntime:
         return obs, False
 
 
-def summarize(episodes: list[EpisodeStats]) -> dict[str, Any]:
+def episode_means(episodes: list[EpisodeStats]) -> dict[str, Any]:
     """Means per episode, and the success rate."""
     n = max(len(episodes), 1)
 

@@ -1,10 +1,11 @@
 """The edge verifier: a small ViT encoder phi, FC fusion with F0, and a head predicting a'_t.
 
-E_t = phi(I_t); Z_t = FC([E_t || F0]); a'_t = head(Z_t), in normalised action units [-1, 1].
+h_t = phi(I_t); Z_t = FC([h_t || F0]); a'_t = head(Z_t), in normalised action units [-1, 1] (the paper
+writes E_t for the image feature; here E_t is only the deviation of `client/deviation.py`).
 Ablations by config: `use_context=False` drops F0, `use_image=False` drops I_t (paper Table 3).
 `use_plan=True` (an extension, not in the paper) also feeds the planned action a_t being checked and
-predicts a correction to it, a'_t = a_t + head(Z_t): E_t is then the correction the verifier thinks the
-plan needs, not the gap between two independent estimates that are each as far from the truth.
+predicts a correction to it, a'_t = a_t + head(Z_t): the deviation E_t is then the correction the
+verifier thinks the plan needs, not the gap between two independent estimates each as far from the truth.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ on the real state, so recorded demonstrations include recoveries from states off
 optional off-centre descent (`grasp_offset`) is a steady push on the executed action while the
 gripper goes down to the object, lifted for its last `OFFSET_FREE_Z` metres: the demonstrations then
 hold low, open, off-centre grippers and the expert's re-centring from there, the states a learned
-policy reaches before it closes on an object's edge and loses it (`bench/rollout_outcomes.py`).
+policy reaches before it closes on an object's edge and loses it (`research/rollout_outcomes.py`).
 """
 
 from __future__ import annotations

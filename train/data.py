@@ -44,7 +44,7 @@ class Frames:
     """One camera's frames kept as the file's own gzip chunks (one per frame) and inflated on index:
     about a tenth of the memory of decoded uint8 arrays, which is what lets a training set of
     thousands of demonstrations fit in RAM, for a few per cent of a training step
-    (`bench/frame_memory.py` measures both)."""
+    (`research/frame_memory.py` measures both)."""
 
     def __init__(self, blobs: list[bytes], shape: tuple[int, ...]) -> None:
         self.blobs, self.frame_shape = blobs, shape

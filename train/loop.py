@@ -208,7 +208,7 @@ def run_loop(
         for group in opt.param_groups:
             group["lr"] = lr_at(step, cfg)
         # plain matmul attention: for these short token sequences CPU flash attention makes a whole
-        # training step slower (`bench/attention.py` measures the ratio)
+        # training step slower (`research/attention.py` measures the ratio)
         with sdpa_kernel(SDPBackend.MATH):
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss = loss_fn(model, sample(rng))

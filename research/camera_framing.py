@@ -5,7 +5,7 @@ dozen pixels. This renders seeded scenes of a suite with the scene's own camera 
 pose, counts each movable object's visible pixels (MuJoCo's segmentation render), and writes the
 two views side by side:
 
-    python bench/camera_framing.py --suite object --seeds 20 --out camera_framing.png
+    python research/camera_framing.py --suite object --seeds 20 --out camera_framing.png
 """
 
 from __future__ import annotations

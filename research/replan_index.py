@@ -7,8 +7,8 @@ index 1 (a chunk planned from the current observation) and more further in; one 
 index-1 checks drives sv into a replan loop, one planned action per planner call (the share of chunks
 that ran a single action, printed below each table).
 
-    python bench/replan_index.py --results runs/eval9/results.jsonl
-    python bench/replan_index.py --results runs/eval9/results.jsonl --pair base-k8 sv-every8
+    python research/replan_index.py --results runs/eval9/results.jsonl
+    python research/replan_index.py --results runs/eval9/results.jsonl --pair base-k8 sv-every8
 
 `--pair A B` also lists the seeds A solves and B does not, with the number of actions of B's first
 chunk that ran before its first replan (or its second planner call).

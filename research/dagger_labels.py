@@ -4,7 +4,7 @@ pick, and how many of their labels move up (back towards the approach height) or
 states with the object held between the fingers, how many are labelled "open the gripper" (in an
 expert's own demonstrations only its release does that).
 
-    python bench/dagger_labels.py --data data/spatial data/object data/goal --data data/dagger1/spatial ...
+    python research/dagger_labels.py --data data/spatial data/object data/goal --data data/dagger1/spatial ...
 
 Each `--data` group is one row (e.g. the demonstrations, then each DAgger round). Object positions
 are replayed from the recorded MuJoCo states (`svvla.train.privileged`).

@@ -6,7 +6,7 @@ object sat between the fingers when it left the table (x: along the finger pads,
 camera sees as depth; y: the closing direction). Reads policy-driven datasets (`svvla data collect
 --policy P`), which keep failed episodes, their MuJoCo states and the executed actions.
 
-    python bench/rollout_outcomes.py --data runs/check/spatial runs/check/object runs/check/goal
+    python research/rollout_outcomes.py --data runs/check/spatial runs/check/object runs/check/goal
 
 For tasks that push or open rather than pick, "lifted" stays near zero by design.
 """

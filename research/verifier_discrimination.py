@@ -3,7 +3,7 @@ actions at a time) with the scripted expert labelling every state. At every step
 verifier's E_t against the planned action, and the distance (same E units) to the expert's action
 of the stale planned action and of a fresh plan's first action made from this very state.
 
-    python bench/verifier_discrimination.py --suites spatial,object,goal --episodes 5
+    python research/verifier_discrimination.py --suites spatial,object,goal --episodes 5
 
 Prints, by index within the chunk, the mean E_t, the stale plan's and the fresh plan's error and
 the verifier's own; per dimension, the same errors; and the AUC of E_t (all dimensions, without

@@ -3,8 +3,8 @@ up to each episode's first close command, the true horizontal offset of the inst
 the gripper (replayed MuJoCo states) beside the error of the planner's auxiliary head, which was
 trained to regress exactly that offset (`svvla.train.privileged`).
 
-    python bench/grasp_perception.py --planner runs/planner/planner --data runs/check_S ...   # its own rollouts
-    python bench/grasp_perception.py --planner runs/planner/planner --data data/fresh/S ...   # expert episodes
+    python research/grasp_perception.py --planner runs/planner/planner --data runs/check_S ...   # its own rollouts
+    python research/grasp_perception.py --planner runs/planner/planner --data data/fresh/S ...   # expert episodes
 
 An error about as large as the true offset in the planner's own rollouts, small on the expert's, says
 it has learnt "the gripper is centred when it closes" rather than to see the offset: the expert's

@@ -2,7 +2,7 @@
 t in the chunk and by action dimension, and with its inputs taken away: instructions shuffled across
 the batch (does it read the instruction?), images blanked (does it look?).
 
-    python bench/planner_probe.py --planner runs/planner/planner --data data/spatial data/object data/goal
+    python research/planner_probe.py --planner runs/planner/planner --data data/spatial data/object data/goal
 
 Uses the checkpoint's own validation split (same seed and fraction as its training record), or with
 `--all` every episode of `--data` (data the planner never saw: fresh seeds, another policy's DAgger

@@ -8,7 +8,7 @@ A second table says how soon each method acted on the change: the steps from the
 first chunk planned after it (a clock of horizon K waits up to K; a verifier that notices the change
 should cut that short), as the median and the share of episodes within 4 steps.
 
-    python bench/perturbation_outcomes.py --results runs/eval14d/results.jsonl
+    python research/perturbation_outcomes.py --results runs/eval14d/results.jsonl
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Why `train/loop.py` trains under `sdpa_kernel(SDPBackend.MATH)`: for these short
 (67 tokens) the flash kernel's backward pass dominates a step on CPU. Steps alternate between the
 two backends so drift on a shared machine hits both alike; prints each median and their ratio:
 
-    python bench/attention.py --steps 8 --threads 2
+    python research/attention.py --steps 8 --threads 2
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@ arrays: bytes held for the camera frames, time to build a planner batch from eac
 generator, so the batches are identical — checked), and one planner training step (forward,
 backward, AdamW, bf16 autocast as `svvla train planner` runs it) for scale.
 
-    python bench/frame_memory.py --data runs/suites/spatial runs/suites/object runs/suites/goal
+    python research/frame_memory.py --data runs/suites/spatial runs/suites/object runs/suites/goal
 
 Prints the memory ratio and the batch-building overhead as a share of a training step.
 """
