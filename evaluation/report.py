@@ -17,11 +17,11 @@ from svvla.evaluation.tables import PAPER_COST, wilson
 HEADLINE_RECORDS = ("heldout", "heldout-realtime")  # the manifest records the README's headline comes from
 HEADLINE_METHODS = ("base-k8", "base-k64", "sv", "sv-gate", "sv-self")
 NOTES = {
-    "base-k8": "open loop, replan every 8 actions: the paper's BASE",
-    "base-k64": "open loop, the whole chunk",
-    "sv": "the paper's verifier, tau 0.2",
-    "sv-gate": "**the replan gate, the default**",
-    "sv-self": "bound: a fresh plan as reference",
+    "base-k8": "BASE, replan every 8",
+    "base-k64": "BASE, the whole chunk",
+    "sv": "the paper's verifier",
+    "sv-gate": "**replan gate, default**",
+    "sv-self": "bound: a fresh plan",
 }
 BEGIN, END = "<!-- results:begin (svvla checkpoints results --markdown) -->", "<!-- results:end -->"
 

@@ -51,7 +51,7 @@ def test_docs_are_rewritten_between_the_markers_and_refused_without_them(tmp_pat
     write_docs(tmp_path, manifest)
     readme = (tmp_path / "README.md").read_text()
     assert readme.startswith("intro\n") and readme.endswith("outro\n") and "old table" not in readme
-    assert "| sv-gate (**the replan gate, the default**) | 92% | 92.0%" in readme
+    assert "| sv-gate (**replan gate, default**) | 92% | 92.0%" in readme
     table = [line for line in readme.splitlines() if line.startswith("|")]
     assert len({line.count("|") for line in table}) == 1  # header, rule and rows have as many cells
     assert "base-k3" not in readme  # the headline keeps its methods; docs/results.md has every one
