@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+from svvla.client.checkers import load_checker
 from svvla.client.errors import PlannerUnavailable
 from svvla.client.local_planner import LocalPlanner
 from svvla.client.planner_client import PlannerClient
@@ -179,28 +180,6 @@ def _connect(args: argparse.Namespace) -> tuple[PlannerClient, LocalPlanner | No
         local.stop()
         raise SystemExit(f"svvla-edge: the local planner did not come up: {exc}") from None
     return client, local
-
-
-def _load_verifier(path: Path | None, context_dim: int):
-    """The checker `--verifier` names (a verifier or a replan gate), else the shipped gate, else the
-    shipped verifier, else an untrained verifier (said out loud)."""
-    from svvla.client.gate import TorchGate
-    from svvla.client.verifier import TorchVerifier, VerifierConfig
-    from svvla.server.defaults import default_verifier_checkpoint
-
-    path = path or default_verifier_checkpoint("gate") or default_verifier_checkpoint()
-    if path is not None and TorchGate.is_gate_folder(path):
-        gate = TorchGate.load(path)
-        gate.check_context(context_dim)
-        return gate, f"replan gate {path}"
-    if path is not None:
-        verifier = TorchVerifier.load(path)
-        verifier.check_context(context_dim)
-        return verifier, f"trained checkpoint {path}"
-    return (
-        TorchVerifier.fresh(VerifierConfig(context_dim=context_dim)),
-        "UNTRAINED: freshly initialised verifier; no checkpoint given or shipped",
-    )
 
 
 def _check_compatible(env: Any, info: Any, verifier: Any) -> None:
@@ -364,7 +343,10 @@ def main(argv: list[str] | None = None) -> int:
         planner_what = f"{info.model} server {info.server_id}: " + (
             f"trained checkpoint {info.checkpoint}" if info.trained else "UNTRAINED (freshly initialised)"
         )
-        verifier, verifier_what = _load_verifier(args.verifier, info.context_dim)
+        try:
+            verifier, verifier_what = load_checker(args.verifier, info.context_dim)
+        except ValueError as exc:
+            raise SystemExit(f"svvla-edge: {exc}") from None
         if args.replan_backoff is None and getattr(verifier, "is_gate", False):
             from svvla.client.gate import GATE_BACKOFF
 

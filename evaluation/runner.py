@@ -48,34 +48,12 @@ class EvalConfig:
 
 
 def _verifier(variant: str, path: Path | None, context_dim: int, progress: Callable[[str], None]):
-    """The verifier variant a method needs: the given folder, else the shipped one, else a fresh
-    (untrained) one, said out loud, so a smoke run works before any model is trained."""
-    from svvla.client.verifier import VARIANTS, TorchVerifier, VerifierConfig, variant_flags
-    from svvla.server.defaults import default_verifier_checkpoint
+    """The checker a method needs (`svvla.client.checkers`), said out loud."""
+    from svvla.client.checkers import load_checker
 
-    if variant == "gate":
-        from svvla.client.gate import TorchGate
-
-        path = path or default_verifier_checkpoint("gate")
-        if path is None or not TorchGate.is_gate_folder(path):
-            raise ValueError(f"sv-gate needs a trained replan gate (--gate; {path or 'none shipped'} holds none)")
-        gate = TorchGate.load(path)
-        gate.check_context(context_dim)
-        progress(f"replan gate: {path}")
-        return gate
-    want = VARIANTS[variant]
-    path = path or default_verifier_checkpoint(variant)
-    if path is None:
-        flag = "--verifier" if variant == "full" else f"--verifier-{variant}"
-        progress(f"verifier {variant}: UNTRAINED (no checkpoint; pass {flag})")
-        flags = {"use_image": want[0], "use_context": want[1], "use_plan": want[2]}
-        return TorchVerifier.fresh(VerifierConfig(context_dim=context_dim, **flags))
-    verifier = TorchVerifier.load(path)
-    verifier.check_context(context_dim)
-    if variant_flags(verifier.cfg) != want:
-        raise ValueError(f"{path} is not a {variant} verifier")
-    progress(f"verifier {variant}: {path}")
-    return verifier
+    checker, what = load_checker(path, context_dim, variant)
+    progress(f"checker for {variant}: {what}")
+    return checker
 
 
 class _Bench:
