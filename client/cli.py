@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import logging
 import os
@@ -312,20 +311,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     video = None
     if args.video is not None:
+        from svvla.client.video import open_writer
+
         try:
-            import imageio.v2 as imageio
-        except ImportError:
-            print("svvla-edge: --video needs imageio and imageio-ffmpeg (pip install 'svvla[video]')", file=sys.stderr)
+            video = open_writer(args.video)  # before any episode runs: a missing encoder is said at once
+        except ValueError as exc:
+            print(f"svvla-edge: --video: {exc}", file=sys.stderr)
             return 2
-        if args.video.suffix.lower() != ".gif" and importlib.util.find_spec("imageio_ffmpeg") is None:
-            print(
-                f"svvla-edge: writing {args.video.suffix or 'a file without suffix'} needs imageio-ffmpeg "
-                "(pip install 'svvla[video]'); a .gif path needs only imageio",
-                file=sys.stderr,
-            )
-            return 2
-        args.video.parent.mkdir(parents=True, exist_ok=True)
-        video = imageio.get_writer(str(args.video), fps=20, macro_block_size=1)
 
     import torch
     from svvla.sim.env import TabletopEnv

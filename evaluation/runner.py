@@ -228,18 +228,16 @@ def _episode_figure(bench: _Bench, rows: list[dict[str, Any]], methods: list[Met
 
 def _write_video(frames: list[Any], stem: str, out: Path) -> Path | None:
     """MP4 when imageio-ffmpeg is installed, else an animated GIF; None without imageio."""
-    try:
-        import imageio.v2 as imageio
-    except ImportError:
-        return None
-    try:
-        import imageio_ffmpeg  # noqa: F401
+    from svvla.client.video import best_suffix, open_writer
 
-        path = out / f"{stem}.mp4"
-        with imageio.get_writer(str(path), fps=20, macro_block_size=1) as writer:
-            for frame in frames:
-                writer.append_data(frame)
-    except ImportError:
-        path = out / f"{stem}.gif"
-        imageio.mimsave(str(path), frames, duration=1 / 20)
+    suffix = best_suffix()
+    if suffix is None:
+        return None
+    path = out / f"{stem}{suffix}"
+    writer = open_writer(path)
+    try:
+        for frame in frames:
+            writer.append_data(frame)
+    finally:
+        writer.close()
     return path
