@@ -67,6 +67,9 @@ def test_tiny_training_learns_and_exports_a_loadable_recorded_checkpoint(data: P
     span = np.array(spec.action_high) - np.array(spec.action_low)
     np.testing.assert_allclose(span[~moving], 0.5, atol=1e-5)  # and widened to 0.5 where it barely moves
     assert any("val L1" in line for line in lines)
+    life = meta["training"]["chunk_life"]  # measured on the held-out demonstration, one pass per state
+    assert 1.0 <= life["chunk_life_mean"] <= spec.chunk_size and 0.0 <= life["chunk_life_censored"] <= 1.0
+    assert life["tau"] == 0.2 and any("chunk life on 1 held-out" in line for line in lines)
 
 
 class Interrupt(Exception):

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from svvla.protocol import Observation
 from svvla.protocol.actions import normalize as actions_normalize
 from svvla.sim.record import dataset_file
 
@@ -73,6 +74,13 @@ class Frames:
     @property
     def shape(self) -> tuple[int, ...]:
         return (len(self.blobs), *self.frame_shape)
+
+
+def observation(demo: Demo, t: int) -> Observation:
+    """The planner's observation of a demonstration's state t."""
+    return Observation(
+        images={cam: img[t] for cam, img in demo.images.items()}, proprio=demo.proprio[t], instruction=demo.instruction
+    )
 
 
 def load_demos(paths: list[Path]) -> list[Demo]:

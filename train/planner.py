@@ -20,11 +20,13 @@ import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from pydantic import Field
 from svvla.server.oft import Normalization, OFTConfig, OFTModel, OFTPlanner, tokenize
+from svvla.train.chunk_life import chunk_life
 from svvla.train.data import (
     Demo,
     SampleSet,
@@ -33,10 +35,13 @@ from svvla.train.data import (
     content_hash,
     load_demos,
     normalize,
+    observation,
     split_by_demo,
 )
 from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop, training_record
 from svvla.train.privileged import OFFSET_DIM, goal_offsets
+
+CHUNK_LIFE_DEMOS = 100  # held-out demonstrations the final chunk-life measurement uses (one pass per state)
 
 
 class PlannerTrainConfig(LoopConfig):
@@ -222,7 +227,7 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     )
     target = cfg.out / "planner"
 
-    def export(history: list[dict], step: int) -> None:
+    def export(history: list[dict], step: int, **fields: Any) -> None:
         vals = [h["val_l1"] for h in history if "val_l1" in h]
         record = training_record(
             cfg,
@@ -237,6 +242,7 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
             final_val_l1=vals[-1] if vals else None,
             init=str(cfg.init) if cfg.init is not None else None,
             init_training=init_record,
+            **fields,
         )
         extra = {"training": record}
         export_atomic(target, lambda folder: OFTPlanner(model, norm, trained=True).save(folder, extra=extra))
@@ -254,7 +260,18 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         on_checkpoint=lambda step, history: export(history, step),
         command=command,
     )
-    export(history, cfg.steps)
+    life = None
+    if val:  # how long its chunks stay what a fresh plan would do: what a verifier can save (chunk_life.py)
+        planner = OFTPlanner(model, norm, trained=True)
+        episodes = [[observation(d, t) for t in range(len(d.actions))] for d in val[:CHUNK_LIFE_DEMOS]]
+        low, high = np.asarray(norm.action_low), np.asarray(norm.action_high)
+        life = chunk_life(lambda obs: planner.plan(obs).actions, episodes, low, high)
+        log(
+            f"chunk life on {len(episodes)} held-out demonstrations: {life['chunk_life_mean']:.1f} actions on average "
+            f"({life['chunk_life_censored']:.0%} censored); alive at 8 / 16 / 24 actions: "
+            f"{life['alive_at_8']:.0%} / {life['alive_at_16']:.0%} / {life['alive_at_24']:.0%}"
+        )
+    export(history, cfg.steps, chunk_life=life)
     vals = [h["val_l1"] for h in history if "val_l1" in h]
     log(f"planner checkpoint written to {target}" + (f" (val L1 {vals[-1]:.4f})" if vals else ""))
     return target

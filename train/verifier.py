@@ -27,9 +27,8 @@ import numpy as np
 import torch
 from pydantic import Field
 from svvla.client.verifier import VIT_TINY, TorchVerifier, VerifierConfig, VerifierModel, load_timm_vit
-from svvla.protocol import Observation
 from svvla.server.oft import OFTPlanner
-from svvla.train.data import Demo, SampleSet, content_hash, load_demos, normalize, split_by_demo
+from svvla.train.data import Demo, SampleSet, content_hash, load_demos, normalize, observation, split_by_demo
 from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop, training_record
 
 T_BUCKETS = ((1, 8), (8, 16), (16, 32), (32, 64))
@@ -57,15 +56,9 @@ def fresh_actions(demos: list[Demo], planner: OFTPlanner, batch: int = 32) -> li
     obs = [(d, t) for d, demo in enumerate(demos) for t in range(len(demo.actions))]
     first = []
     for i in range(0, len(obs), batch):
-        first.append(planner.plan([_observation(demos[d], t) for d, t in obs[i : i + batch]]).actions[:, 0])
+        first.append(planner.plan([observation(demos[d], t) for d, t in obs[i : i + batch]]).actions[:, 0])
     flat = np.concatenate(first).astype(np.float32) if first else np.zeros((0, planner.cfg.action_dim), np.float32)
     return np.split(flat, np.cumsum([len(demo.actions) for demo in demos])[:-1])
-
-
-def _observation(demo: Demo, t: int) -> Observation:
-    return Observation(
-        images={cam: img[t] for cam, img in demo.images.items()}, proprio=demo.proprio[t], instruction=demo.instruction
-    )
 
 
 class Windows(SampleSet):
@@ -88,7 +81,7 @@ class Windows(SampleSet):
         self.high = np.asarray(planner.norm.action_high, np.float32)
         contexts, plans = [], []
         for i in range(0, len(self.starts), 32):
-            obs = [_observation(demos[d], t0) for d, t0 in self.starts[i : i + 32]]
+            obs = [observation(demos[d], t0) for d, t0 in self.starts[i : i + 32]]
             out = planner.plan(obs)
             contexts.append(out.contexts)
             plans.append(normalize(out.actions, self.low, self.high))
