@@ -128,22 +128,14 @@ def calibrate(scores: np.ndarray, needed: np.ndarray, miss_rate: float) -> float
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
-    """Area under the ROC curve (ties count half): the chance a random positive outscores a random negative."""
+    """Area under the ROC curve: the chance a random positive outscores a random negative, ties half."""
     scores, labels = np.asarray(scores, np.float64), np.asarray(labels, bool)
-    n_pos, n_neg = int(labels.sum()), int((~labels).sum())
-    if n_pos == 0 or n_neg == 0:
+    pos, neg = scores[labels], np.sort(scores[~labels])
+    if len(pos) == 0 or len(neg) == 0:
         return float("nan")
-    order = np.argsort(scores, kind="mergesort")
-    ranks = np.empty(len(scores), np.float64)
-    sorted_scores = scores[order]
-    i = 0
-    while i < len(scores):  # average ranks over ties
-        j = i
-        while j + 1 < len(scores) and sorted_scores[j + 1] == sorted_scores[i]:
-            j += 1
-        ranks[order[i : j + 1]] = (i + j) / 2 + 1
-        i = j + 1
-    return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+    below = np.searchsorted(neg, pos, side="left")  # negatives each positive beats
+    tied = np.searchsorted(neg, pos, side="right") - below
+    return float((below + 0.5 * tied).sum() / (len(pos) * len(neg)))
 
 
 class TorchGate(Verifier):

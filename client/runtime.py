@@ -179,8 +179,9 @@ class EdgeRuntime:
                 self._receive(ep)  # a reply that has arrived replaces what is left of the chunk
                 reason: str | None = None
                 override: np.ndarray | None = None
-                use = self.rule.use(ep.state())
-                if self.rule.exhausted(ep.state()):
+                state = ep.state()
+                use = self.rule.use(state)
+                if self.rule.exhausted(state):
                     ep.chunk, reason = None, "exhausted"
                 elif use == "reference":  # ablation: the verifier's own action, never a replan
                     override = self.to_action(self.reference(ep, ep.chunk[ep.idx]))  # type: ignore[index]

@@ -12,7 +12,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from svvla.evaluation.tables import PAPER_COST, wilson
+from svvla.evaluation.tables import PAPER_COST, scene_title, wilson
 
 HEADLINE_RECORDS = ("heldout", "heldout-realtime")  # the manifest records the README's headline comes from
 HEADLINE_METHODS = ("base-k8", "base-k64", "sv", "sv-gate", "sv-self")
@@ -89,7 +89,7 @@ def results_markdown(manifest: dict[str, Any]) -> str:
             out += ["```json", json.dumps(record.get("summary", {}), indent=1), "```"]
             continue
         for scene, methods in record["results"].items():
-            out += [f"### {_scene_title(scene)}", "", *scene_table(methods), ""]
+            out += [f"### {scene_title(scene)}", "", *scene_table(methods), ""]
         if record.get("commands"):
             out += ["Commands:", "", "```", *record["commands"], "```"]
     return "\n".join(out).rstrip() + "\n"
@@ -107,15 +107,9 @@ def headline_markdown(manifest: dict[str, Any]) -> str:
             if not picked:
                 continue
             episodes = sum(s["episodes"] for s in next(iter(picked.values())).values())
-            out += [f"**{_scene_title(scene)}**, held-out seeds ({episodes} episodes a row):", ""]
+            out += [f"**{scene_title(scene)}**, held-out seeds ({episodes} episodes a row):", ""]
             out += [*scene_table(picked, NOTES), ""]
     return "\n".join(out)
-
-
-def _scene_title(scene: str) -> str:
-    """'dynamic' -> 'Dynamic scenes'; 'dynamic-realtime-1373ms' -> 'Dynamic scenes in real time (planner >= 1373ms)'."""
-    kind, _, latency = scene.partition("-realtime-")
-    return f"{kind.capitalize()} scenes" + (f" in real time at 20 Hz (planner ≥ {latency} per pass)" if latency else "")
 
 
 def write_docs(repo: Path, manifest: dict[str, Any]) -> list[Path]:

@@ -102,7 +102,7 @@ def markdown(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST)
     return "\n".join(lines) + "\n"
 
 
-def _title(scene: str) -> str:
+def scene_title(scene: str) -> str:
     """'static' -> 'Static scenes'; 'dynamic-realtime-1373ms' -> 'Dynamic scenes, real time (planner >= 1373ms)'."""
     kind, _, latency = scene.partition("-realtime-")
     return f"{kind.capitalize()} scenes" + (f", real time at 20 Hz (planner ≥ {latency} per pass)" if latency else "")
@@ -126,7 +126,7 @@ def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -
     speedups: dict[str, float | None] = {}
     lines = [
         "",
-        f"## {_title(scene)}",
+        f"## {scene_title(scene)}",
         "",
         f"### Table 1 ({scene}): success (95% Wilson interval) and speed-up",
         "",

@@ -20,17 +20,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from svvla.client.gate import roc_auc
 
 BUCKETS = ((1, 8), (8, 16), (16, 32), (32, 64))
 DIMS = ("x", "y", "z", "roll", "pitch", "yaw", "grip")
-
-
-def auc(score: np.ndarray, label: np.ndarray) -> float:
-    """Probability that a random positive scores above a random negative (ties count half)."""
-    pos, neg = score[label], score[~label]
-    if len(pos) == 0 or len(neg) == 0:
-        return float("nan")
-    return float((pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean())
 
 
 def record(suite: str, seed: int, planner, verifier, horizon: int) -> tuple[dict[str, list], bool]:
@@ -118,10 +111,10 @@ def main() -> int:
     label = benefit > args.benefit
     arm = np.arange(e_t.shape[1]) != e_t.shape[1] - 1
     print(f"\nreplan would gain > {args.benefit}: {label.mean():.0%} of checked steps")
-    print(f"AUC of E_t: {auc(e_t[checked].mean(1), label):.3f} (all dimensions), "
-          f"{auc(e_t[checked][:, arm].mean(1), label):.3f} (arm only), "
-          f"{auc(e_t[checked][:, ~arm].mean(1), label):.3f} (gripper only); "
-          f"with the true stale error as E_t: {auc(err['stale'][checked].mean(1), label):.3f}")  # fmt: skip
+    print(f"AUC of E_t: {roc_auc(e_t[checked].mean(1), label):.3f} (all dimensions), "
+          f"{roc_auc(e_t[checked][:, arm].mean(1), label):.3f} (arm only), "
+          f"{roc_auc(e_t[checked][:, ~arm].mean(1), label):.3f} (gripper only); "
+          f"with the true stale error as E_t: {roc_auc(err['stale'][checked].mean(1), label):.3f}")  # fmt: skip
     return 0
 
 

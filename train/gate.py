@@ -10,7 +10,6 @@ the calibration rollouts recorded its E_t), and the share of states each thresho
 
 from __future__ import annotations
 
-import hashlib
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -19,7 +18,7 @@ import numpy as np
 import torch
 from pydantic import Field
 from svvla.client.gate import TAUS, GateConfig, GateModel, TorchGate, calibrate, lookahead, roc_auc
-from svvla.train.data import SampleSet
+from svvla.train.data import SampleSet, content_hash
 from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop, training_record
 
 MISS_RATES = (0.05, 0.1, 0.2, 0.3, 0.4)
@@ -127,11 +126,8 @@ def report(model: GateModel, samples: GateSamples, miss_rates: tuple[float, ...]
 
 
 def _dir_hash(paths: list[Path]) -> str:
-    h = hashlib.sha256()
-    for folder in paths:
-        for shard in sorted(Path(folder).glob("shard-*.npz")):
-            h.update(shard.read_bytes())
-    return h.hexdigest()
+    """sha256 over the rollout folders' shard bytes, in name order (names the exact data a gate saw)."""
+    return content_hash([shard for folder in paths for shard in sorted(Path(folder).glob("shard-*.npz"))])
 
 
 def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], None] = print) -> Path:

@@ -81,8 +81,7 @@ def _episode(
         out = planner.plan([Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])])
         fresh, fresh_ctx = out.actions[0], out.contexts[0]
         if chunk is not None and idx < len(chunk):
-            stale = normalize_action(chunk[idx], low, high)
-            d = float(np.abs(normalize_action(fresh[0], low, high) - stale).sum() / (2 * len(stale)))
+            d = deviation(normalize_action(fresh[0], low, high), chunk[idx], low, high)  # sv-self's E_t
             for cam, img in obs["images"].items():
                 rows[f"image_{cam}"].append(downsample(img, size))
             rows["proprio"].append(np.asarray(obs["proprio"], np.float32))
