@@ -19,6 +19,7 @@ from typing import Any
 
 import zenoh
 from svvla.client.checkers import load_checker
+from svvla.client.config import parse_settings
 from svvla.client.errors import PlannerUnavailable
 from svvla.client.local_planner import LocalPlanner
 from svvla.client.planner_client import PlannerClient
@@ -289,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
             replan_backoff=args.replan_backoff or 0,
             plan_timeout=args.plan_timeout,
         )
+        settings = parse_settings(args.set)  # checked here, before a planner is reached
+        edge_config = dataclasses.replace(edge_config, **settings)
         if args.realtime and args.policy == "verifier-action":
             raise ValueError("--realtime runs policies sv and open-loop")
         if args.prefetch and not args.realtime:
@@ -343,10 +346,7 @@ def main(argv: list[str] | None = None) -> int:
             from svvla.client.gate import GATE_BACKOFF
 
             edge_config = dataclasses.replace(edge_config, replan_backoff=GATE_BACKOFF)
-        if args.set:
-            from svvla.client.config import parse_settings
-
-            edge_config = dataclasses.replace(edge_config, **parse_settings(args.set))
+        edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
         env = TabletopEnv(
             args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic
         )
