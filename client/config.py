@@ -22,6 +22,9 @@ class EdgeConfig:
     # sv: after a replan of a chunk no older than the current gap, double the gap (1, 2, 4, ... up to this
     # many actions; 0: off) and make no check of a chunk younger than it; a chunk that outlives it resets it
     replan_backoff: int = 0
+    # sv with replan_backoff: a replan also counts as quick (the gap doubles) when the chunk it drops executed at
+    # most this many actions, however small the gap was (0: only a replan made as soon as the gap allowed)
+    backoff_quick_age: int = 0
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
     gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
     relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
@@ -45,6 +48,8 @@ class EdgeConfig:
             raise ValueError("min_replan_gap must lie in [0, chunk]")
         if not 0 <= self.replan_backoff <= self.chunk:
             raise ValueError("replan_backoff must lie in [0, chunk]")
+        if not 0 <= self.backoff_quick_age <= self.chunk:
+            raise ValueError("backoff_quick_age must lie in [0, chunk]")
         if self.relative_check and self.policy != "sv":
             raise ValueError("relative_check is a way of checking: it needs policy 'sv'")
         if not 0.0 <= self.gate_miss < 1.0:

@@ -74,8 +74,12 @@ class StepRule:
         return "replan"
 
     def gap_after_replan(self, s: ChunkState) -> int:
-        """The replan backoff's next gap: doubled (up to `replan_backoff`) after a replan made as soon as
-        the gap allowed, back to 1 after a chunk that outlived it."""
-        if not self.config.replan_backoff:
+        """The replan backoff's next gap: doubled (up to `replan_backoff`) after a quick replan (one made as
+        soon as the gap allowed, or of a chunk no older than `backoff_quick_age`), back to 1 after a chunk
+        that outlived both. Without the age rule a checker that never fires on the first few actions of a
+        chunk (a replan gate) replans every few steps forever at gap 1."""
+        cfg = self.config
+        if not cfg.replan_backoff:
             return 1
-        return min(2 * s.gap, self.config.replan_backoff) if s.age <= s.gap else 1
+        quick = s.age <= max(s.gap, cfg.backoff_quick_age)
+        return min(2 * s.gap, cfg.replan_backoff) if quick else 1

@@ -57,3 +57,22 @@ def test_the_backoff_doubles_after_quick_replans_and_resets_after_a_long_chunk()
     assert rule.gap_after_replan(ChunkState(True, idx=8, gap=8)) == 8  # capped
     assert rule.gap_after_replan(ChunkState(True, idx=9, gap=8)) == 1  # it outlived the gap
     assert StepRule(EdgeConfig(policy="sv")).gap_after_replan(ChunkState(True, idx=1)) == 1  # off
+
+
+def test_a_replan_of_a_chunk_no_older_than_the_quick_age_doubles_the_gap_too() -> None:
+    """A gate that never fires on a chunk's first few actions replans at age 4 with gap 1: without the age
+    rule that is 'not quick' and the gap stays 1 for good; with it the gap grows."""
+    old = StepRule(EdgeConfig(policy="sv", replan_backoff=16))
+    new = StepRule(EdgeConfig(policy="sv", replan_backoff=16, backoff_quick_age=8))
+    s = ChunkState(True, idx=4, gap=1)
+    assert old.gap_after_replan(s) == 1 and new.gap_after_replan(s) == 2
+    assert new.gap_after_replan(ChunkState(True, idx=8, gap=2)) == 4  # at the age: still quick
+    assert new.gap_after_replan(ChunkState(True, idx=9, gap=2)) == 1  # older than both: a chunk that paid
+    assert new.gap_after_replan(ChunkState(True, idx=16, gap=16)) == 16  # as soon as allowed, capped
+    gaps, gap = [], 1
+    for _ in range(5):  # the stuck pattern: every chunk replanned 4 actions into it (or as soon as the gap allows)
+        gap = new.gap_after_replan(ChunkState(True, idx=max(4, gap), gap=gap))
+        gaps.append(gap)
+    assert gaps == [2, 4, 8, 16, 16]
+    with pytest.raises(ValueError, match="backoff_quick_age"):
+        EdgeConfig(policy="sv", backoff_quick_age=65)
