@@ -130,11 +130,63 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--report", type=Path, default=None, help="write a JSON report here")
     p.add_argument("--video", type=Path, default=None, help="write an agentview video of all episodes here")
+    p.add_argument(
+        "--rerun",
+        type=Path,
+        default=None,
+        metavar="FILE.rrd",
+        help="write a Rerun recording of every episode (several episodes: FILE-<suite>-<seed>.rrd each; "
+        "needs svvla[viz]; open with `svvla view`)",
+    )
+    p.add_argument("--rerun-serve", action="store_true", help="stream every episode live to Rerun viewers that connect")
+    p.add_argument(
+        "--rerun-bind",
+        default=None,
+        metavar="HOST:PORT",
+        help="where --rerun-serve listens (default 127.0.0.1:9876: this machine only)",
+    )
+    p.add_argument("--rerun-jpeg-quality", type=int, default=75, help="JPEG quality of recorded cameras (1-100)")
     p.add_argument("--events", action="store_true", help="print every runtime event as a JSON line")
     p.add_argument("--robot-id", default=None, help="publish events on svvla/edge/<robot-id>/events")
     p.add_argument("--log-level", default="WARNING")
     add_session_args(p)
     return p
+
+
+def _recorder(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The Rerun recorder (and live server) the flags ask for, or (None, None); checked before any
+    planner starts, so a missing extra or a taken port is one line."""
+    if args.rerun_bind is not None and not args.rerun_serve:
+        raise ValueError("--rerun-bind says where --rerun-serve listens: give --rerun-serve too")
+    if args.rerun is None and not args.rerun_serve:
+        return None, None
+    if args.rerun is not None and args.rerun_serve:
+        raise ValueError("--rerun writes a file, --rerun-serve streams live: pick one")
+    from svvla.client.recording import DEFAULT_BIND, EpisodeRecorder, RerunServer
+    from svvla.sim.env import POS_SCALE
+
+    if not 1 <= args.rerun_jpeg_quality <= 100:
+        raise ValueError("--rerun-jpeg-quality must lie in 1..100")
+    if args.rerun is not None:
+        if args.rerun.suffix != ".rrd":
+            raise ValueError(f"--rerun {args.rerun}: want a FILE.rrd")
+        one = args.episodes == 1
+        return EpisodeRecorder(
+            path=args.rerun, jpeg_quality=args.rerun_jpeg_quality, position_scale=POS_SCALE, one_file=one
+        ), None
+    server = RerunServer(args.rerun_bind or DEFAULT_BIND)
+    print(f"Rerun: streaming to {server.url}; watch with `rerun --connect {server.url}`", flush=True)
+    return EpisodeRecorder(url=server.url, jpeg_quality=args.rerun_jpeg_quality, position_scale=POS_SCALE), server
+
+
+def _say_recorded(recorder: Any) -> None:
+    dropped = f" ({recorder.dropped} frames dropped: the recorder fell behind)" if recorder.dropped else ""
+    if recorder.written:
+        paths = [str(p) for p in recorder.written]
+        where = ", ".join(paths) if len(paths) <= 3 else f"{paths[0]} and {len(paths) - 1} more beside it"
+        print(f"Rerun recording written: {where}{dropped}; open with `svvla view FILE.rrd`", flush=True)
+    elif dropped:
+        print(f"Rerun:{dropped}", flush=True)
 
 
 def _connect(args: argparse.Namespace) -> tuple[PlannerClient, LocalPlanner | None]:
@@ -312,6 +364,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.task is not None and args.task not in tasks:
         print(f"svvla-edge: suite {args.suite!r} has no task {args.task!r}; tasks: {', '.join(tasks)}", file=sys.stderr)
         return 2
+    try:
+        recorder, rerun_server = _recorder(args)
+    except (ValueError, RuntimeError) as exc:
+        print(f"svvla-edge: {exc}", file=sys.stderr)
+        return 2
     video = None
     if args.video is not None:
         from svvla.client.video import open_writer
@@ -369,9 +426,12 @@ def main(argv: list[str] | None = None) -> int:
                 info,
                 tuple(sinks),
                 realtime=RealtimeConfig(hz=args.hz, prefetch=args.prefetch, keep_moving=args.keep_moving),
+                observer=recorder,
             )
         else:
-            runtime = EdgeRuntime(env, client, verifier if uses_verifier else None, edge_config, info, tuple(sinks))
+            runtime = EdgeRuntime(
+                env, client, verifier if uses_verifier else None, edge_config, info, tuple(sinks), observer=recorder
+            )
         print(
             f"running {args.episodes} episode(s) of {args.suite!r}"
             + (f" task {args.task!r}" if args.task else "")
@@ -415,6 +475,11 @@ def main(argv: list[str] | None = None) -> int:
         if video is not None:
             video.close()
             print(f"video written to {args.video}")
+        if recorder is not None:
+            recorder.close()
+            _say_recorded(recorder)
+        if rerun_server is not None:
+            rerun_server.close()
         if env is not None:
             env.close()
         client.close()

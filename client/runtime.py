@@ -30,13 +30,14 @@ import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from svvla.client.config import EdgeConfig, Policy, RealtimeConfig
 from svvla.client.deviation import action_gap, deviation, normalize_action
 from svvla.client.errors import PlannerCancelled, PlannerException
 from svvla.client.plan_source import PlanSource, ReceivedPlan
+from svvla.client.recording import StepFrame
 from svvla.client.step_rule import ChunkState, StepRule
 from svvla.client.verifier import Verifier
 from svvla.protocol import ServerInfo
@@ -80,6 +81,19 @@ class EpisodeStats:
 
 
 EventSink = Callable[[dict[str, Any]], None]
+
+
+class EpisodeObserver(Protocol):
+    """Sees every step and event of every episode (`client/recording.py`'s Rerun recorder); its calls
+    from the control loop must return at once."""
+
+    def begin(self, meta: dict[str, Any]) -> None: ...
+
+    def frame(self, f: StepFrame) -> bool: ...
+
+    def event(self, event: dict[str, Any]) -> None: ...
+
+    def end(self, result: dict[str, Any], wait: bool = True, timeout: float = 30.0) -> None: ...
 
 
 @dataclass
@@ -128,6 +142,7 @@ class EdgeRuntime:
         info: ServerInfo | None = None,
         sinks: tuple[EventSink, ...] = (),
         realtime: RealtimeConfig | None = None,
+        observer: EpisodeObserver | None = None,
     ) -> None:
         if config.policy in ("sv", "verifier-action") and verifier is None:
             raise ValueError(f"policy {config.policy!r} needs a verifier")
@@ -155,6 +170,7 @@ class EdgeRuntime:
         self.rule = StepRule(config, corrects=self._gate_p is None)
         self._chunk_norm: tuple[np.ndarray, np.ndarray] | None = None  # (chunk, normalised), for the gate
         self.sinks = sinks
+        self.observer = observer
         self.events: list[dict[str, Any]] = []
         self._t0 = time.perf_counter()  # events carry seconds since the episode began
         self._reference: tuple[int, np.ndarray, np.ndarray] | None = None  # (step, F0, a'_t): one call per step
@@ -165,6 +181,8 @@ class EdgeRuntime:
         self.events.append(event)
         for sink in self.sinks:
             sink(event)
+        if self.observer is not None:
+            self.observer.event(event)
 
     # ---- the loop ------------------------------------------------------------------------------
 
@@ -202,6 +220,8 @@ class EdgeRuntime:
                     ep.idx += 1
                     ep.moves += 1
                 ep.last_action = np.asarray(action, np.float32)
+                if self.observer is not None:
+                    self.observer.frame(self._frame(ep, start))
                 ep.obs, ended = self.step_env(action, ep.t, ep.stats)
                 ep.t += 1
                 if ended:
@@ -214,6 +234,35 @@ class EdgeRuntime:
             if ep.pending is not None:
                 self.planner.cancel(ep.pending.future)
         return self.finish_episode(ep.stats, ep.t, start)
+
+    def _frame(self, ep: Episode, start: float) -> StepFrame:
+        """What step t saw and did, for the observer (called after the action is chosen, before it runs)."""
+        assert ep.last_action is not None
+        planned = new_chunk = reference = None
+        if ep.chunk is not None:
+            planned = ep.chunk[ep.idx - 1]  # (the index has moved on past the action executed)
+            if ep.idx - 1 == ep.first:
+                new_chunk = ep.chunk[ep.first : self.config.horizon]
+        if self._reference is not None and self._reference[0] == ep.t:
+            reference = self.to_action(self._reference[2])
+        score = threshold = None
+        if ep.stats.verify_steps and ep.stats.verify_steps[-1] == ep.t:
+            score = ep.stats.deviations[-1]
+            threshold = self._gate_p if self._gate_p is not None else self.config.tau
+        obs = ep.obs
+        return StepFrame(
+            step=ep.t,
+            wall_s=time.perf_counter() - start,
+            images=dict(obs.get("images", {})),
+            proprio=np.asarray(obs.get("proprio", ()), np.float32),
+            executed=ep.last_action,
+            planned=planned,
+            reference=reference,
+            score=score,
+            threshold=threshold,
+            score_name="E_t" if self._gate_p is None else "replan_probability",
+            new_chunk=new_chunk,
+        )
 
     def _check(self, ep: Episode) -> tuple[np.ndarray | None, str | None]:
         """This step's check: (the action to execute instead of the planned one, the reason to ask for a
@@ -335,6 +384,8 @@ class EdgeRuntime:
             request_id=plan.request_id,
             server_id=plan.server_id,
             rtt_ms=round(plan.rtt_ms, 3),
+            inference_ms=round(plan.server_timing.inference_ms, 3),
+            transport_ms=round(plan.transport_ms, 3),
             **fields,
         )
 
@@ -404,12 +455,25 @@ class EdgeRuntime:
             instruction=str(obs.get("instruction", "")),
             suite=str(info.get("suite", "")),
         )
+        if self.observer is not None:
+            self.observer.begin(
+                {
+                    "suite": stats.suite,
+                    "task": stats.task,
+                    "seed": seed,
+                    "instruction": stats.instruction,
+                    "policy": self.config.policy,
+                    "tau": self.config.tau,
+                }
+            )
         return Episode(obs=obs, stats=stats)
 
     def finish_episode(self, stats: EpisodeStats, t: int, start: float) -> EpisodeStats:
         stats.steps = t
         stats.wall_s = time.perf_counter() - start
         self.emit("episode_end", t, success=stats.success, aborted=stats.aborted)
+        if self.observer is not None:
+            self.observer.end(stats.to_json())
         return stats
 
     def step_env(self, action: np.ndarray, t: int, stats: EpisodeStats) -> tuple[Any, bool]:

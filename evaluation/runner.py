@@ -31,7 +31,8 @@ class EvalConfig:
     verifiers: dict[str, Path | None] = field(default_factory=dict)  # variant -> folder; None: shipped/fresh
     plan_timeout: float = 10.0
     max_steps: int | None = None
-    video: bool = True  # rerun one episode with frames: its timeline PNG and video
+    video: bool = True  # rerun one episode with frames: its timeline PNG, video and Rerun recording
+    rerun_all: bool = False  # a Rerun recording of every episode run, in `out/rerun/` (needs svvla[viz])
     command: str | None = None  # appended to `out/commands.txt` (what produced the results, for the manifest)
     dynamic: bool = False  # one seeded perturbation per episode (svvla.sim.dynamic)
     realtime: bool = False  # the simulator steps at 20 Hz of wall time while the planner computes
@@ -84,9 +85,17 @@ class _Bench:
         self.verifiers: dict[str, Any] = {}
         self.envs: dict[str, Any] = {}
         self.self_verifiers: dict[str, Any] = {}
+        self.recorder: Any = None  # the Rerun recorder, started with the first episode recorded
 
-    def episode(self, suite: str, method: Method, seed: int, on_frame: Callable | None = None) -> dict[str, Any]:
-        """One episode through the real server; its results row."""
+    def episode(
+        self,
+        suite: str,
+        method: Method,
+        seed: int,
+        on_frame: Callable | None = None,
+        record: Path | None = None,
+    ) -> dict[str, Any]:
+        """One episode through the real server; its results row. `record`: its Rerun recording goes here."""
         from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
         from svvla.client.runtime import EdgeRuntime
         from svvla.sim.env import TabletopEnv
@@ -104,14 +113,29 @@ class _Bench:
             verifier = self.verifiers[method.verifier]
         edge = method.edge_config(cfg.plan_timeout)
         env = self.envs[suite]
+        recorder = None
+        if record is not None:
+            recorder = self._recorder()
+            recorder.record_next_to(record)
         if cfg.realtime:
             realtime = RealtimeConfig(prefetch=method.prefetch, keep_moving=method.keep_moving)
-            runtime: EdgeRuntime = RealtimeRuntime(env, self.client, verifier, edge, self.info, realtime=realtime)
+            runtime: EdgeRuntime = RealtimeRuntime(
+                env, self.client, verifier, edge, self.info, realtime=realtime, observer=recorder
+            )
         else:
-            runtime = EdgeRuntime(env, self.client, verifier, edge, self.info)
+            runtime = EdgeRuntime(env, self.client, verifier, edge, self.info, observer=recorder)
         stats = runtime.run_episode(seed, on_frame=on_frame)
         row = {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json(), "seed": seed}
         return {**row, "config": asdict(edge)}  # what it ran with: tables read it, not a re-parsed name
+
+    def _recorder(self) -> Any:
+        """The one Rerun recorder (its worker process) every recorded episode of this run shares."""
+        if self.recorder is None:
+            from svvla.client.recording import EpisodeRecorder
+            from svvla.sim.env import POS_SCALE
+
+            self.recorder = EpisodeRecorder(path=self.cfg.out / "rerun.rrd", position_scale=POS_SCALE)
+        return self.recorder
 
     def _self_verifier(self, suite: str) -> Any:
         """A fresh plan per check from this suite's environment (`sv-self`)."""
@@ -123,6 +147,8 @@ class _Bench:
         return self.self_verifiers[suite]
 
     def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
         for env in self.envs.values():
             env.close()
         try:
@@ -131,10 +157,24 @@ class _Bench:
             self.server.stop()
 
 
+def _can_record() -> bool:
+    try:
+        from svvla.client.recording import require_rerun
+
+        require_rerun()
+    except RuntimeError:
+        return False
+    return True
+
+
 def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
     """Run what is missing from `cfg.out/results.jsonl`, then write `tables.md`, the plots and one
-    episode's timeline and video; returns the tables path."""
+    episode's timeline, video and Rerun recording; returns the tables path."""
+    from svvla.client.recording import VIZ_HINT
     from svvla.evaluation.methods import with_settings
+
+    if cfg.rerun_all and not _can_record():
+        raise ValueError(f"--rerun-all: {VIZ_HINT}")
 
     methods: list[Method] = [with_settings(m, cfg.settings) for m in resolve(cfg.methods, realtime=cfg.realtime)]
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -159,7 +199,10 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
             start = time.perf_counter()
             with open(results_path, "a") as f:
                 for i, (suite, method, seed) in enumerate(todo, 1):
-                    row = bench.episode(suite, method, seed)
+                    record = None
+                    if cfg.rerun_all:
+                        record = cfg.out / "rerun" / f"{cfg.scene}-{method.name}-{suite}-{seed}.rrd"
+                    row = bench.episode(suite, method, seed, record=record)
                     f.write(json.dumps(row) + "\n")
                     f.flush()
                     os.fsync(f.fileno())
@@ -206,7 +249,8 @@ def write_plots(rows: list[dict[str, Any]], out: Path) -> list[Path]:
 
 def _episode_figure(bench: _Bench, rows: list[dict[str, Any]], methods: list[Method]) -> list[Path]:
     """Rerun one episode of this scene with frames recorded: the sv episode with the most replans (else
-    the first episode run); its timeline PNG and its agentview video come from that same rerun."""
+    the first episode run); its timeline PNG, its agentview video and (with svvla[viz]) its Rerun
+    recording come from that same rerun."""
     from svvla.evaluation.plots import timeline
 
     cfg = bench.cfg
@@ -217,9 +261,13 @@ def _episode_figure(bench: _Bench, rows: list[dict[str, Any]], methods: list[Met
     verified = [r for r in mine if method_named(r["method"]).policy == "sv"]
     pick = max(verified, key=lambda r: (r["replans"], -r["seed"])) if verified else mine[0]
     frames: list[Any] = []
-    row = bench.episode(pick["suite"], method_named(pick["method"]), pick["seed"], on_frame=lambda o: frames.append(o))
-    stem = f"episode-{cfg.scene}-{row['method']}-{row['suite']}-{row['seed']}"
+    stem = f"episode-{cfg.scene}-{pick['method']}-{pick['suite']}-{pick['seed']}"
+    record = cfg.out / f"{stem}.rrd" if _can_record() else None
+    method = method_named(pick["method"])
+    row = bench.episode(pick["suite"], method, pick["seed"], on_frame=lambda o: frames.append(o), record=record)
     paths = [timeline(row, cfg.out / f"{stem}.png")]
+    if record is not None:
+        paths.append(record)
     video = _write_video([o["images"]["agentview"] for o in frames], stem, cfg.out)
     if video is not None:
         paths.append(video)

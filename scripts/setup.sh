@@ -11,6 +11,10 @@ fi
 .venv/bin/python -m pip install -qq "torch==2.13.0"
 .venv/bin/python -m pip install -qq -e ".[${extras}]"
 # The network-fault tests need iptables inside namespaces (they skip, saying so, without it).
-if [ "$extras" = "test" ] && [ "$(id -u)" = 0 ] && ! command -v iptables >/dev/null && command -v apt-get >/dev/null; then
+if [[ ",$extras," == *,test,* ]] && [ "$(id -u)" = 0 ] && ! command -v iptables >/dev/null && command -v apt-get >/dev/null; then
   apt-get install -y -qq iptables >/dev/null 2>&1 || echo "setup: could not install iptables; network-fault tests will skip"
+fi
+# The Rerun SDK collects usage analytics unless told not to; svvla sends nothing anywhere.
+if [ -x .venv/bin/rerun ]; then
+  .venv/bin/rerun analytics disable >/dev/null 2>&1 || true
 fi

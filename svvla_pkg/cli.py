@@ -101,6 +101,7 @@ def _eval(args: argparse.Namespace) -> int:
             command=" ".join(["svvla", *args.argv]),
             realtime=args.realtime,
             video=not args.no_video,
+            rerun_all=args.rerun_all,
             planner_latency_ms=args.planner_latency_ms,
             settings=parse_settings(args.set),
         )
@@ -156,6 +157,43 @@ def _checkpoints(args: argparse.Namespace) -> int:
         print(f"svvla checkpoints {args.action}: {exc}", file=sys.stderr)
         return 2
     return 0
+
+
+def _view(args: argparse.Namespace) -> int:
+    import os
+    import subprocess
+
+    from svvla.client.recording import RecordingUnavailable, recording_summary, viewer_command
+
+    if not args.file.is_file():
+        print(f"svvla view: no file {args.file}", file=sys.stderr)
+        return 2
+    try:
+        if args.summary:
+            entities = recording_summary(args.file)
+            width = max((len(e) for e, _ in entities), default=0)
+            for entity, rows in entities:
+                print(f"{entity:<{width}}  {rows} rows on the step timeline")
+            return 0
+        cmd = viewer_command(args.file, web=args.web)
+    except RecordingUnavailable as exc:
+        print(f"svvla view: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:  # not a readable recording
+        print(f"svvla view: {args.file}: {exc}", file=sys.stderr)
+        return 2
+    if (
+        not args.web
+        and sys.platform.startswith("linux")
+        and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    ):
+        print(
+            "svvla view: no display here; `svvla view --web FILE` serves the viewer to a browser on this machine "
+            "(127.0.0.1), or copy the file to one with a screen; `--summary` lists what it holds",
+            file=sys.stderr,
+        )
+        return 2
+    return subprocess.call(cmd)
 
 
 def _router(args: argparse.Namespace) -> int:
@@ -312,6 +350,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--no-video", action="store_true", help="skip the rerun of one episode for its timeline PNG and video"
     )
+    ev.add_argument(
+        "--rerun-all",
+        action="store_true",
+        help="a Rerun recording of every episode run, in OUT/rerun/ (needs svvla[viz]; open with `svvla view`)",
+    )
     ev.add_argument("--dynamic", action="store_true", help="dynamic scenes: one seeded perturbation per episode")
     ev.add_argument(
         "--realtime", action="store_true", help="step at 20 Hz of wall time while the planner computes (stalls counted)"
@@ -361,6 +404,12 @@ def build_parser() -> argparse.ArgumentParser:
                 help="another verifier variant to ship (no-context=DIR, no-image=DIR, plan=DIR): svvla eval's default",
             )
         sub.set_defaults(run=_checkpoints)
+
+    view = commands.add_parser("view", help="open an episode recording (.rrd) in the Rerun viewer")
+    view.add_argument("file", type=Path, help="a recording written by svvla-edge --rerun or svvla eval")
+    view.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 instead of a window")
+    view.add_argument("--summary", action="store_true", help="list the recording's entities and steps, no viewer")
+    view.set_defaults(run=_view)
 
     router = commands.add_parser("router", help="run a Zenoh router between edges and planner servers")
     from svvla.protocol.router import add_router_args

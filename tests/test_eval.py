@@ -7,6 +7,7 @@ from pathlib import Path
 
 import imageio.v2 as imageio
 import pytest
+from svvla.client.recording import read_entity
 from svvla.evaluation.methods import method_named, resolve
 from svvla.evaluation.runner import EvalConfig, run_eval
 from svvla.evaluation.tables import load_results, markdown, summarize, wilson
@@ -137,6 +138,12 @@ def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     video = next(p for p in tmp_path.iterdir() if p.stem == stem and p.suffix in (".gif", ".mp4"))
     assert len(imageio.mimread(video)) == 12
+    # and its Rerun recording (the test environment has svvla[viz]): the same 12 steps, E_t as reported
+    rerun_rows = read_entity(tmp_path / f"{stem}.rrd", "check/E_t")
+    rerun_row = next(r for r in rows if r["method"] == "sv" and r["seed"] == pick)
+    assert [r["step"] for r in rerun_rows] == rerun_row["verify_steps"]
+    assert [r["Scalars:scalars"][0] for r in rerun_rows] == pytest.approx(rerun_row["deviations"], abs=1e-4)
+    assert len(read_entity(tmp_path / f"{stem}.rrd", "camera/agentview")) == 12
     stats = summarize(rows)
     assert stats[("goal", "base-k8")]["speedup_projected"] == pytest.approx(1.0)
 
