@@ -175,7 +175,8 @@ def _recorder(args: argparse.Namespace) -> tuple[Any, Any]:
             path=args.rerun, jpeg_quality=args.rerun_jpeg_quality, position_scale=POS_SCALE, one_file=one
         ), None
     server = RerunServer(args.rerun_bind or DEFAULT_BIND)
-    print(f"Rerun: streaming to {server.url}; watch with `rerun --connect {server.url}`", flush=True)
+    watch = f"watch with `rerun --connect {server.url}` (until the edge stops)"
+    print(f"Rerun: streaming to {server.url}; {watch}", flush=True)
     return EpisodeRecorder(url=server.url, jpeg_quality=args.rerun_jpeg_quality, position_scale=POS_SCALE), server
 
 
