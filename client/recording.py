@@ -269,8 +269,10 @@ class EpisodeRecorder:
         self._queue.put(_Ring(self._ring.name, layout))
 
     def event(self, event: dict[str, Any]) -> None:
-        """A runtime event (`EdgeRuntime.emit`): logged as text at its step."""
-        self._queue.put(dict(event))
+        """A runtime event (`EdgeRuntime.emit`): logged as text at its step (not `step_accepted`, one per
+        checked step: the score's series says it already)."""
+        if event.get("kind") != "step_accepted":
+            self._queue.put(dict(event))
 
     def end(self, result: dict[str, Any], wait: bool = True, timeout: float = 30.0) -> None:
         """The episode's result; `wait`: until its recording is written (outside the control loop)."""
@@ -566,8 +568,6 @@ class _Writer:
     def _log_event(self, event: dict[str, Any]) -> None:
         rr = self.rr
         kind = str(event.get("kind", "event"))
-        if kind == "step_accepted":  # one per checked step: E_t's series says it already
-            return
         self._time(int(event.get("step", 0)), event.get("t_s"))
         details = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "step", "t_s"))
         level = rr.TextLogLevel.WARN if kind in ("deviation_replan", "hold", "chunk_stale") else rr.TextLogLevel.INFO

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from svvla.client.cli import main as edge_main
 from svvla.client.local_planner import free_tcp_port
 from svvla.client.recording import (
     EpisodeRecorder,
@@ -29,6 +30,10 @@ from svvla.server.defaults import checkpoint_root
 pytest.importorskip("rerun", reason="the test environment installs svvla[viz]")
 
 
+EDGE = (sys.executable, "-m", "svvla.client.cli")  # `svvla-edge`, without relying on PATH
+SVVLA = (sys.executable, "-m", "svvla.cli")
+
+
 def _run(*args: str, env: dict[str, str] | None = None, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
     full = {**os.environ, "MUJOCO_GL": "egl", **(env or {})}
     return subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=full)
@@ -40,7 +45,7 @@ def test_an_edge_episode_recording_holds_its_cameras_actions_and_the_reported_e_
     probability against its calibrated threshold) through the real server and edge processes."""
     rrd, report = tmp_path / "ep.rrd", tmp_path / "report.json"
     done = _run(
-        *("svvla-edge", "--sim", "mujoco", "--suite", "spatial", "--episodes", "1", "--max-steps", "30"),
+        *(*EDGE, "--sim", "mujoco", "--suite", "spatial", "--episodes", "1", "--max-steps", "30"),
         *("--seed", "20000", "--rerun", str(rrd), "--report", str(report), "--rerun-jpeg-quality", "60"),
         *("--verifier", str(checkpoint_root() / checker)),
     )
@@ -75,7 +80,7 @@ def test_an_edge_episode_recording_holds_its_cameras_actions_and_the_reported_e_
     # the cameras are JPEG at the quality asked for: far smaller than the raw frames
     assert rrd.stat().st_size < steps * 2 * 128 * 128 * 3 / 4
 
-    summary = _run("svvla", "view", "--summary", str(rrd))
+    summary = _run(*SVVLA, "view", "--summary", str(rrd))
     assert summary.returncode == 0 and f"/check/{score}" in summary.stdout and f"{steps} rows" in summary.stdout
 
 
@@ -150,7 +155,9 @@ def test_the_live_server_listens_on_loopback_only_unless_told_otherwise() -> Non
     assert _listening(port) == []
 
 
-def test_the_edge_refuses_bad_recording_flags_in_one_line_before_starting_a_planner(tmp_path: Path) -> None:
+def test_the_edge_refuses_bad_recording_flags_in_one_line_before_starting_a_planner(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     cases = {
         ("--rerun", str(tmp_path / "ep.mp4")): "want a FILE.rrd",
         ("--rerun-bind", "127.0.0.1:9000"): "give --rerun-serve too",
@@ -158,9 +165,10 @@ def test_the_edge_refuses_bad_recording_flags_in_one_line_before_starting_a_plan
         ("--rerun", str(tmp_path / "a.rrd"), "--rerun-jpeg-quality", "0"): "1..100",
     }
     for flags, message in cases.items():
-        done = _run("svvla-edge", "--sim", "mujoco", *flags, timeout=60)
-        assert done.returncode == 2 and message in done.stderr, (flags, done.stderr)
-        assert len(done.stderr.strip().splitlines()) == 1 and "planner" not in done.stdout
+        assert edge_main(["--sim", "mujoco", *flags]) == 2
+        out, err = capsys.readouterr()
+        assert message in err and len(err.strip().splitlines()) == 1, (flags, err)
+        assert "planner" not in out and not list(tmp_path.iterdir()), (flags, out)
 
 
 def test_without_the_viz_extra_recording_says_what_to_install(tmp_path: Path) -> None:
@@ -168,10 +176,10 @@ def test_without_the_viz_extra_recording_says_what_to_install(tmp_path: Path) ->
     hidden.mkdir()
     (hidden / "rerun.py").write_text("raise ImportError('rerun-sdk is not installed')\n")
     env = {"PYTHONPATH": os.pathsep.join([str(hidden), os.environ.get("PYTHONPATH", "")])}
-    done = _run(sys.executable, "-m", "svvla.client.cli", "--rerun", str(tmp_path / "a.rrd"), env=env, timeout=60)
+    done = _run(*EDGE, "--rerun", str(tmp_path / "a.rrd"), env=env, timeout=60)
     assert done.returncode == 2 and "pip install 'svvla[viz]'" in done.stderr
-    view = _run(sys.executable, "-m", "svvla.cli", "view", "--summary", str(tmp_path / "a.rrd"), env=env, timeout=60)
+    view = _run(*SVVLA, "view", "--summary", str(tmp_path / "a.rrd"), env=env, timeout=60)
     assert view.returncode == 2
     (tmp_path / "a.rrd").write_bytes(b"")
-    view = _run(sys.executable, "-m", "svvla.cli", "view", "--summary", str(tmp_path / "a.rrd"), env=env, timeout=60)
+    view = _run(*SVVLA, "view", "--summary", str(tmp_path / "a.rrd"), env=env, timeout=60)
     assert view.returncode == 2 and "pip install 'svvla[viz]'" in view.stderr
