@@ -100,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
             for r, arm, seed in schedule:
                 marks: list[float] = []
                 observer = recorder if arm == "on" and not args.aa else None
+                if observer is not None:
+                    recorder.inner.record_next_to(out / f"{max(r, 0)}-{seed}.rrd")
                 runtime = EdgeRuntime(env, client, checker, config, info, observer=observer)
                 runtime.run_episode(seed, on_frame=lambda _obs, marks=marks: marks.append(time.perf_counter()))
                 if r >= 0:

@@ -210,13 +210,17 @@ class EpisodeRecorder:
         self._ring: Any = None  # shared memory the cameras travel in (made at the first frame)
         self._ring_layout: Any = None
         self._kept = 0
+        self._stopped = False  # the worker died: nothing more is sent
         ctx = mp.get_context("spawn")
-        self._pending = ctx.Value("i", 0)  # frames queued and not yet taken by the worker
+        # frames sent and frames taken by the worker: one writer each, so no lock a descheduled worker
+        # could hold while the control loop waits on it
+        self._counts = ctx.RawArray("q", 2)
+        self._views: list[list[np.ndarray]] = []
         self._queue = ctx.Queue()
         self._done = ctx.Queue()  # (episode number, error or None) as each episode's end is written
         settings = {"jpeg_quality": jpeg_quality, "position_scale": position_scale, "url": url}
         self.process = ctx.Process(
-            target=_worker_main, args=(self._queue, self._done, self._pending, settings), name="svvla-rerun"
+            target=_worker_main, args=(self._queue, self._done, self._counts, settings), name="svvla-rerun"
         )
         self.process.daemon = True
         self.process.start()
@@ -230,6 +234,8 @@ class EpisodeRecorder:
     def begin(self, meta: dict[str, Any]) -> None:
         """A new episode: `meta` has its suite, task, seed, instruction (and anything else to show)."""
         self._episodes += 1
+        if not self._worker_alive():
+            return
         name = f"{meta.get('suite') or 'episode'}-{meta.get('seed', self._episodes)}"
         target = None
         if self.path is not None:
@@ -241,19 +247,17 @@ class EpisodeRecorder:
         """Enqueue one step; False when it was dropped for a worker behind. The cameras are copied into
         a shared-memory ring (one slot per frame in flight), so the queue carries a few hundred bytes
         a step, not the images: a pipe that never fills never stalls this process's threads."""
-        with self._pending.get_lock():
-            if self._pending.value >= self.max_pending:
-                self.dropped += 1
-                return False
-            self._pending.value += 1
+        if self._stopped or self._counts[0] - self._counts[1] >= self.max_pending:
+            self.dropped += 1
+            return False
+        self._counts[0] += 1  # (no lock: this process alone writes the count sent, the worker the count taken)
         layout = _layout(f.images)
         if self._ring is None and layout[1] > 0:
             self._open_ring(layout)
         if self._ring is not None and layout == self._ring_layout:
             slot = self._kept % self.max_pending  # free: at most max_pending frames are in flight
-            base = slot * layout[1]
-            for (_, shape, dtype, offset), image in zip(layout[0], f.images.values(), strict=True):
-                np.ndarray(shape, dtype, buffer=self._ring.buf, offset=base + offset)[...] = image
+            for view, image in zip(self._views[slot], f.images.values(), strict=True):
+                np.copyto(view, image)
             self._queue.put(_RingFrame(StepFrame(**{**f.__dict__, "images": {}}), slot))
         else:  # cameras of another shape than the ring's: carried by the queue itself
             images = {k: np.array(v, copy=True) for k, v in f.images.items()}
@@ -266,18 +270,27 @@ class EpisodeRecorder:
 
         self._ring = shared_memory.SharedMemory(create=True, size=layout[1] * self.max_pending)
         self._ring_layout = layout
+        self._views = [
+            [
+                np.ndarray(shape, dtype, buffer=self._ring.buf, offset=slot * layout[1] + offset)
+                for _, shape, dtype, offset in layout[0]
+            ]
+            for slot in range(self.max_pending)
+        ]
         self._queue.put(_Ring(self._ring.name, layout))
 
     def event(self, event: dict[str, Any]) -> None:
         """A runtime event (`EdgeRuntime.emit`): logged as text at its step (not `step_accepted`, one per
         checked step: the score's series says it already)."""
-        if event.get("kind") != "step_accepted":
+        if event.get("kind") != "step_accepted" and not self._stopped:
             self._queue.put(dict(event))
 
     def end(self, result: dict[str, Any], wait: bool = True, timeout: float = 30.0) -> None:
         """The episode's result; `wait`: until its recording is written (outside the control loop)."""
+        if not self._worker_alive():
+            return
         self._queue.put(_End(result, self._episodes, self.dropped))
-        if wait and not self._wait_for(self._episodes, timeout):
+        if wait and not self._wait_for(self._episodes, timeout) and self._worker_alive():
             log.warning("the Rerun recording of the episode took over %.0f s to finish", timeout)
 
     def close(self, timeout: float = 60.0) -> None:
@@ -290,7 +303,10 @@ class EpisodeRecorder:
             self.process.terminate()
             self.process.join()
         self._drain_acks()
+        if self.process.exitcode not in (0, None):
+            self._queue.cancel_join_thread()  # nobody reads what is left: do not wait at exit to send it
         if self._ring is not None:
+            self._views = []  # (the views hold the buffer: close() refuses while they live)
             self._ring.close()
             self._ring.unlink()
             self._ring = None
@@ -302,6 +318,14 @@ class EpisodeRecorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def _worker_alive(self) -> bool:
+        """Whether the worker runs; once it has died, say so once and record nothing more."""
+        if not self._stopped and self.process.exitcode is not None:
+            self._stopped = True
+            self.failed = f"the recorder's process exited (code {self.process.exitcode}); recording stopped"
+            log.warning("Rerun: %s", self.failed)
+        return not self._stopped
 
     def _wait_for(self, episode: int, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
@@ -376,18 +400,14 @@ def _layout(images: dict[str, np.ndarray]) -> tuple[tuple[tuple[str, tuple[int, 
 
 
 def _attach(ring: _Ring) -> Any:
-    """The ring in the worker, left to the edge to unlink (not to this process's resource tracker)."""
-    from multiprocessing import resource_tracker, shared_memory
+    """The ring in the worker (the edge unlinks it; the resource tracker both share cleans up after a
+    killed edge)."""
+    from multiprocessing import shared_memory
 
-    shm = shared_memory.SharedMemory(name=ring.name)
-    try:
-        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
-    except Exception:
-        pass
-    return shm
+    return shared_memory.SharedMemory(name=ring.name)
 
 
-def _worker_main(jobs: Any, done: Any, pending: Any, settings: dict[str, Any]) -> None:
+def _worker_main(jobs: Any, done: Any, counts: Any, settings: dict[str, Any]) -> None:
     """The recorder's child process: log what the edge sends until told to stop (None) or orphaned."""
     import signal as _signal
 
@@ -421,8 +441,7 @@ def _worker_main(jobs: Any, done: Any, pending: Any, settings: dict[str, Any]) -
             }
             item = StepFrame(**{**item.frame.__dict__, "images": images})
         if isinstance(item, StepFrame):
-            with pending.get_lock():
-                pending.value -= 1
+            counts[1] += 1
         try:
             writer.handle(item)
             if isinstance(item, _End):

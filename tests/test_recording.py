@@ -3,6 +3,7 @@ waited for, the live server on loopback, and the CLI's one-line errors."""
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
@@ -14,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 from svvla.client.cli import main as edge_main
 from svvla.client.local_planner import free_tcp_port
 from svvla.client.recording import (
@@ -110,10 +112,30 @@ def test_a_stalled_recorder_drops_and_counts_frames_and_never_blocks_the_caller(
     rec.end({"steps": 40}, wait=True)
     assert rec.frame(_frame(40))  # the queue drained: frames are taken again
     rec.close()
-    assert [r["step"] for r in read_entity(tmp_path / "ep.rrd", "camera/agentview")] == [0, 1, 2, 3]
+    cameras = read_entity(tmp_path / "ep.rrd", "camera/agentview")
+    assert [r["step"] for r in cameras] == [0, 1, 2, 3]
+    for r in cameras:  # the image each step gave (a flat grey of its step number), through JPEG
+        image = np.asarray(Image.open(io.BytesIO(bytes(r["EncodedImage:blob"][0]))))
+        assert image.shape == (32, 32, 3) and np.abs(image.astype(int) - r["step"]).max() <= 2
     assert [r["TextLog:text"][0] for r in read_entity(tmp_path / "ep.rrd", "events")] == ["hold"]
     result = read_entity(tmp_path / "ep.rrd", "episode/result")[0]["TextDocument:text"][0]
     assert "- frames dropped: 36" in result and rec.failed is None
+
+
+def test_a_recorder_whose_process_dies_stops_recording_and_never_holds_the_edge(tmp_path: Path) -> None:
+    rec = EpisodeRecorder(path=tmp_path / "ep.rrd", one_file=True, max_pending=8)
+    rec.begin({"suite": "spatial", "seed": 1})
+    os.kill(rec.process.pid, signal.SIGKILL)
+    rec.process.join(10.0)
+    start = time.perf_counter()
+    kept = [rec.frame(_frame(t)) for t in range(100)]
+    rec.end({"steps": 100}, wait=True)  # noticed: no waiting for a recording nobody writes
+    rec.begin({"suite": "spatial", "seed": 2})
+    rec.end({"steps": 0})
+    rec.close()
+    assert time.perf_counter() - start < 5.0
+    assert sum(kept) <= 8 and rec.dropped == 100 - sum(kept)
+    assert rec.failed is not None and "exited" in rec.failed
 
 
 def _listening(port: int) -> list[str]:
