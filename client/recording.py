@@ -24,12 +24,13 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
 import numpy as np
+from svvla.client.shm_channel import RingReceiver, RingSender
 
 log = logging.getLogger(__name__)
 
@@ -181,7 +182,8 @@ class EpisodeRecorder:
     The logging runs in a child process (spawned, so it shares neither the GIL nor the control
     loop's threads): building Rerun's messages and compressing the cameras is Python work that, on a
     thread, would hold the GIL for milliseconds a step and stall the control loop. Frames travel
-    through a queue bounded at `max_pending`; beyond that they are dropped and counted."""
+    through a shared-memory ring (`client/shm_channel.py`) with room for `max_pending`; beyond that
+    they are dropped and counted."""
 
     def __init__(
         self,
@@ -206,21 +208,15 @@ class EpisodeRecorder:
         self.failed: str | None = None  # the last error the worker reported (it goes on after one)
         self._episodes = 0
         self._next: Path | None = None
+        self.events_dropped = 0  # events and ends not recorded because the ring was full
         self._acks: dict[int, str | None] = {}
-        self._ring: Any = None  # shared memory the cameras travel in (made at the first frame)
-        self._ring_layout: Any = None
-        self._kept = 0
         self._stopped = False  # the worker died: nothing more is sent
         ctx = mp.get_context("spawn")
-        # frames sent and frames taken by the worker: one writer each, so no lock a descheduled worker
-        # could hold while the control loop waits on it
-        self._counts = ctx.RawArray("q", 2)
-        self._views: list[list[np.ndarray]] = []
-        self._queue = ctx.Queue()
+        self._channel = RingSender(ctx, max_frames=max_pending)
         self._done = ctx.Queue()  # (episode number, error or None) as each episode's end is written
         settings = {"jpeg_quality": jpeg_quality, "position_scale": position_scale, "url": url}
         self.process = ctx.Process(
-            target=_worker_main, args=(self._queue, self._done, self._counts, settings), name="svvla-rerun"
+            target=_worker_main, args=(self._channel.receiver(), self._done, settings), name="svvla-rerun"
         )
         self.process.daemon = True
         self.process.start()
@@ -241,75 +237,44 @@ class EpisodeRecorder:
         if self.path is not None:
             target, self._next = self._next or self._target(name), None
             self.written.append(target)
-        self._queue.put(_Start(name, dict(meta), self._episodes, target))
+        self._send(_Start(name, dict(meta), self._episodes, target))
 
     def frame(self, f: StepFrame) -> bool:
         """Enqueue one step; False when it was dropped for a worker behind. The cameras are copied into
-        a shared-memory ring (one slot per frame in flight), so the queue carries a few hundred bytes
-        a step, not the images: a pipe that never fills never stalls this process's threads."""
-        if self._stopped or self._counts[0] - self._counts[1] >= self.max_pending:
+        a shared-memory slot (`client/shm_channel.py`); nothing here waits for the worker."""
+        if self._stopped or not self._channel.send_frame(replace(f, images={}), f.images):
             self.dropped += 1
             return False
-        self._counts[0] += 1  # (no lock: this process alone writes the count sent, the worker the count taken)
-        layout = _layout(f.images)
-        if self._ring is None and layout[1] > 0:
-            self._open_ring(layout)
-        if self._ring is not None and layout == self._ring_layout:
-            slot = self._kept % self.max_pending  # free: at most max_pending frames are in flight
-            for view, image in zip(self._views[slot], f.images.values(), strict=True):
-                np.copyto(view, image)
-            self._queue.put(_RingFrame(StepFrame(**{**f.__dict__, "images": {}}), slot))
-        else:  # cameras of another shape than the ring's: carried by the queue itself
-            images = {k: np.array(v, copy=True) for k, v in f.images.items()}
-            self._queue.put(StepFrame(**{**f.__dict__, "images": images}))
-        self._kept += 1
         return True
-
-    def _open_ring(self, layout: tuple[tuple[tuple[str, tuple[int, ...], str, int], ...], int]) -> None:
-        from multiprocessing import shared_memory
-
-        self._ring = shared_memory.SharedMemory(create=True, size=layout[1] * self.max_pending)
-        self._ring_layout = layout
-        self._views = [
-            [
-                np.ndarray(shape, dtype, buffer=self._ring.buf, offset=slot * layout[1] + offset)
-                for _, shape, dtype, offset in layout[0]
-            ]
-            for slot in range(self.max_pending)
-        ]
-        self._queue.put(_Ring(self._ring.name, layout))
 
     def event(self, event: dict[str, Any]) -> None:
         """A runtime event (`EdgeRuntime.emit`): logged as text at its step (not `step_accepted`, one per
         checked step: the score's series says it already)."""
         if event.get("kind") != "step_accepted" and not self._stopped:
-            self._queue.put(dict(event))
+            self._send(dict(event))
 
     def end(self, result: dict[str, Any], wait: bool = True, timeout: float = 30.0) -> None:
         """The episode's result; `wait`: until its recording is written (outside the control loop)."""
         if not self._worker_alive():
             return
-        self._queue.put(_End(result, self._episodes, self.dropped))
+        if not self._send(_End(result, self._episodes, self.dropped)):
+            return
         if wait and not self._wait_for(self._episodes, timeout) and self._worker_alive():
             log.warning("the Rerun recording of the episode took over %.0f s to finish", timeout)
 
     def close(self, timeout: float = 60.0) -> None:
         """Finish what is queued and stop the worker."""
+        deadline = time.monotonic() + timeout
+        while self.process.is_alive() and not self._channel.send(None) and time.monotonic() < deadline:
+            time.sleep(0.05)  # the ring is full: let the worker catch up
         if self.process.is_alive():
-            self._queue.put(None)
-            self.process.join(timeout)
+            self.process.join(max(0.0, deadline - time.monotonic()))
         if self.process.is_alive():
             log.warning("the Rerun recorder did not finish within %.0f s; stopped", timeout)
             self.process.terminate()
             self.process.join()
         self._drain_acks()
-        if self.process.exitcode not in (0, None):
-            self._queue.cancel_join_thread()  # nobody reads what is left: do not wait at exit to send it
-        if self._ring is not None:
-            self._views = []  # (the views hold the buffer: close() refuses while they live)
-            self._ring.close()
-            self._ring.unlink()
-            self._ring = None
+        self._channel.close(receiver_alive=self.process.exitcode == 0)
         if self.failed is not None:
             log.warning("recording for Rerun: %s", self.failed)
 
@@ -318,6 +283,13 @@ class EpisodeRecorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def _send(self, message: Any) -> bool:
+        """A start, event or end for the worker; counted in `events_dropped` when the ring is full."""
+        if self._channel.send(message):
+            return True
+        self.events_dropped += 1
+        return False
 
     def _worker_alive(self) -> bool:
         """Whether the worker runs; once it has died, say so once and record nothing more."""
@@ -376,38 +348,7 @@ class _End:
     dropped: int  # the recorder's drop count when the episode ended
 
 
-@dataclass
-class _Ring:
-    """The shared-memory ring's name and slot layout ((camera, shape, dtype, offset), ..., slot bytes)."""
-
-    name: str
-    layout: tuple[tuple[tuple[str, tuple[int, ...], str, int], ...], int]
-
-
-@dataclass
-class _RingFrame:
-    frame: StepFrame  # its images are in `slot` of the ring
-    slot: int
-
-
-def _layout(images: dict[str, np.ndarray]) -> tuple[tuple[tuple[str, tuple[int, ...], str, int], ...], int]:
-    """Where each camera lies in a ring slot (64-byte aligned), and the slot's size."""
-    entries, offset = [], 0
-    for name, image in images.items():
-        entries.append((name, tuple(image.shape), image.dtype.str, offset))
-        offset += -(-image.nbytes // 64) * 64
-    return tuple(entries), offset
-
-
-def _attach(ring: _Ring) -> Any:
-    """The ring in the worker (the edge unlinks it; the resource tracker both share cleans up after a
-    killed edge)."""
-    from multiprocessing import shared_memory
-
-    return shared_memory.SharedMemory(name=ring.name)
-
-
-def _worker_main(jobs: Any, done: Any, counts: Any, settings: dict[str, Any]) -> None:
+def _worker_main(channel: RingReceiver, done: Any, settings: dict[str, Any]) -> None:
     """The recorder's child process: log what the edge sends until told to stop (None) or orphaned."""
     import signal as _signal
 
@@ -415,11 +356,9 @@ def _worker_main(jobs: Any, done: Any, counts: Any, settings: dict[str, Any]) ->
     _yield_to_the_control_loop()
     writer = _Writer(**settings)
     parent = mp.parent_process()
-    ring: Any = None
-    layout: Any = None
     while True:
         try:
-            item = jobs.get(timeout=BATCH_WAIT_S if writer.batch else 1.0)
+            item, images = channel.get(timeout=BATCH_WAIT_S if writer.batch else 1.0)
         except queue.Empty:
             try:
                 writer.flush()  # nothing more came for a while: a live viewer sees the frames waiting
@@ -430,18 +369,8 @@ def _worker_main(jobs: Any, done: Any, counts: Any, settings: dict[str, Any]) ->
             continue
         if item is None:
             break
-        if isinstance(item, _Ring):
-            ring, layout = _attach(item), item.layout
-            continue
-        if isinstance(item, _RingFrame):  # copy the cameras out before the slot is given back
-            base = item.slot * layout[1]
-            images = {
-                name: np.ndarray(shape, dtype, buffer=ring.buf, offset=base + offset).copy()
-                for name, shape, dtype, offset in layout[0]
-            }
-            item = StepFrame(**{**item.frame.__dict__, "images": images})
-        if isinstance(item, StepFrame):
-            counts[1] += 1
+        if images is not None:
+            item = replace(item, images=images)
         try:
             writer.handle(item)
             if isinstance(item, _End):
@@ -449,8 +378,7 @@ def _worker_main(jobs: Any, done: Any, counts: Any, settings: dict[str, Any]) ->
         except Exception as exc:  # a recording fault must never reach the robot: report it, go on
             done.put((getattr(item, "number", 0), f"{type(exc).__name__}: {exc}"))
     writer.finish()
-    if ring is not None:
-        ring.close()
+    channel.close()
 
 
 def _yield_to_the_control_loop() -> None:
