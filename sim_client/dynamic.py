@@ -43,15 +43,24 @@ class Perturbation:
 
 
 class Perturber:
-    """Applies one `Perturbation` to a `TabletopEnv` at the first step its trigger holds."""
+    """The dynamic scenes' `SceneHook`: at each episode's start draws one `Perturbation` (of `kinds`)
+    from the environment's seeded generator, and applies it at the first step its trigger holds."""
 
-    def __init__(self, perturbation: Perturbation) -> None:
-        self.p = perturbation
+    def __init__(self, kinds: tuple[str, ...] = KINDS) -> None:
+        unknown = set(kinds) - set(KINDS)
+        if unknown or not kinds:
+            raise ValueError(f"perturbation kinds must be some of {KINDS}, got {kinds}")
+        self.kinds = kinds
+        self.p: Perturbation | None = None  # this episode's
         self.event: dict[str, Any] | None = None  # what happened (or why it was skipped), once it has
+
+    def start(self, rng: np.random.Generator) -> None:
+        """A new episode: draw its perturbation."""
+        self.p, self.event = Perturbation.draw(rng, self.kinds), None
 
     def after_step(self, env: TabletopEnv) -> dict[str, Any] | None:
         """Called after each physics step; returns the event when the perturbation happened now."""
-        if self.event is not None or env.steps < self.p.step:
+        if self.p is None or self.event is not None or env.steps < self.p.step:
             return None
         ep = env.episode
         assert ep is not None

@@ -7,13 +7,12 @@ frame), gripper -1 open / +1 close; 20 Hz control. Observation: agentview and wr
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Protocol
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
-from svvla.sim.dynamic import Perturbation, Perturber
 from svvla.sim.rotations import axis_angle_to_quat, quat_mul, quat_to_axis_angle, yaw_quat
 from svvla.sim.scene import FINGER_TRAVEL, PLATE_HALF_HEIGHT, build_mjcf, half_height
 from svvla.sim.tasks import Episode, make_suite
@@ -34,6 +33,17 @@ START_Z = 0.25
 _RETIRED_RENDERERS: list[mujoco.Renderer] = []
 
 
+class SceneHook(Protocol):
+    """Changes the scene while an episode runs (dynamic scenes): told when an episode starts, with the
+    environment's seeded generator, and called after every control step."""
+
+    def start(self, rng: np.random.Generator) -> None: ...
+
+    def after_step(self, env: TabletopEnv) -> dict[str, Any] | None:
+        """The event to report in `info["perturbation"]` when the scene changed at this step, else None."""
+        ...
+
+
 class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
     """A seeded tabletop suite (`svvla.sim.tasks`) with a mocap-driven parallel gripper and two cameras.
 
@@ -49,10 +59,17 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         render_images: bool = True,
         max_steps: int | None = None,
         dynamic: bool = False,
+        perturber: SceneHook | None = None,
     ) -> None:
+        """`dynamic`: one seeded perturbation per episode (`svvla.sim.dynamic.Perturber`); `perturber`:
+        any other hook that changes the scene while an episode runs."""
         self.suite = make_suite(suite)
-        self.dynamic = dynamic  # one seeded perturbation per episode (`svvla.sim.dynamic`)
-        self.perturber: Perturber | None = None
+        if perturber is None and dynamic:
+            from svvla.sim.dynamic import Perturber
+
+            perturber = Perturber()
+        self.perturber = perturber
+        self.dynamic = perturber is not None
         if task is not None and task not in self.suite.tasks:
             raise ValueError(f"suite {suite!r} has no task {task!r}; tasks: {', '.join(self.suite.tasks)}")
         self.task = task  # None: each reset draws one of the suite's tasks
@@ -88,7 +105,8 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         super().reset(seed=seed)
         task = (options or {}).get("task", self.task)
         self.episode = self.suite.sample(self.np_random, task)
-        self.perturber = Perturber(Perturbation.draw(self.np_random)) if self.dynamic else None
+        if self.perturber is not None:  # drawn after the task, from the same seeded generator
+            self.perturber.start(self.np_random)
         mujoco.mj_resetData(self.model, self.data)
         for p in self.episode.placements:
             body = self.model.body(p.name)

@@ -329,3 +329,45 @@ def test_dynamic_schedule_is_deterministic_per_seed_and_off_by_default() -> None
     assert static.perturber is None
     for env in (env_a, env_b, static):
         env.close()
+
+
+class _Nudge:
+    """A scene hook of a user's own: slides the object to pick 4 cm along x at step `at`."""
+
+    def __init__(self, at: int) -> None:
+        self.at, self.draws, self.calls = at, [], 0
+
+    def start(self, rng: np.random.Generator) -> None:
+        self.draws.append(float(rng.random()))  # the environment's seeded generator
+
+    def after_step(self, env: TabletopEnv) -> dict | None:
+        self.calls += 1
+        if env.steps != self.at:
+            return None
+        assert env.episode is not None
+        name = env.episode.object_name
+        env.place(name, env.body_pos(name)[:2] + np.array([0.04, 0.0]))
+        return {"kind": "nudge", "step": env.steps, "object": name}
+
+
+def test_an_environment_runs_any_scene_hook_it_is_given() -> None:
+    hooks = [_Nudge(at=3), _Nudge(at=3)]
+    envs = [TabletopEnv("spatial", render_images=False, perturber=h) for h in hooks]
+    for env in envs:
+        env.reset(seed=5)
+    assert envs[0].dynamic and hooks[0].draws == hooks[1].draws  # the same seed, the same draw
+    env, hook = envs[0], hooks[0]
+    assert env.episode is not None
+    before = env.body_pos(env.episode.object_name)
+    events = []
+    for _ in range(6):
+        *_, info = env.step(np.zeros(7))
+        events.append(info.get("perturbation"))
+    assert hook.calls == 6 and events[:2] == [None, None] and events[3:] == [None, None, None]
+    assert events[2] == {"kind": "nudge", "step": 3, "object": env.episode.object_name}
+    moved = env.body_pos(env.episode.object_name) - before
+    assert abs(moved[0] - 0.04) < 0.005 and abs(moved[1]) < 0.005
+    env.reset(seed=6)
+    assert len(hook.draws) == 2 and hook.draws[1] != hook.draws[0]
+    for e in envs:
+        e.close()
