@@ -327,7 +327,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     gate.set_defaults(run=_train_gate)
 
-    ev = commands.add_parser("eval", help="suites x methods x seeds through the real planner and edge; tables")
+    ev = commands.add_parser(
+        "eval",
+        help="suites x methods x seeds through the real planner and edge; tables "
+        "(`svvla eval analyze calls|perturbations|replans RESULTS`: questions asked of a results file)",
+    )
     ev.add_argument("--suites", default="spatial,object,goal")
     ev.add_argument("--methods", default="base-k8,base-k64,sv", help="comma-separated, see svvla.evaluation.methods")
     ev.add_argument("--episodes", type=int, default=50, help="per suite and method")
@@ -422,6 +426,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:2] == ["eval", "analyze"]:  # questions asked of a results file: a parser of its own
+        from svvla.evaluation.analyze import main as analyze
+
+        return analyze(argv[2:])
     args = build_parser().parse_args(argv)
     args.argv = argv  # recorded beside trained weights as the command that made them
     return args.run(args)

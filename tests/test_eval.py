@@ -194,3 +194,45 @@ def test_realtime_eval_counts_stalls_that_prefetch_removes(tmp_path: Path) -> No
     assert pre["hold_steps"] / pre["steps"] < base["hold_steps"] / base["steps"] / 2
     assert "## Static scenes, real time at 20 Hz (planner ≥ 150ms per pass)" in text
     assert (tmp_path / "commands.txt").read_text() == "svvla eval (realtime test)\n"
+
+
+def _row(method: str, success: bool, calls: int, steps: int, scene: str = "static", **extra: object) -> dict:
+    return {"scene": scene, "suite": "goal", "method": method, "seed": 0, "success": success, "planner_calls": calls,
+            "steps": steps, "chunk_steps": [], "verify_steps": [], "deviations": [], **extra}  # fmt: skip
+
+
+def test_eval_analyze_answers_its_three_questions_from_results_rows(tmp_path: Path) -> None:
+    from svvla.cli import main as svvla_main
+    from svvla.evaluation.analyze import calls_by_outcome, perturbation_outcomes, replan_index
+
+    base = [_row("base-k8", True, 2, 40), _row("base-k8", True, 4, 60), _row("base-k8", False, 30, 300)]
+    (calls,) = calls_by_outcome(base)
+    assert calls["calls_success"] == 3.0 and calls["calls_failure"] == 30.0 and calls["steps_failure"] == 300.0
+    assert calls["success"] == pytest.approx(2 / 3) and calls["failure_share_of_calls"] == pytest.approx(30 / 36)
+
+    dynamic = [
+        _row("base-k8", False, 9, 300, "dynamic", perturbations=[{"kind": "slip", "step": 5}], chunk_steps=[0, 8, 16]),
+        _row("base-k8", True, 5, 90, "dynamic", perturbations=[{"kind": "slip", "step": 9}], chunk_steps=[0, 8, 16]),
+        _row("base-k8", True, 5, 90, "dynamic", perturbations=[{"kind": "target", "step": 3, "skipped": "no room"}]),
+    ]
+    table = {r["kind"]: r for r in perturbation_outcomes(base + dynamic)}  # static rows are left out
+    assert (table["slip"]["successes"], table["slip"]["episodes"]) == (1, 2)
+    assert table["target-skipped"]["episodes"] == 1 and "none" not in table
+    assert table["reaction"]["episodes"] == 2 and table["reaction"]["median_steps"] == 7  # steps 3 and 7
+    assert table["reaction"]["within_4"] == 0.5
+
+    # chunks start at steps 0 and 5; the check at step 5 rejected the first chunk (its index 5), the one
+    # at step 6 is the new chunk's index 1
+    sv = _row("sv", False, 2, 7, config={"policy": "sv", "tau": 0.2}, chunk_steps=[0, 5],
+              verify_steps=[1, 2, 3, 4, 5, 6], deviations=[0.1, 0.3, 0.1, 0.1, 0.25, 0.1])  # fmt: skip
+    bins = {r["bin"]: r for r in replan_index([*base, sv])}  # base-k8 is not verified: no rows
+    assert bins["1"]["checks"] == 2 and bins["1"]["over_tau"] == 0.0
+    assert bins["2-7"]["checks"] == 4 and bins["2-7"]["over_tau"] == 0.5 and bins["8-15"]["checks"] == 0
+    assert bins["chunks"]["checks"] == 2 and bins["chunks"]["one_action"] == 0.0
+
+    results = tmp_path / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in [*base, *dynamic, sv]))
+    assert svvla_main(["eval", "analyze", "calls", str(tmp_path)]) == 0
+    with pytest.raises(SystemExit) as exit_info:
+        svvla_main(["eval", "analyze", "calls", str(tmp_path / "missing.jsonl")])
+    assert exit_info.value.code == 2
