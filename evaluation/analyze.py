@@ -193,8 +193,12 @@ ANALYSES = {
 
 def main(argv: list[str]) -> int:
     """`svvla eval analyze WHAT RESULTS [--scene S]`."""
-    parser = argparse.ArgumentParser(prog="svvla eval analyze", description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=sorted(ANALYSES), help="the question (see `svvla eval analyze -h`)")
+    parser = argparse.ArgumentParser(
+        prog="svvla eval analyze",
+        description=__doc__.split("\n\nEach function")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("what", choices=sorted(ANALYSES), help="the question (above)")
     parser.add_argument("results", type=Path, help="an evaluation's results.jsonl, or its folder")
     parser.add_argument("--scene", default=None, help="static, dynamic, … (default: every scene; replans: static)")
     args = parser.parse_args(argv)
