@@ -182,6 +182,8 @@ def _recorder(args: argparse.Namespace) -> tuple[Any, Any]:
 
 def _say_recorded(recorder: Any) -> None:
     dropped = f" ({recorder.dropped} frames dropped: the recorder fell behind)" if recorder.dropped else ""
+    if recorder.events_dropped:
+        dropped += f" ({recorder.events_dropped} events dropped)"
     if recorder.written:
         paths = [str(p) for p in recorder.written]
         where = ", ".join(paths) if len(paths) <= 3 else f"{paths[0]} and {len(paths) - 1} more beside it"

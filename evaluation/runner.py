@@ -216,6 +216,8 @@ def run_eval(cfg: EvalConfig, progress: Callable[[str], None] = print) -> Path:
                         f"{'success' if row['success'] else 'fail'} in {row['steps']} steps; "
                         f"{suite}/{method.name} so far {w[0]}/{w[1]}; ~{left / 60:.1f} min left"
                     )
+            if cfg.rerun_all:
+                progress(f"wrote {len(todo)} Rerun recordings in {cfg.out / 'rerun'} (open one with `svvla view FILE`)")
         tables = cfg.out / "tables.md"
         tables.write_text(markdown(rows))
         progress(f"wrote {tables} ({len(rows)} episodes)")

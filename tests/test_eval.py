@@ -153,9 +153,12 @@ def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
     run_eval(cfg, progress=lines.append)
     assert any("4 of 4 episodes already" in line for line in lines)
     assert len(load_results(tmp_path / "results.jsonl")) == 4
-    run_eval(EvalConfig(**{**cfg.__dict__, "episodes": 3, "methods": ["base-k8"]}), progress=lines.append)
+    run_eval(EvalConfig(**{**cfg.__dict__, "episodes": 3, "methods": ["base-k8"], "rerun_all": True}), lines.append)
     rows = [json.loads(x) for x in (tmp_path / "results.jsonl").read_text().splitlines()]
     assert len(rows) == 5 and rows[-1]["seed"] == 10_002 and rows[-1]["method"] == "base-k8"
+    # --rerun-all: a recording of each episode run, and only those
+    assert [p.name for p in (tmp_path / "rerun").iterdir()] == ["static-base-k8-goal-10002.rrd"]
+    assert len(read_entity(tmp_path / "rerun" / "static-base-k8-goal-10002.rrd", "action/executed")) == 1 + 12
     assert "Table 3 (static)" in tables.read_text() and "| sv | 0.2 | 1 |" in tables.read_text()
 
     # dynamic scenes are their own rows (same seeds, not mistaken for done) and their own tables
