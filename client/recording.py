@@ -5,9 +5,10 @@ One Rerun recording per episode, on the control-step timeline `step` and the epi
 E_t (or the gate's replan probability) and its threshold, each chunk's planned end-effector path
 beside the gripper's actual path in 3-D, and the runtime's events as text.
 
-The control loop only enqueues: `EpisodeRecorder.frame` puts the step into a bounded queue and
-returns; a worker process compresses and logs. When the worker falls behind, frames are dropped and
-counted (`dropped`), never waited for; the episode's start, events and end are always kept.
+The control loop only hands over: `EpisodeRecorder.frame` copies the step into a slot of a
+shared-memory ring (`client/shm_channel.py`) and returns; a worker process compresses and logs. When
+the worker falls behind, frames are dropped and counted (`dropped`), never waited for; room is kept
+for the episode's start, events and end.
 """
 
 from __future__ import annotations
@@ -202,7 +203,6 @@ class EpisodeRecorder:
         if not 1 <= jpeg_quality <= 100:
             raise ValueError("jpeg_quality must lie in 1..100")
         self.path, self.url, self.one_file = path, url, one_file
-        self.max_pending = max_pending
         self.dropped = 0  # frames not recorded because the worker was behind
         self.written: list[Path] = []
         self.failed: str | None = None  # the last error the worker reported (it goes on after one)
@@ -350,9 +350,7 @@ class _End:
 
 def _worker_main(channel: RingReceiver, done: Any, settings: dict[str, Any]) -> None:
     """The recorder's child process: log what the edge sends until told to stop (None) or orphaned."""
-    import signal as _signal
-
-    _signal.signal(_signal.SIGINT, _signal.SIG_IGN)  # Ctrl-C is the edge's to handle; it then closes us
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the edge's to handle; it then closes us
     _yield_to_the_control_loop()
     writer = _Writer(**settings)
     parent = mp.parent_process()
@@ -401,7 +399,7 @@ class _Writer:
         self.stream: Any = None
         self.path: list[np.ndarray] = []
         self.batch: list[StepFrame] = []
-        self.dropped_at_start = 0
+        self.dropped_before = 0  # the edge's drop count at the previous episode's end
 
     def handle(self, item: Any) -> None:
         """One message from the edge; frames wait in `batch` until `flush` (or any other message)."""
@@ -418,8 +416,8 @@ class _Writer:
         elif self.stream is None:
             return
         elif isinstance(item, _End):
-            self._log_end(item.result, item.dropped - self.dropped_at_start)
-            self.dropped_at_start = item.dropped
+            self._log_end(item.result, item.dropped - self.dropped_before)
+            self.dropped_before = item.dropped
             self.finish()
         else:
             self._log_event(item)

@@ -221,7 +221,7 @@ class EdgeRuntime:
                     ep.moves += 1
                 ep.last_action = np.asarray(action, np.float32)
                 if self.observer is not None:
-                    self.observer.frame(self._frame(ep, start))
+                    self.observer.frame(self._frame(ep))
                 ep.obs, ended = self.step_env(action, ep.t, ep.stats)
                 ep.t += 1
                 if ended:
@@ -235,8 +235,9 @@ class EdgeRuntime:
                 self.planner.cancel(ep.pending.future)
         return self.finish_episode(ep.stats, ep.t, start)
 
-    def _frame(self, ep: Episode, start: float) -> StepFrame:
-        """What step t saw and did, for the observer (called after the action is chosen, before it runs)."""
+    def _frame(self, ep: Episode) -> StepFrame:
+        """What step t saw and did, for the observer (called after the action is chosen, before it runs);
+        its wall time on the events' clock, so both line up on the recording's `wall` timeline."""
         assert ep.last_action is not None
         planned = new_chunk = reference = None
         if ep.chunk is not None:
@@ -252,7 +253,7 @@ class EdgeRuntime:
         obs = ep.obs
         return StepFrame(
             step=ep.t,
-            wall_s=time.perf_counter() - start,
+            wall_s=time.perf_counter() - self._t0,
             images=dict(obs.get("images", {})),
             proprio=np.asarray(obs.get("proprio", ()), np.float32),
             executed=ep.last_action,

@@ -23,6 +23,7 @@ import numpy as np
 
 META_BYTES = 16 * 1024  # a frame's message (everything but its images) at most
 HEADER = struct.Struct("<IB")  # payload length, whether images follow in the slot
+IMAGES_AT = -(-(HEADER.size + META_BYTES) // 64) * 64  # where a slot's images begin (64-byte aligned)
 Layout = tuple[tuple[tuple[str, tuple[int, ...], str, int], ...], int]  # ((camera, shape, dtype, offset)...), bytes
 
 
@@ -33,6 +34,11 @@ def layout_of(images: dict[str, np.ndarray]) -> Layout:
         entries.append((name, tuple(image.shape), image.dtype.str, offset))
         offset += -(-image.nbytes // 64) * 64
     return tuple(entries), offset
+
+
+def slot_bytes(layout: Layout) -> int:
+    """A slot's size: its header, room for the message, then the cameras."""
+    return IMAGES_AT + layout[1]
 
 
 @dataclass
@@ -49,19 +55,14 @@ class _Ring:
 
     def __init__(self, shm: shared_memory.SharedMemory, layout: Layout, slots: int) -> None:
         self.shm, self.layout, self.slots = shm, layout, slots
-        self.image_offset = -(-(HEADER.size + META_BYTES) // 64) * 64
-        self.slot_bytes = self.image_offset + layout[1]
+        self.slot_bytes = slot_bytes(layout)
         self.views = [
             [
-                np.ndarray(shape, dtype, buffer=shm.buf, offset=s * self.slot_bytes + self.image_offset + offset)
+                np.ndarray(shape, dtype, buffer=shm.buf, offset=s * self.slot_bytes + IMAGES_AT + offset)
                 for _, shape, dtype, offset in layout[0]
             ]
             for s in range(slots)
         ]
-
-    @staticmethod
-    def size(layout: Layout, slots: int) -> int:
-        return (-(-(HEADER.size + META_BYTES) // 64) * 64 + layout[1]) * slots
 
     def close(self) -> None:
         self.views = []  # (views hold the buffer: SharedMemory.close refuses while they live)
@@ -109,7 +110,7 @@ class RingSender:
         return self._write(pickle.dumps(message, protocol=5), images)
 
     def _open(self, layout: Layout) -> str:
-        shm = shared_memory.SharedMemory(create=True, size=_Ring.size(layout, self.slots))
+        shm = shared_memory.SharedMemory(create=True, size=slot_bytes(layout) * self.slots)
         self._ring = _Ring(shm, layout, self.slots)
         return shm.name
 

@@ -160,7 +160,6 @@ def _checkpoints(args: argparse.Namespace) -> int:
 
 
 def _view(args: argparse.Namespace) -> int:
-    import os
     import subprocess
 
     from svvla.client.recording import RecordingUnavailable, recording_summary, viewer_command
