@@ -203,10 +203,13 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--scene", default=None, help="static, dynamic, … (default: every scene; replans: static)")
     args = parser.parse_args(argv)
     path = args.results / "results.jsonl" if args.results.is_dir() else args.results
-    rows = load_results(path)
+    try:
+        rows = load_results(path)
+        table = ANALYSES[args.what](rows, args.scene) if rows else None
+    except (ValueError, KeyError, TypeError) as exc:  # a line that is not JSON, a row without a field
+        parser.exit(2, f"svvla eval analyze: {path} is not a results file svvla eval wrote ({exc!r})\n")
     if not rows:
         parser.exit(2, f"svvla eval analyze: no results in {path}\n")
-    table = ANALYSES[args.what](rows, args.scene)
     if not table:
         parser.exit(2, f"svvla eval analyze: {path} has no episodes {args.what!r} applies to\n")
     print(markdown(table), end="")

@@ -239,3 +239,7 @@ def test_eval_analyze_answers_its_three_questions_from_results_rows(tmp_path: Pa
     with pytest.raises(SystemExit) as exit_info:
         svvla_main(["eval", "analyze", "calls", str(tmp_path / "missing.jsonl")])
     assert exit_info.value.code == 2
+    results.write_text(json.dumps(base[0]) + "\n{not json\n")
+    with pytest.raises(SystemExit) as exit_info:  # a broken file is one line and status 2, not a traceback
+        svvla_main(["eval", "analyze", "calls", str(results)])
+    assert exit_info.value.code == 2
