@@ -29,6 +29,9 @@ class EdgeConfig:
     gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
     relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
     gate_miss: float = 0.1  # a replan gate: the miss rate its calibrated replan threshold was chosen for
+    # a replan gate with a correction head: every action of a chunk past its first executes the gate's
+    # estimate of what a fresh plan would do now (the planned a_t plus a residual), replans as before
+    gate_correct: bool = False
     plan_timeout: float = 5.0
     max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
     gripper_index: int = 6
@@ -54,6 +57,8 @@ class EdgeConfig:
             raise ValueError("relative_check is a way of checking: it needs policy 'sv'")
         if not 0.0 <= self.gate_miss < 1.0:
             raise ValueError("gate_miss must lie in [0, 1)")
+        if self.gate_correct and (self.policy != "sv" or self.verifier_gripper or self.relative_check):
+            raise ValueError("gate_correct corrects a replan gate's chunk: policy 'sv' without -vgrip or -rel")
         if self.gripper_check and self.verifier_gripper:
             raise ValueError("gripper_check compares the gripper alone; verifier_gripper leaves it out: pick one")
 

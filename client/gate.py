@@ -53,6 +53,7 @@ class GateConfig(BaseModel):
     action_dim: int = 7
     hidden: int = Field(default=256, ge=8)
     taus: tuple[float, ...] = TAUS
+    correct: bool = False  # a correction head: the fresh plan's a_0 as a residual on the planned a_t
 
     @model_validator(mode="after")
     def _check(self) -> GateConfig:
@@ -90,6 +91,7 @@ class GateModel(nn.Module):
             nn.Linear(fused, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, cfg.hidden), nn.GELU()
         )
         self.out = nn.Linear(cfg.hidden, len(cfg.taus) + 1)
+        self.correction = nn.Linear(cfg.hidden, cfg.action_dim) if cfg.correct else None
 
     def _sized(self, images: torch.Tensor) -> torch.Tensor:
         """Frames averaged down to the gate's image size (the edge renders larger ones)."""
@@ -105,11 +107,18 @@ class GateModel(nn.Module):
         context: torch.Tensor,  # (B, context_dim)
         actions: torch.Tensor,  # (B, action_dim * LOOKAHEAD), normalised
         index: torch.Tensor,  # (B,) long, the chunk index of a_t
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Logits (B, len(taus)), the E*_t estimate (B,), and with a correction head the fresh plan's
+        normalised a_0 estimate (B, action_dim): the planned a_t plus a learned residual, in [-1, 1]."""
         parts = [self.encoders[cam](self._sized(images[cam])) for cam in self.cfg.cameras]
         parts += [proprio, self.context_norm(context), actions, self.index(index.clamp(0, MAX_INDEX - 1))]
-        out = self.out(self.trunk(torch.cat(parts, dim=-1)))
-        return out[:, :-1], nn.functional.softplus(out[:, -1])  # logits (B, len(taus)), E*_t estimate (B,)
+        hidden = self.trunk(torch.cat(parts, dim=-1))
+        out = self.out(hidden)
+        fresh = None
+        if self.correction is not None:
+            planned = actions[:, : self.cfg.action_dim]
+            fresh = (planned + self.correction(hidden)).clamp(-1.0, 1.0)
+        return out[:, :-1], nn.functional.softplus(out[:, -1]), fresh
 
 
 def calibrate(scores: np.ndarray, needed: np.ndarray, miss_rate: float) -> float:
@@ -199,13 +208,26 @@ class TorchGate(Verifier):
     def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
         raise TypeError("a replan gate gives no reference action; it answers replan_probability")
 
-    @torch.inference_mode()
+    @property
+    def corrects(self) -> bool:
+        """Whether the gate has a correction head (`assess` then also estimates the fresh plan's a_0)."""
+        return self.cfg.correct
+
     def replan_probability(
         self, obs: Mapping[str, Any], context: np.ndarray, chunk_norm: np.ndarray, idx: int, tau: float
     ) -> float:
         """P(a fresh plan now differs from chunk[idx] by more than tau), from the current observation."""
-        logits, _ = self.model(*batch_inputs([obs], [context], [chunk_norm], [idx]))
-        return float(torch.sigmoid(logits[0, self.tau_index(tau)]))
+        return self.assess(obs, context, chunk_norm, idx, tau)[0]
+
+    @torch.inference_mode()
+    def assess(
+        self, obs: Mapping[str, Any], context: np.ndarray, chunk_norm: np.ndarray, idx: int, tau: float
+    ) -> tuple[float, np.ndarray | None]:
+        """One pass: the replan probability, and (with a correction head) the estimate of what a fresh
+        plan would do now, normalised (None without the head)."""
+        logits, _, fresh = self.model(*batch_inputs([obs], [context], [chunk_norm], [idx]))
+        p = float(torch.sigmoid(logits[0, self.tau_index(tau)]))
+        return p, (None if fresh is None else fresh[0].numpy().astype(np.float64))
 
 
 def batch_inputs(

@@ -62,6 +62,7 @@ class EpisodeStats:
     verifier_calls: int = 0
     replans: int = 0
     fallbacks: int = 0  # rejected actions of a chunk too young to replan, replaced by the verifier's
+    corrections: int = 0  # planned actions replaced by a correcting gate's estimate of a fresh plan's
     hold_steps: int = 0
     faults: int = 0
     planner_ms: float = 0.0
@@ -167,7 +168,11 @@ class EdgeRuntime:
             if config.relative_check:
                 raise ValueError("a replan gate has no reference action for relative_check")
             self._gate_p = verifier.threshold(config.tau, config.gate_miss)  # type: ignore[union-attr]
-        self.rule = StepRule(config, corrects=self._gate_p is None)
+            if config.gate_correct and not verifier.corrects:  # type: ignore[union-attr]
+                raise ValueError("gate_correct needs a replan gate with a correction head (svvla train gate --correct)")
+        elif config.gate_correct:
+            raise ValueError("gate_correct needs a replan gate as the checker")
+        self.rule = StepRule(config, corrects=self._gate_p is None, adjusts=config.gate_correct)
         self._chunk_norm: tuple[np.ndarray, np.ndarray] | None = None  # (chunk, normalised), for the gate
         self.sinks = sinks
         self.observer = observer
@@ -205,6 +210,8 @@ class EdgeRuntime:
                     override = self.to_action(self.reference(ep, ep.chunk[ep.idx]))  # type: ignore[index]
                 elif use == "check":
                     override, reason = self._check(ep)
+                elif use == "adjust":
+                    override = self._corrected(ep)
                 self._ask(ep, reason)
                 if ep.chunk is None:  # no valid action: hold still, keep the gripper as it was
                     if ep.faults_in_row >= cfg.max_consecutive_faults:
@@ -270,12 +277,13 @@ class EdgeRuntime:
         plan). A replan drops the chunk, or with `keep_moving` goes on with it while the new one comes."""
         assert ep.chunk is not None and ep.context is not None
         if self.realtime is not None and self.realtime.keep_moving and ep.pending is not None:
-            if ep.pending.reason == "deviation":  # the replan is on its way: go on unchecked
-                return None, None
+            if ep.pending.reason == "deviation":  # the replan is on its way: go on unchecked (corrected)
+                return (self._corrected(ep) if self.config.gate_correct else None), None
         state = ep.state()
         planned = ep.chunk[ep.idx]
+        corrected: np.ndarray | None = None
         if self._gate_p is not None:
-            score, threshold, ref = self._gate_score(ep), self._gate_p, None
+            (score, corrected), threshold, ref = self._gate_assess(ep), self._gate_p, None
         else:
             ref = self.reference(ep, planned)
             skip = self.config.gripper_index if self.config.verifier_gripper else None
@@ -287,6 +295,9 @@ class EdgeRuntime:
         verdict = self.rule.judge(score, threshold, state)
         if verdict == "accept":
             self.emit("step_accepted", ep.t, index=ep.idx, deviation=score)
+            if corrected is not None and self.config.gate_correct:
+                ep.stats.corrections += 1
+                return self.to_action(corrected), None
             return None, None
         if verdict == "correct":
             assert ref is not None
@@ -304,16 +315,28 @@ class EdgeRuntime:
         ep.chunk = None
         return None, "deviation"
 
-    def _gate_score(self, ep: Episode) -> float:
-        """The replan gate's P(a fresh plan now differs from chunk[idx] by more than tau)."""
+    def _gate_assess(self, ep: Episode) -> tuple[float, np.ndarray | None]:
+        """The replan gate's P(a fresh plan now differs from chunk[idx] by more than tau) and, with a
+        correction head, its normalised estimate of what that fresh plan would do (one pass)."""
         assert self.verifier is not None and ep.chunk is not None
         if self._chunk_norm is None or self._chunk_norm[0] is not ep.chunk:
             self._chunk_norm = (ep.chunk, normalize_action(ep.chunk, self._low, self._high))
         v0 = time.perf_counter()
-        p = self.verifier.replan_probability(ep.obs, ep.context, self._chunk_norm[1], ep.idx, self.config.tau)  # type: ignore[attr-defined]
+        p, fresh = self.verifier.assess(ep.obs, ep.context, self._chunk_norm[1], ep.idx, self.config.tau)  # type: ignore[attr-defined]
         ep.stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
         ep.stats.verifier_calls += 1
-        return p
+        if fresh is not None:
+            self._reference = (ep.t, ep.context, fresh)  # what the recording shows as this step's a'_t
+        return p, fresh
+
+    def _corrected(self, ep: Episode) -> np.ndarray:
+        """A correcting gate's action for the chunk's a_t, with no verdict (a step the schedule leaves
+        unchecked): the planned action moved to the estimate of a fresh plan's, within the chunk's index."""
+        assert ep.chunk is not None and ep.idx < self.config.horizon
+        _, fresh = self._gate_assess(ep)
+        assert fresh is not None
+        ep.stats.corrections += 1
+        return self.to_action(fresh)
 
     def _ask(self, ep: Episode, reason: str | None) -> None:
         """Ask for a plan when there is none to execute, after a deviation, or (prefetch) when the chunk
@@ -508,6 +531,7 @@ def episode_means(episodes: list[EpisodeStats]) -> dict[str, Any]:
                 "verifier_calls",
                 "replans",
                 "fallbacks",
+                "corrections",
                 "hold_steps",
                 "faults",
                 "planner_ms",

@@ -13,9 +13,11 @@ from typing import Literal
 
 from svvla.client.config import EdgeConfig
 
-Use = Literal["none", "execute", "check", "reference"]
+Use = Literal["none", "execute", "check", "adjust", "reference"]
 """What a step does with the chunk it holds: nothing (none held, or used up), execute the planned
-action, check it first, or execute the verifier's a'_t instead (the no-replanning ablation)."""
+action, check it first, execute the checker's correction of it without a verdict (a correcting gate
+on a step the schedule does not check), or execute the verifier's a'_t instead (the no-replanning
+ablation)."""
 
 Verdict = Literal["accept", "correct", "replan"]
 
@@ -38,11 +40,14 @@ class ChunkState:
 class StepRule:
     """Algorithm 1's decisions, and the options beyond it, for one `EdgeConfig`."""
 
-    def __init__(self, config: EdgeConfig, corrects: bool = True) -> None:
+    def __init__(self, config: EdgeConfig, corrects: bool = True, adjusts: bool = False) -> None:
         """`corrects`: the checker gives a reference action a young chunk's rejected step can execute
-        (the paper's verifier); a replan gate gives none, so it leaves chunks younger than the gap unchecked."""
+        (the paper's verifier); a replan gate gives none, so it leaves chunks younger than the gap unchecked.
+        `adjusts`: the checker corrects every planned action past a chunk's first (a gate's correction
+        head), so a step the schedule leaves unchecked is adjusted rather than executed as planned."""
         self.config = config
         self.corrects = corrects
+        self.adjusts = adjusts
 
     def exhausted(self, s: ChunkState) -> bool:
         """The chunk held has no action left within the execution horizon."""
@@ -56,12 +61,15 @@ class StepRule:
             return "execute"
         if cfg.policy == "verifier-action":
             return "reference"
-        if cfg.policy != "sv" or s.idx % cfg.verify_every:
+        if cfg.policy != "sv":
             return "execute"
-        if cfg.replan_backoff and s.age < s.gap:
-            return "execute"
-        if not self.corrects and s.age < cfg.min_replan_gap:
-            return "execute"
+        unchecked = (
+            bool(s.idx % cfg.verify_every)
+            or bool(cfg.replan_backoff and s.age < s.gap)
+            or (not self.corrects and s.age < cfg.min_replan_gap)
+        )
+        if unchecked:
+            return "adjust" if self.adjusts else "execute"
         return "check"
 
     def judge(self, score: float, threshold: float, s: ChunkState) -> Verdict:

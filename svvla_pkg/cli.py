@@ -324,6 +324,11 @@ def build_parser() -> argparse.ArgumentParser:
     gate.add_argument(
         "--calibration", type=Path, nargs="+", required=True, help="rollout folders of other seeds (thresholds)"
     )
+    gate.add_argument(
+        "--correct",
+        action="store_true",
+        help="also train a correction head: the fresh plan's a_0, which the edge executes between replans",
+    )
     gate.set_defaults(run=_train_gate)
 
     ev = commands.add_parser(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -57,17 +58,25 @@ def test_lookahead_repeats_the_last_action_past_the_chunk_end() -> None:
 
 
 class ScriptedGate(TorchGate):
-    """A real TorchGate whose probability is scripted by step (read from the frame), recording its inputs."""
+    """A real TorchGate whose probability is scripted by step (read from the frame), recording its inputs.
+    `correct`: it has a correction head, whose estimate is the planned action with dimension 1 set to 0.5."""
 
-    def __init__(self, high_at: set[int]) -> None:
-        super().__init__(GateModel(TINY_GATE), {"0.2": {"0.1": 0.5}})
+    def __init__(self, high_at: set[int], correct: bool = False) -> None:
+        cfg = TINY_GATE.model_copy(update={"correct": correct})
+        super().__init__(GateModel(cfg), {"0.2": {"0.1": 0.5}})
         self.high_at = high_at
         self.seen: list[tuple[int, int, float]] = []  # (step, chunk index, a_idx's tag)
 
-    def replan_probability(self, obs: Any, context: np.ndarray, chunk_norm: np.ndarray, idx: int, tau: float) -> float:
+    def assess(
+        self, obs: Any, context: np.ndarray, chunk_norm: np.ndarray, idx: int, tau: float
+    ) -> tuple[float, np.ndarray | None]:
         t = int(obs["images"]["agentview"][0, 0, 0])
         self.seen.append((t, idx, float(chunk_norm[idx, 0])))
-        return 0.9 if t in self.high_at else 0.1
+        fresh = None
+        if self.corrects:
+            fresh = np.array(chunk_norm[idx], np.float64)
+            fresh[1] = 0.5
+        return (0.9 if t in self.high_at else 0.1), fresh
 
 
 def test_the_runtime_replans_where_the_gate_passes_its_threshold_and_never_past_the_chunk() -> None:
@@ -95,6 +104,31 @@ def test_a_gated_chunk_younger_than_the_replan_gap_is_not_checked() -> None:
     assert planner.seen_steps == [0, 5] and stats.replans == 1
     assert [s for s, _, _ in gate.seen][:3] == [3, 4, 5] and 6 not in [s for s, _, _ in gate.seen]
     assert all(i >= 3 for _, i, _ in gate.seen)
+
+
+def test_a_correcting_gate_moves_every_action_past_a_chunks_first_and_never_runs_past_the_chunk() -> None:
+    env = StepEnv(length=100)
+    planner = ScriptedPlanner()
+    gate = ScriptedGate(high_at={1}, correct=True)
+    config = EdgeConfig(policy="sv", tau=0.2, gate_miss=0.1, replan_backoff=16, gate_correct=True)
+    stats = EdgeRuntime(env, planner, gate, config).run_episode(seed=0)
+    executed = tags(env)
+    assert planner.seen_steps == [0, 1, 65]  # the gated replan at step 1, then the second chunk runs out at 64
+    assert all(i < 64 for _, i in executed)  # corrected or not, never an index past the chunk held
+    firsts = [t for t, (_, i) in enumerate(executed) if i == 0]
+    assert firsts == [0, 1, 65]
+    for t, action in enumerate(env.executed):  # a chunk's first action as planned, every later one corrected
+        assert action[1] == pytest.approx(0.0 if t in firsts else 0.5)
+    # step 2 (age 1 after a quick replan at gap 1) is not checked (the gap doubled to 2) but still corrected
+    assert 2 not in stats.verify_steps and 2 in [s for s, _, _ in gate.seen] and 3 in stats.verify_steps
+    assert stats.corrections == 100 - len(firsts)
+
+
+def test_correction_needs_a_gate_with_a_correction_head() -> None:
+    with pytest.raises(ValueError, match="correction head"):
+        EdgeRuntime(StepEnv(length=3), ScriptedPlanner(), ScriptedGate(set()), EdgeConfig(gate_correct=True))
+    with pytest.raises(ValueError):
+        EdgeConfig(policy="open-loop", gate_correct=True)
 
 
 @pytest.mark.parametrize(
@@ -169,13 +203,15 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
     fresh = planner.plan([Observation(**obs)]).actions[0, 0]
     want = np.abs(normalize_action(fresh, low, high) - normalize_action(chunk[1], low, high)).sum() / 14
     assert data["deviation"][first] == pytest.approx(want, abs=1e-5)
+    assert np.allclose(data["fresh"][first], normalize_action(fresh, low, high), atol=1e-6)  # the correction's target
     assert np.array_equal(data["image_wrist"][first], downsample(obs["images"]["wrist"], 64))
     env.close()
 
     gcfg = GateConfig(
-        image_size=64, patch=16, dim=16, depth=1, heads=2, hidden=16, context_dim=data["context"].shape[1]
+        image_size=64, patch=16, dim=16, depth=1, heads=2, hidden=16, context_dim=data["context"].shape[1], correct=True
     )
     tcfg = GateTrainConfig(
+        correct=True,
         data=[tmp_path / "train"],
         calibration=[tmp_path / "cal"],
         out=tmp_path / "run",
@@ -190,7 +226,15 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
     )
     gate = TorchGate.load(train_gate(tcfg, log=lambda _: None))
     cal = load_rollouts([tmp_path / "cal"])
-    probs, dev = scores(gate.model, GateSamples(cal, np.arange(len(cal["index"])), gcfg.taus))
+    probs, dev, left = scores(gate.model, GateSamples(cal, np.arange(len(cal["index"])), gcfg.taus))
+    # the correction head's deviation left from the fresh plan, as the gate's own estimate recomputes it
+    assert gate.corrects and left is not None and left.shape == dev.shape
+    j = int(np.argmax(dev))
+    sample = {"images": {c: cal[f"image_{c}"][j] for c in ("agentview", "wrist")}, "proprio": cal["proprio"][j]}
+    _, est = gate.assess(sample, cal["context"][j], cal["chunk"][j], int(cal["index"][j]), 0.2)
+    assert est is not None and np.abs(est - cal["fresh"][j]).sum() / 14 == pytest.approx(left[j], abs=1e-5)
+    record = json.loads((tmp_path / "run" / "gate" / "gate.json").read_text())["training"]
+    assert record["correction"]["mean_deviation_stale"] == pytest.approx(float(dev.mean()), abs=1e-4)
     for i, tau in enumerate(gcfg.taus):
         needed = dev > tau
         for miss in (0.1, 0.3):

@@ -1,7 +1,9 @@
 """`svvla train gate`: the replan gate (`svvla.client.gate`) on the planner's labelled rollouts.
 
 Loss: binary cross-entropy of P(E*_t > tau) for every tau of the gate's heads, plus L1 on E*_t
-itself (a dense signal that shapes the features the thresholds share). Held-out rollouts (whole
+itself (a dense signal that shapes the features the thresholds share), plus, with `--correct`, L1 of
+the correction head's estimate of the fresh plan's normalised a_0 (what the edge executes instead of
+the stale a_t between replans). Held-out rollouts (whole
 episodes, `--val-fraction`) give the AUC per tau while it trains. At the end, the calibration
 rollouts (other seeds, never trained on) give the threshold for each (tau, miss rate) and the
 report: the gate's ROC AUC against the fresh-plan decision beside the paper-style verifier's (when
@@ -36,6 +38,7 @@ class GateTrainConfig(LoopConfig):
     threads: int | None = None
     lr: float = 5e-4
     miss_rates: tuple[float, ...] = MISS_RATES
+    correct: bool = False  # train a correction head (the rollouts must record the fresh plans' a_0)
 
 
 def load_rollouts(paths: list[Path]) -> dict[str, np.ndarray]:
@@ -73,39 +76,51 @@ class GateSamples(SampleSet):
             torch.from_numpy(d["index"][rows].astype(np.int64)),
         )
         labels = (dev[:, None] > torch.from_numpy(self.taus)[None, :]).float()
-        return inputs, labels, dev
+        fresh = torch.from_numpy(d["fresh"][rows].astype(np.float32)) if "fresh" in d else None
+        return inputs, labels, dev, fresh
 
 
 def _loss(model: GateModel, batch) -> torch.Tensor:
-    inputs, labels, dev = batch
-    logits, estimate = model(*inputs)
+    inputs, labels, dev, fresh = batch
+    logits, estimate, corrected = model(*inputs)
     bce = torch.nn.functional.binary_cross_entropy_with_logits(logits.float(), labels)
-    return bce + (estimate.float() - dev).abs().mean()
+    loss = bce + (estimate.float() - dev).abs().mean()
+    if corrected is not None:
+        loss = loss + (corrected.float() - fresh).abs().mean()
+    return loss
 
 
-def scores(model: GateModel, samples: GateSamples, limit: int = 100_000) -> tuple[np.ndarray, np.ndarray]:
-    """P(E*_t > tau) per tau (N, len(taus)) and the true E*_t (N,) over up to `limit` samples."""
-    probs, devs = [], []
+def scores(
+    model: GateModel, samples: GateSamples, limit: int = 100_000
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """P(E*_t > tau) per tau (N, len(taus)), the true E*_t (N,) over up to `limit` samples, and with a
+    correction head the deviation left after correcting, ||fresh a_0 - corrected a_t||_1 / (2 * dim) (N,)."""
+    probs, devs, left = [], [], []
     with torch.no_grad():
         for rows in samples.fixed(limit, 256):
-            inputs, _, dev = samples.make(rows)
-            logits, _ = model(*inputs)
+            inputs, _, dev, fresh = samples.make(rows)
+            logits, _, corrected = model(*inputs)
             probs.append(torch.sigmoid(logits.float()).numpy())
             devs.append(dev.numpy())
-    return np.concatenate(probs), np.concatenate(devs)
+            if corrected is not None:
+                left.append(((corrected.float() - fresh).abs().sum(-1) / (2 * fresh.shape[-1])).numpy())
+    return np.concatenate(probs), np.concatenate(devs), (np.concatenate(left) if left else None)
 
 
 def evaluate(model: GateModel, samples: GateSamples) -> dict[str, float]:
-    probs, dev = scores(model, samples, 4096)
+    probs, dev, left = scores(model, samples, 4096)
     out = {}
     for i, tau in enumerate(model.cfg.taus):
         out[f"val_auc_tau{tau:g}"] = roc_auc(probs[:, i], dev > tau)
+    if left is not None:
+        out["val_deviation_stale"] = float(dev.mean())
+        out["val_deviation_corrected"] = float(left.mean())
     return out
 
 
 def report(model: GateModel, samples: GateSamples, miss_rates: tuple[float, ...], paper: np.ndarray | None) -> dict:
     """Thresholds per (tau, miss rate) from the calibration samples, with AUCs and replan shares."""
-    probs, dev = scores(model, samples)
+    probs, dev, left = scores(model, samples)
     calibration: dict[str, dict[str, float]] = {}
     summary: dict[str, dict] = {}
     for i, tau in enumerate(model.cfg.taus):
@@ -122,7 +137,15 @@ def report(model: GateModel, samples: GateSamples, miss_rates: tuple[float, ...]
             "paper_verifier_auc": round(roc_auc(paper[: len(dev)], needed), 4) if paper is not None else None,
             "replan_share_by_miss_rate": share,
         }
-    return {"calibration": calibration, "summary": summary, "samples": len(dev)}
+        if left is not None:
+            summary[f"{tau:g}"]["over_tau_after_correction"] = round(float((left > tau).mean()), 4)
+    out = {"calibration": calibration, "summary": summary, "samples": len(dev)}
+    if left is not None:
+        out["correction"] = {
+            "mean_deviation_stale": round(float(dev.mean()), 4),
+            "mean_deviation_corrected": round(float(left.mean()), 4),
+        }
+    return out
 
 
 def _dir_hash(paths: list[Path]) -> str:
@@ -138,7 +161,11 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
     data = load_rollouts(cfg.data)
     cal = load_rollouts(cfg.calibration)
     size = data["image_wrist"].shape[1]
-    gcfg = cfg.gate or GateConfig(image_size=size, patch=8, context_dim=data["context"].shape[1])
+    if cfg.correct and not ("fresh" in data and "fresh" in cal):
+        raise ValueError("--correct needs rollouts that record the fresh plans' a_0 (svvla data rollouts writes them)")
+    gcfg = cfg.gate or GateConfig(image_size=size, patch=8, context_dim=data["context"].shape[1], correct=cfg.correct)
+    if gcfg.correct != cfg.correct:
+        raise ValueError("the gate config's `correct` and --correct disagree")
     if gcfg.image_size != size:
         raise ValueError(f"the rollouts' frames are {size} px, the gate's image_size is {gcfg.image_size}")
     episodes = np.unique(data["episode"])
@@ -169,6 +196,7 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
             calibration_data=[str(p) for p in cfg.calibration],
             calibration_sha256=cal_sha256,
             report=final["summary"] if final else None,
+            correction=final.get("correction") if final else None,
         )
         calibration = final["calibration"] if final else {}
         export_atomic(target, lambda f: TorchGate(model, calibration).save(f, extra={"training": record}))
@@ -193,6 +221,13 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
             + (f", paper-style verifier {row['paper_verifier_auc']:.3f}" if row["paper_verifier_auc"] else "")
             + f"; replan share by miss rate {row['replan_share_by_miss_rate']}"
         )
+    if "correction" in final:
+        c = final["correction"]
+        log(
+            f"correction head: mean deviation from the fresh plan {c['mean_deviation_stale']:.4f} stale, "
+            f"{c['mean_deviation_corrected']:.4f} corrected; share over tau after correction: "
+            + ", ".join(f"{tau} {row['over_tau_after_correction']:.1%}" for tau, row in final["summary"].items())
+        )
     log(f"gate checkpoint written to {target}")
     return target
 
@@ -200,7 +235,7 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
 def main_args(args, argv: list[str]) -> int:
     """Entry from `svvla train gate`."""
     try:
-        cfg = GateTrainConfig(calibration=args.calibration, **run_args(args))
+        cfg = GateTrainConfig(calibration=args.calibration, correct=args.correct, **run_args(args))
         train_gate(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
     except (ValueError, OSError) as exc:
         print(f"svvla train gate: {exc}", file=sys.stderr)

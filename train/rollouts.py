@@ -7,7 +7,8 @@ episode (so the states cover chunks of every age that the gate will meet), and r
 still label every state): the states a gate's own decisions lead to, for its next round of training.
 Every state past a chunk's first action is a sample: the observation (both
 cameras, downsampled to `image_size`, and proprio), the stale chunk's F0 and normalised actions, its
-index, and the label E*_t = ||fresh a_0 - a_t||_1 / (2 * action_dim) in the planner's normalised space.
+index, the label E*_t = ||fresh a_0 - a_t||_1 / (2 * action_dim) in the planner's normalised space, and
+the fresh a_0 itself (normalised: the target of the gate's correction head).
 
 Samples go to `shard-<first seed>.npz` files of `shard_episodes` episodes each, written through a
 temporary file and a rename: an interrupted run keeps its finished shards and a rerun skips them.
@@ -89,6 +90,7 @@ def _episode(
             rows["chunk"].append(normalize_action(chunk, low, high).astype(np.float32))
             rows["index"].append(idx)
             rows["deviation"].append(d)
+            rows["fresh"].append(normalize_action(fresh[0], low, high).astype(np.float32))
             rows["seed"].append(seed)
             rows["step"].append(t)
             if verifier is not None:
@@ -145,7 +147,7 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
             if path.exists():
                 continue
             rows: dict[str, list] = {
-                k: [] for k in ("proprio", "context", "chunk", "index", "deviation", "seed", "step")
+                k: [] for k in ("proprio", "context", "chunk", "index", "deviation", "fresh", "seed", "step")
             }
             rows.update({f"image_{cam}": [] for cam in ("agentview", "wrist")})
             if verifier is not None:
