@@ -311,6 +311,9 @@ class EdgeRuntime:
             self.planner.cancel(ep.pending.future)
             ep.pending = None
         if self.realtime is not None and self.realtime.keep_moving:
+            if corrected is not None and self.config.gate_correct:
+                ep.stats.corrections += 1
+                return self.to_action(corrected), "deviation"
             return planned, "deviation"
         ep.chunk = None
         return None, "deviation"

@@ -51,6 +51,7 @@ def _data_rollouts(args: argparse.Namespace) -> int:
             gate=args.gate,
             gate_tau=args.gate_tau,
             gate_miss=args.gate_miss,
+            gate_correct=args.gate_correct,
         )
         collect_rollouts(config, progress=lambda line: print(line, flush=True))
     except (ValueError, OSError) as exc:
@@ -272,6 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
     rollouts.add_argument("--gate", type=Path, default=None, help="a replan gate decides the replans (DAgger)")
     rollouts.add_argument("--gate-tau", type=float, default=0.2, help="with --gate: its tau")
     rollouts.add_argument("--gate-miss", type=float, default=0.3, help="with --gate: its calibrated miss rate")
+    rollouts.add_argument(
+        "--gate-correct", action="store_true", help="with --gate: execute its correction head's actions between replans"
+    )
     rollouts.add_argument("--out", type=Path, required=True, help="folder; rerunning resumes it")
     rollouts.set_defaults(run=_data_rollouts)
 

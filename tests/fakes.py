@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from svvla.client.errors import PlannerTimeout
+from svvla.client.gate import GateConfig, GateModel, TorchGate
 from svvla.client.plan_source import PlanSource, ReceivedPlan
 from svvla.client.verifier import Verifier
 from svvla.protocol import ServerInfo, ServerTiming
@@ -112,3 +113,30 @@ class ScriptedVerifier(Verifier):
 
 def tags(env: StepEnv) -> list[tuple[int, int]]:
     return [divmod(round(a[0] * 1000), 100) for a in env.executed]
+
+
+TINY_GATE = GateConfig(
+    image_size=16, patch=4, dim=16, depth=1, heads=2, context_dim=3, hidden=16, cameras=("agentview",)
+)
+
+
+class ScriptedGate(TorchGate):
+    """A real TorchGate whose probability is scripted by step (read from the frame), recording its inputs.
+    `correct`: it has a correction head, whose estimate is the planned action with dimension 1 set to 0.5."""
+
+    def __init__(self, high_at: set[int], correct: bool = False) -> None:
+        cfg = TINY_GATE.model_copy(update={"correct": correct})
+        super().__init__(GateModel(cfg), {"0.2": {"0.1": 0.5}})
+        self.high_at = high_at
+        self.seen: list[tuple[int, int, float]] = []  # (step, chunk index, a_idx's tag)
+
+    def assess(
+        self, obs: Any, context: np.ndarray, chunk_norm: np.ndarray, idx: int, tau: float
+    ) -> tuple[float, np.ndarray | None]:
+        t = int(obs["images"]["agentview"][0, 0, 0])
+        self.seen.append((t, idx, float(chunk_norm[idx, 0])))
+        fresh = None
+        if self.corrects:
+            fresh = np.array(chunk_norm[idx], np.float64)
+            fresh[1] = 0.5
+        return (0.9 if t in self.high_at else 0.1), fresh

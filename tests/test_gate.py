@@ -12,11 +12,7 @@ from svvla.client.gate import GateConfig, GateModel, TorchGate, calibrate, looka
 from svvla.client.runtime import EdgeConfig, EdgeRuntime
 from svvla.evaluation.methods import method_named
 
-from tests.fakes import ScriptedPlanner, StepEnv, tags
-
-TINY_GATE = GateConfig(
-    image_size=16, patch=4, dim=16, depth=1, heads=2, context_dim=3, hidden=16, cameras=("agentview",)
-)
+from tests.fakes import TINY_GATE, ScriptedGate, ScriptedPlanner, StepEnv, tags
 
 
 def test_calibrated_threshold_misses_about_the_stated_share_of_needed_replans_on_new_data() -> None:
@@ -55,28 +51,6 @@ def test_lookahead_repeats_the_last_action_past_the_chunk_end() -> None:
     chunk = np.arange(5 * 7, dtype=np.float32).reshape(5, 7)
     assert np.array_equal(lookahead(chunk, 1).reshape(4, 7), chunk[[1, 2, 3, 4]])
     assert np.array_equal(lookahead(chunk, 3).reshape(4, 7), chunk[[3, 4, 4, 4]])
-
-
-class ScriptedGate(TorchGate):
-    """A real TorchGate whose probability is scripted by step (read from the frame), recording its inputs.
-    `correct`: it has a correction head, whose estimate is the planned action with dimension 1 set to 0.5."""
-
-    def __init__(self, high_at: set[int], correct: bool = False) -> None:
-        cfg = TINY_GATE.model_copy(update={"correct": correct})
-        super().__init__(GateModel(cfg), {"0.2": {"0.1": 0.5}})
-        self.high_at = high_at
-        self.seen: list[tuple[int, int, float]] = []  # (step, chunk index, a_idx's tag)
-
-    def assess(
-        self, obs: Any, context: np.ndarray, chunk_norm: np.ndarray, idx: int, tau: float
-    ) -> tuple[float, np.ndarray | None]:
-        t = int(obs["images"]["agentview"][0, 0, 0])
-        self.seen.append((t, idx, float(chunk_norm[idx, 0])))
-        fresh = None
-        if self.corrects:
-            fresh = np.array(chunk_norm[idx], np.float64)
-            fresh[1] = 0.5
-        return (0.9 if t in self.high_at else 0.1), fresh
 
 
 def test_the_runtime_replans_where_the_gate_passes_its_threshold_and_never_past_the_chunk() -> None:

@@ -12,7 +12,7 @@ from svvla.client.plan_source import ReceivedPlan
 from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
 from svvla.client.runtime import EdgeConfig
 
-from tests.fakes import ScriptedPlanner, ScriptedVerifier, StepEnv, tags
+from tests.fakes import ScriptedGate, ScriptedPlanner, ScriptedVerifier, StepEnv, tags
 
 HZ = 50.0
 DELAY = 0.2  # seconds per plan: 10 ticks at 50 Hz
@@ -143,3 +143,26 @@ def test_keep_moving_goes_on_with_the_chunk_after_a_deviation_and_aligns_the_new
     assert all(c == 1 for c, _ in executed[deviated:step]) and step > deviated + 3
     assert index == moves_between(env, deviated, step)
     assert [i for c, i in executed[start:step]] == list(range(step - start))  # chunk 1 in order, none skipped
+
+
+def test_keep_moving_with_a_correcting_gate_executes_corrected_actions_while_the_replan_computes() -> None:
+    env, planner = StepEnv(length=60), SlowPlanner()
+    cfg = EdgeConfig(policy="sv", tau=0.2, gate_correct=True)
+    RealtimeRuntime(env, planner, ScriptedGate(set(), correct=True), cfg, realtime=RealtimeConfig(hz=HZ)).run_episode(0)
+    start = first_steps(env)[1][0]
+    deviated = start + 5
+    env, planner = StepEnv(length=60), SlowPlanner()
+    gate = ScriptedGate(high_at={deviated}, correct=True)
+    rt = RealtimeRuntime(env, planner, gate, cfg, realtime=RealtimeConfig(hz=HZ, keep_moving=True))
+    stats = rt.run_episode(0)
+    executed = tags(env)
+    assert planner.seen_steps[:2] == [0, deviated] and stats.replans == 1
+    step, index = first_steps(env)[2]
+    assert step > deviated + 3 and index == moves_between(env, deviated, step)  # aligned to the moves made
+    # while the replan computed: chunk 1, in order, every action corrected (dimension 1 = 0.5), no still step
+    assert [i for c, i in executed[start:step]] == list(range(step - start))
+    assert all(env.executed[t][1] == pytest.approx(0.5) for t in range(deviated, step))
+    assert env.executed[start][1] == pytest.approx(0.0) and env.executed[step][1] == pytest.approx(
+        0.0
+    )  # firsts as planned
+    assert all(i < 64 for c, i in executed if c > 0)

@@ -44,8 +44,11 @@ class RolloutConfig:
     gate: Path | None = None  # a trained replan gate decides the replans instead (a DAgger round for the gate)
     gate_tau: float = 0.2
     gate_miss: float = 0.3
+    gate_correct: bool = False  # with `gate`: execute its correction head's action between replans
 
     def __post_init__(self) -> None:
+        if self.gate_correct and self.gate is None:
+            raise ValueError("gate_correct needs a gate (--gate)")
         if self.episodes < 1 or self.shard_episodes < 1 or self.first_seed < 0:
             raise ValueError("episodes and shard_episodes must be >= 1, first_seed >= 0")
         last = self.first_seed + self.episodes - 1
@@ -69,10 +72,12 @@ def downsample(image: np.ndarray, size: int) -> np.ndarray:
 def _episode(
     env, planner, verifier, gate, seed: int, tau_exec: float, size: int, rows: dict[str, list]
 ) -> tuple[bool, int]:
-    """One rollout; appends its samples to `rows`; (success, steps). `gate`: (TorchGate, tau, threshold)
-    decides the replans instead of the fresh plan's deviation."""
+    """One rollout; appends its samples to `rows`; (success, steps). `gate`: (TorchGate, tau, threshold,
+    correct) decides the replans instead of the fresh plan's deviation, and with `correct` its correction
+    head's action is executed between them."""
     from svvla.client.deviation import deviation, normalize_action
     from svvla.protocol import Observation
+    from svvla.protocol.actions import unnormalize
 
     low, high = np.asarray(planner.norm.action_low, np.float64), np.asarray(planner.norm.action_high, np.float64)
     obs, _ = env.reset(seed=seed)
@@ -81,6 +86,7 @@ def _episode(
     while True:
         out = planner.plan([Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])])
         fresh, fresh_ctx = out.actions[0], out.contexts[0]
+        corrected = None
         if chunk is not None and idx < len(chunk):
             d = deviation(normalize_action(fresh[0], low, high), chunk[idx], low, high)  # sv-self's E_t
             for cam, img in obs["images"].items():
@@ -97,16 +103,18 @@ def _episode(
                 ref = verifier.reference_action(obs["images"][verifier.camera], context)
                 rows["verifier_deviation"].append(deviation(ref, chunk[idx], low, high))
             if gate is not None:
-                model, tau, threshold = gate
-                chunk_norm = rows["chunk"][-1]
-                replan = model.replan_probability(obs, context, chunk_norm, idx, tau) > threshold
+                model, tau, threshold, correct = gate
+                p, estimate = model.assess(obs, context, rows["chunk"][-1], idx, tau)
+                replan = p > threshold
+                if correct and estimate is not None:
+                    corrected = unnormalize(estimate, low, high)
             else:
                 replan = d > tau_exec
             if replan:
                 chunk = None
         if chunk is None or idx >= len(chunk):
-            chunk, context, idx = fresh, fresh_ctx, 0
-        obs, _, terminated, truncated, info = env.step(chunk[idx])
+            chunk, context, idx, corrected = fresh, fresh_ctx, 0, None
+        obs, _, terminated, truncated, info = env.step(chunk[idx] if corrected is None else corrected)
         idx += 1
         t += 1
         if terminated or truncated:
@@ -135,7 +143,9 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
         from svvla.client.gate import TorchGate
 
         model = TorchGate.load(cfg.gate)
-        gate = (model, cfg.gate_tau, model.threshold(cfg.gate_tau, cfg.gate_miss))
+        if cfg.gate_correct and not model.corrects:
+            raise ValueError(f"{cfg.gate} has no correction head (svvla train gate --correct)")
+        gate = (model, cfg.gate_tau, model.threshold(cfg.gate_tau, cfg.gate_miss), cfg.gate_correct)
     env = TabletopEnv(cfg.suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
     rng = np.random.default_rng(cfg.first_seed)
     taus = rng.choice(EXEC_TAUS, size=cfg.episodes)  # drawn up front: a resumed run draws the same
