@@ -32,6 +32,7 @@ class EdgeConfig:
     # a replan gate with a correction head: every action of a chunk past its first executes the gate's
     # estimate of what a fresh plan would do now (the planned a_t plus a residual), replans as before
     gate_correct: bool = False
+    correct_min: float = 0.0  # gate_correct: keep a_t as planned where the correction moves it by E_t <= this
     plan_timeout: float = 5.0
     max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
     gripper_index: int = 6
@@ -59,6 +60,8 @@ class EdgeConfig:
             raise ValueError("gate_miss must lie in [0, 1)")
         if self.gate_correct and (self.policy != "sv" or self.verifier_gripper or self.relative_check):
             raise ValueError("gate_correct corrects a replan gate's chunk: policy 'sv' without -vgrip or -rel")
+        if not 0.0 <= self.correct_min < 1.0:
+            raise ValueError("correct_min must lie in [0, 1)")
         if self.gripper_check and self.verifier_gripper:
             raise ValueError("gripper_check compares the gripper alone; verifier_gripper leaves it out: pick one")
 

@@ -211,7 +211,7 @@ class EdgeRuntime:
                 elif use == "check":
                     override, reason = self._check(ep)
                 elif use == "adjust":
-                    override = self._corrected(ep)
+                    override = self._corrected(ep, *self._gate_assess(ep))
                 self._ask(ep, reason)
                 if ep.chunk is None:  # no valid action: hold still, keep the gripper as it was
                     if ep.faults_in_row >= cfg.max_consecutive_faults:
@@ -278,7 +278,7 @@ class EdgeRuntime:
         assert ep.chunk is not None and ep.context is not None
         if self.realtime is not None and self.realtime.keep_moving and ep.pending is not None:
             if ep.pending.reason == "deviation":  # the replan is on its way: go on unchecked (corrected)
-                return (self._corrected(ep) if self.config.gate_correct else None), None
+                return (self._corrected(ep, *self._gate_assess(ep)) if self.config.gate_correct else None), None
         state = ep.state()
         planned = ep.chunk[ep.idx]
         corrected: np.ndarray | None = None
@@ -295,10 +295,7 @@ class EdgeRuntime:
         verdict = self.rule.judge(score, threshold, state)
         if verdict == "accept":
             self.emit("step_accepted", ep.t, index=ep.idx, deviation=score)
-            if corrected is not None and self.config.gate_correct:
-                ep.stats.corrections += 1
-                return self.to_action(corrected), None
-            return None, None
+            return self._corrected(ep, score, corrected), None
         if verdict == "correct":
             assert ref is not None
             ep.stats.fallbacks += 1
@@ -311,10 +308,8 @@ class EdgeRuntime:
             self.planner.cancel(ep.pending.future)
             ep.pending = None
         if self.realtime is not None and self.realtime.keep_moving:
-            if corrected is not None and self.config.gate_correct:
-                ep.stats.corrections += 1
-                return self.to_action(corrected), "deviation"
-            return planned, "deviation"
+            moved = self._corrected(ep, score, corrected)
+            return (planned if moved is None else moved), "deviation"
         ep.chunk = None
         return None, "deviation"
 
@@ -332,12 +327,16 @@ class EdgeRuntime:
             self._reference = (ep.t, ep.context, fresh)  # what the recording shows as this step's a'_t
         return p, fresh
 
-    def _corrected(self, ep: Episode) -> np.ndarray:
-        """A correcting gate's action for the chunk's a_t, with no verdict (a step the schedule leaves
-        unchecked): the planned action moved to the estimate of a fresh plan's, within the chunk's index."""
-        assert ep.chunk is not None and ep.idx < self.config.horizon
-        _, fresh = self._gate_assess(ep)
-        assert fresh is not None
+    def _corrected(self, ep: Episode, score: float, fresh: np.ndarray | None) -> np.ndarray | None:
+        """With `gate_correct`, the action to execute for the chunk's a_t in its place: the gate's estimate
+        of a fresh plan's (normalised `fresh`), where it differs from a_t by more than `correct_min`
+        (None: execute a_t as planned). Only ever a_t of the chunk held, never one past its end."""
+        cfg = self.config
+        if not cfg.gate_correct or fresh is None:
+            return None
+        assert ep.chunk is not None and ep.idx < cfg.horizon
+        if cfg.correct_min > 0 and deviation(fresh, ep.chunk[ep.idx], self._low, self._high) <= cfg.correct_min:
+            return None
         ep.stats.corrections += 1
         return self.to_action(fresh)
 

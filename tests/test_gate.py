@@ -98,6 +98,16 @@ def test_a_correcting_gate_moves_every_action_past_a_chunks_first_and_never_runs
     assert stats.corrections == 100 - len(firsts)
 
 
+@pytest.mark.parametrize("correct_min, moved", [(0.0, True), (0.03, True), (0.04, False)])
+def test_a_correction_smaller_than_correct_min_keeps_the_planned_action(correct_min: float, moved: bool) -> None:
+    env = StepEnv(length=10)
+    config = EdgeConfig(policy="sv", tau=0.2, gate_miss=0.1, gate_correct=True, correct_min=correct_min)
+    stats = EdgeRuntime(env, ScriptedPlanner(), ScriptedGate(set(), correct=True), config).run_episode(seed=0)
+    # the scripted correction moves one dimension by 0.5 of the normalised range [-1, 1]: E_t = 0.5 / 14 ~ 0.036
+    assert [a[1] for a in env.executed[1:]] == pytest.approx([0.5 if moved else 0.0] * 9)
+    assert stats.corrections == (9 if moved else 0)
+
+
 def test_correction_needs_a_gate_with_a_correction_head() -> None:
     with pytest.raises(ValueError, match="correction head"):
         EdgeRuntime(StepEnv(length=3), ScriptedPlanner(), ScriptedGate(set()), EdgeConfig(gate_correct=True))
