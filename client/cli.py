@@ -101,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="replan gate: the share of needed replans its calibrated threshold may miss (default 0.1)",
     )
     p.add_argument(
+        "--no-correct",
+        action="store_true",
+        help="replan gate with a correction head: execute the planned actions between replans as they are "
+        "(default: each action past a chunk's first is moved to the gate's estimate of a fresh plan's)",
+    )
+    p.add_argument(
         "--set",
         action="append",
         default=[],
@@ -406,6 +412,8 @@ def main(argv: list[str] | None = None) -> int:
             from svvla.client.gate import GATE_BACKOFF
 
             edge_config = dataclasses.replace(edge_config, replan_backoff=GATE_BACKOFF)
+        if args.policy == "sv" and not args.no_correct and getattr(verifier, "corrects", False):
+            edge_config = dataclasses.replace(edge_config, gate_correct=True)
         edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
         env = TabletopEnv(
             args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic
@@ -442,6 +450,7 @@ def main(argv: list[str] | None = None) -> int:
             + (f", tau {args.tau}" if args.policy == "sv" else "")
             + (f", miss rate {args.miss_rate}" if args.policy == "sv" and getattr(verifier, "is_gate", False) else "")
             + (f", replan backoff {edge_config.replan_backoff}" if edge_config.replan_backoff else "")
+            + (", corrected between replans" if edge_config.gate_correct else "")
             + (f", horizon {edge_config.horizon}" if args.policy != "sv" or args.execute_horizon else "")
             + f", chunk {args.chunk}"
             + (f", real time at {args.hz:g} Hz{' with prefetch' if args.prefetch else ''}" if args.realtime else ""),

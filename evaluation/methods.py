@@ -28,6 +28,7 @@ class Method:
     keep_moving: bool = False  # real-time sv only: on a deviation, go on with the chunk until the new one arrives
     gate_miss: float = 0.1  # verifier "gate": the miss rate of its calibrated replan threshold
     replan_backoff: int = 0  # sv: double the replan gap after each quick replan, up to this many actions
+    gate_correct: bool = False  # verifier "gate": execute its correction head's action between replans
     verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
     missing: str | None = None  # why the method cannot run yet
     overrides: tuple[tuple[str, Any], ...] = ()  # EdgeConfig fields set by name (`--set key=value`)
@@ -48,6 +49,7 @@ class Method:
             relative_check=self.relative_check,
             gate_miss=self.gate_miss,
             replan_backoff=self.replan_backoff,
+            gate_correct=self.gate_correct,
             plan_timeout=plan_timeout,
         )
 
@@ -72,6 +74,9 @@ METHODS: dict[str, Method] = {
         # the replan gate: P(a fresh plan differs by > tau) against its threshold calibrated for a 10% miss rate,
         # with the replan gap doubling after quick replans up to 16 actions (svvla-edge's default with a gate)
         Method("sv-gate", "sv", tau=0.2, verifier="gate", replan_backoff=GATE_BACKOFF),
+        # the same gate, and between its replans every action past a chunk's first moved to its correction head's
+        # estimate of a fresh plan's (svvla-edge's default with a correcting gate)
+        Method("sv-gate-correct", "sv", tau=0.2, verifier="gate", replan_backoff=GATE_BACKOFF, gate_correct=True),
         Method("base-k8+prefetch", "open-loop", horizon=8, prefetch=True),
         Method("base-k64+prefetch", "open-loop", horizon=64, prefetch=True),
         Method("sv+prefetch", "sv", tau=0.2, verifier="full", prefetch=True),
@@ -85,10 +90,11 @@ METHODS: dict[str, Method] = {
 # replan after K actions even without a deviation: a clock with early cancel); sv-plan-..., sv-no-image-...,
 # sv-no-context-..., sv-self-... the same with that verifier variant; sv-gripcheck-... E_t on the gripper command alone;
 # sv-rel-... E_t relative to the verifier's disagreement with the chunk's first action; sv-gate-tau0.2-miss0.2 the
-# replan gate at that tau with its threshold calibrated for that miss rate (-miss: the gate only); -backoff8 doubles
+# replan gate at that tau with its threshold calibrated for that miss rate (-miss: the gate only); sv-gate-correct-...
+# the same executing the gate's corrections between replans (a gate with a correction head); -backoff8 doubles
 # the replan gap after each quick replan, up to 8 actions (replans that keep coming back cost no more than base-k8).
 _SV_GRID = re.compile(
-    r"sv(?P<variant>-plan|-no-image|-no-context|-self|-gate)?(?P<grip>-gripcheck)?(?P<rel>-rel)?"
+    r"sv(?P<variant>-plan|-no-image|-no-context|-self|-gate-correct|-gate)?(?P<grip>-gripcheck)?(?P<rel>-rel)?"
     r"(?:-tau(?P<tau>0?\.\d+))?(?:-miss(?P<miss>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?"
     r"(?:-gap(?P<gap>\d+))?(?:-backoff(?P<backoff>[1-9]\d*))?(?:-k(?P<k>[1-9]\d*))?"
 )
@@ -138,7 +144,8 @@ def method_named(name: str) -> Method:
         known = ", ".join(METHODS)
         raise ValueError(
             f"unknown method {name!r}; known: {known}, base-k<N>, or "
-            "sv[-plan|-no-image|-no-context|-self|-gate][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>-gap<G>"
+            "sv[-plan|-no-image|-no-context|-self|-gate|-gate-correct][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>"
+            "-gap<G>"
             "-backoff<B>-k<K> (any of the parts), "
             "any of them with -vgrip and then +prefetch or +moving"
         )
@@ -147,7 +154,7 @@ def method_named(name: str) -> Method:
     gap = int(grid["gap"]) if grid["gap"] else 0
     k = int(grid["k"]) if grid["k"] else None
     miss = float(grid["miss"]) if grid["miss"] else METHODS["sv-gate"].gate_miss
-    if grid["miss"] and grid["variant"] != "-gate":
+    if grid["miss"] and grid["variant"] not in ("-gate", "-gate-correct"):
         raise ValueError(f"method {name!r}: -miss sets the replan gate's miss rate (sv-gate-...)")
     if not 0.0 < tau < 1.0:
         raise ValueError(f"method {name!r}: tau must lie in (0, 1)")
