@@ -413,7 +413,9 @@ def main(argv: list[str] | None = None) -> int:
 
             edge_config = dataclasses.replace(edge_config, replan_backoff=GATE_BACKOFF)
         if args.policy == "sv" and not args.no_correct and getattr(verifier, "corrects", False):
-            edge_config = dataclasses.replace(edge_config, gate_correct=True)
+            from svvla.client.gate import GATE_CORRECT_MIN
+
+            edge_config = dataclasses.replace(edge_config, gate_correct=True, correct_min=GATE_CORRECT_MIN)
         edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
         env = TabletopEnv(
             args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic

@@ -35,6 +35,9 @@ LOOKAHEAD = 4
 MAX_INDEX = 64
 GATE_BACKOFF = 16
 """The replan backoff a gate runs with by default (`EdgeConfig.replan_backoff`): chosen on the selection seeds."""
+GATE_CORRECT_MIN = 0.08
+"""A correcting gate's deadband by default (`EdgeConfig.correct_min`): a planned action its correction would
+move by E_t <= this is executed as planned. Chosen on the selection seeds against 0, 0.02, 0.05 and 0.12."""
 
 
 class GateConfig(BaseModel):

@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from svvla.client.config import parse_settings
-from svvla.client.gate import GATE_BACKOFF
+from svvla.client.gate import GATE_BACKOFF, GATE_CORRECT_MIN
 from svvla.client.runtime import EdgeConfig
 
 
@@ -29,6 +29,7 @@ class Method:
     gate_miss: float = 0.1  # verifier "gate": the miss rate of its calibrated replan threshold
     replan_backoff: int = 0  # sv: double the replan gap after each quick replan, up to this many actions
     gate_correct: bool = False  # verifier "gate": execute its correction head's action between replans
+    correct_min: float = 0.0  # gate_correct: a correction moving a_t by E_t <= this keeps a_t
     verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
     missing: str | None = None  # why the method cannot run yet
     overrides: tuple[tuple[str, Any], ...] = ()  # EdgeConfig fields set by name (`--set key=value`)
@@ -50,6 +51,7 @@ class Method:
             gate_miss=self.gate_miss,
             replan_backoff=self.replan_backoff,
             gate_correct=self.gate_correct,
+            correct_min=self.correct_min,
             plan_timeout=plan_timeout,
         )
 
@@ -76,7 +78,15 @@ METHODS: dict[str, Method] = {
         Method("sv-gate", "sv", tau=0.2, verifier="gate", replan_backoff=GATE_BACKOFF),
         # the same gate, and between its replans every action past a chunk's first moved to its correction head's
         # estimate of a fresh plan's (svvla-edge's default with a correcting gate)
-        Method("sv-gate-correct", "sv", tau=0.2, verifier="gate", replan_backoff=GATE_BACKOFF, gate_correct=True),
+        Method(
+            "sv-gate-correct",
+            "sv",
+            tau=0.2,
+            verifier="gate",
+            replan_backoff=GATE_BACKOFF,
+            gate_correct=True,
+            correct_min=GATE_CORRECT_MIN,
+        ),
         Method("base-k8+prefetch", "open-loop", horizon=8, prefetch=True),
         Method("base-k64+prefetch", "open-loop", horizon=64, prefetch=True),
         Method("sv+prefetch", "sv", tau=0.2, verifier="full", prefetch=True),

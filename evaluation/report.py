@@ -14,14 +14,21 @@ from typing import Any
 
 from svvla.evaluation.tables import PAPER_COST, scene_title, wilson
 
-HEADLINE_RECORDS = ("heldout", "heldout-realtime")  # the manifest records the README's headline comes from
-HEADLINE_METHODS = ("base-k8", "base-k64", "sv", "sv-gate", "sv-self")
-NOTES = {
-    "base-k8": "BASE, replan every 8",
-    "base-k64": "BASE, the whole chunk",
-    "sv": "the paper's verifier",
-    "sv-gate": "**replan gate, default**",
-    "sv-self": "bound: a fresh plan",
+HEADLINE: tuple[tuple[str, str, str], ...] = (
+    ("heldout", "base-k8", "BASE, replan every 8"),
+    ("heldout", "sv", "the paper's verifier"),
+    ("heldout-correct", "sv-gate", "replan gate"),
+    ("heldout-correct", "sv-gate-correct", "**replan gate + correction, default**"),
+    ("heldout", "sv-self", "bound: a fresh plan"),
+    ("heldout-realtime", "base-k8", "BASE, replan every 8"),
+    ("heldout-realtime-correct", "sv-gate-correct", "**replan gate + correction, default**"),
+    ("heldout-realtime-correct", "sv-gate-correct+moving", "the same, moving while it replans"),
+)
+"""The README headline's rows: (manifest record, method, note), grouped by scene in this order. The shipped
+replan gate's rows come from the records made with it; `heldout`'s own sv-gate rows are an earlier gate's."""
+RECORD_NOTES = {
+    "heldout": "Its sv-gate rows are the earlier replan gate (no correction head), shipped before `heldout-correct`.",
+    "heldout-realtime": "Its sv-gate rows are the earlier replan gate (no correction head).",
 }
 BEGIN, END = "<!-- results:begin (svvla checkpoints results --markdown) -->", "<!-- results:end -->"
 
@@ -49,7 +56,7 @@ def _f(x: float | None, spec: str) -> str:
 
 
 def scene_table(methods: dict[str, dict[str, dict[str, Any]]], notes: dict[str, str] | None = None) -> list[str]:
-    """Markdown rows for one scene of one record: success per suite and pooled, and the costs."""
+    """Markdown rows for one scene: success per suite and pooled, and the costs; `notes` labels methods."""
     suites = sorted({s for per in methods.values() for s in per})
     base = pooled(methods["base-k8"]) if "base-k8" in methods else None
     head = "| method | " + " | ".join(suites) + " | success [95%] | planner calls | base-k8 calls / calls "
@@ -85,6 +92,8 @@ def results_markdown(manifest: dict[str, Any]) -> str:
     ]
     for name, record in manifest.get("results", {}).items():
         out += ["", f"## Evaluation `{name}`", ""]
+        if name in RECORD_NOTES:
+            out += [RECORD_NOTES[name], ""]
         if "results" not in record:  # an svvla-edge --report summary
             out += ["```json", json.dumps(record.get("summary", {}), indent=1), "```"]
             continue
@@ -96,19 +105,25 @@ def results_markdown(manifest: dict[str, Any]) -> str:
 
 
 def headline_markdown(manifest: dict[str, Any]) -> str:
-    """The README's headline: the held-out records' main methods, one table per scene."""
-    records = [manifest.get("results", {}).get(name) for name in HEADLINE_RECORDS]
-    if not any(records):
-        return f"(no {' or '.join(HEADLINE_RECORDS)} evaluation recorded in the manifest yet)\n"
+    """The README's headline: the `HEADLINE` rows found in the manifest's records, one table per scene
+    (a scene's rows may come from several records: base-k8 from one, the shipped gate from a later one)."""
+    recorded = manifest.get("results", {})
+    scenes: dict[str, dict[str, dict[str, Any]]] = {}
+    notes: dict[str, str] = {}
+    for record_name, method, note in HEADLINE:
+        for scene, methods in recorded.get(record_name, {}).get("results", {}).items():
+            if method in methods:
+                scenes.setdefault(scene, {})[method] = methods[method]
+                notes[method] = note
+    if not scenes:
+        names = sorted({r for r, _, _ in HEADLINE})
+        return f"(no {' or '.join(names)} evaluation recorded in the manifest yet)\n"
     out = []
-    for record in filter(None, records):
-        for scene, methods in record["results"].items():
-            picked = {m: methods[m] for m in HEADLINE_METHODS if m in methods}
-            if not picked:
-                continue
-            episodes = sum(s["episodes"] for s in next(iter(picked.values())).values())
-            out += [f"**{scene_title(scene)}**, held-out seeds ({episodes} episodes a row):", ""]
-            out += [*scene_table(picked, NOTES), ""]
+    for scene, rows in scenes.items():
+        sizes = sorted({sum(s["episodes"] for s in per.values()) for per in rows.values()})
+        size = " or ".join(str(n) for n in sizes)
+        out += [f"**{scene_title(scene)}**, held-out seeds ({size} episodes a row):", ""]
+        out += [*scene_table(rows, notes), ""]
     return "\n".join(out)
 
 
