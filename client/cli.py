@@ -119,6 +119,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hz", type=float, default=20.0, help="control rate of --realtime")
     p.add_argument("--prefetch", action="store_true", help="--realtime: ask for the next chunk before this one ends")
     p.add_argument(
+        "--align",
+        choices=("time", "position"),
+        default="time",
+        help="--realtime: where a late chunk starts: at the moves made since its observation (time), or at the "
+        "action whose planned end-effector position is nearest the robot's (position: after --keep-moving)",
+    )
+    p.add_argument(
         "--keep-moving",
         action="store_true",
         help="--realtime sv: after a deviation, go on with the chunk until the new one arrives (instead of holding)",
@@ -438,7 +445,9 @@ def main(argv: list[str] | None = None) -> int:
                 edge_config,
                 info,
                 tuple(sinks),
-                realtime=RealtimeConfig(hz=args.hz, prefetch=args.prefetch, keep_moving=args.keep_moving),
+                realtime=RealtimeConfig(
+                    hz=args.hz, prefetch=args.prefetch, keep_moving=args.keep_moving, align=args.align
+                ),
                 observer=recorder,
             )
         else:

@@ -80,10 +80,20 @@ class RealtimeConfig:
     # sv: on a deviation, ask for a new chunk but keep executing the current one (unchecked) until it arrives,
     # then start the new one where the robot is (index = moves since the request); hold only past its end
     keep_moving: bool = False
+    # where a late chunk starts: "time", at the index of the moves made since its observation (right when
+    # the robot stood still or ran that chunk's own prefix); "position", at the action whose planned
+    # end-effector position (the observation's, plus the chunk's position deltas) is nearest where the
+    # robot is now (right when it ran another chunk meanwhile: keep_moving, prefetch)
+    align: str = "time"
+    position_scale: float = 0.05  # metres per unit of an action's first three dimensions (LIBERO's OSC_POSE)
 
     def __post_init__(self) -> None:
         if self.hz <= 0:
             raise ValueError("hz must be positive")
+        if self.align not in ("time", "position"):
+            raise ValueError(f"align must be 'time' or 'position', not {self.align!r}")
+        if self.position_scale <= 0:
+            raise ValueError("position_scale must be positive")
         if self.lead_steps is not None and self.lead_steps < 1:
             raise ValueError("lead_steps must be >= 1")
 

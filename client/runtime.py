@@ -13,11 +13,13 @@ environment waits, the chunk starts at its index 0. Wall clock (`realtime`, `Rea
 environment steps at `hz` whatever the planner does; requests go out on a background thread; a step
 with no valid action holds still; a chunk is planned for the observation it was asked with, so on
 arrival the actions for the steps the robot has executed since are skipped (index = moves since the
-request), and it replaces the rest of the current chunk. `prefetch` asks `lead` steps before the
-chunk ends (from the measured latency unless fixed; not when the lead is not shorter than the
-horizon, whose reply would start past it); a deviation drops the chunk and cancels an in-flight
-request asked from an older observation; with `keep_moving` the chunk is executed on, unchecked,
-until the new one arrives. The safety rules are the loop's, not a mode's: never an action past the
+request; with `align` "position", the index whose planned end-effector position is nearest the
+robot's, for a robot that ran another chunk meanwhile), and it replaces the rest of the current
+chunk. `prefetch` asks `lead` steps before the chunk ends (from the measured latency unless fixed;
+not when the lead is not shorter than the horizon, whose reply would start past it); a deviation
+drops the chunk and cancels an in-flight request asked from an older observation; with
+`keep_moving` the chunk is executed on, unchecked (corrected, with a correcting gate), until the new
+one arrives. The safety rules are the loop's, not a mode's: never an action past the
 end of the chunk held; hold still (zero motion, gripper as it was) when no valid action is left;
 give the episode up after `max_consecutive_faults` failed requests in a row while holding.
 """
@@ -104,6 +106,7 @@ class _Request:
     future: Future
     asked_at: int  # step whose observation the request carries
     moves_at_ask: int  # moves executed before it
+    proprio_at_ask: np.ndarray | None  # the proprio of the observation it carries (position alignment)
     reason: str
     sent: float
 
@@ -359,11 +362,12 @@ class EdgeRuntime:
                 future.set_result(self.planner.plan(ep.obs, timeout=timeout))
             except PlannerException as exc:
                 future.set_exception(exc)
-            ep.pending = _Request(future, ep.t, ep.moves, ask, time.perf_counter())
+            ep.pending = _Request(future, ep.t, ep.moves, None, ask, time.perf_counter())
             self._receive(ep)
         else:
+            proprio = np.asarray(ep.obs.get("proprio", ()), np.float64)
             ep.pending = _Request(
-                self.planner.plan_async(ep.obs, timeout=timeout), ep.t, ep.moves, ask, time.perf_counter()
+                self.planner.plan_async(ep.obs, timeout=timeout), ep.t, ep.moves, proprio, ask, time.perf_counter()
             )
             self.emit("plan_requested", ep.t, reason=ask)
 
@@ -400,6 +404,8 @@ class EdgeRuntime:
             self.emit("chunk_stale", ep.t, request_id=plan.request_id, skipped=offset)
             return
         self.count_plan(plan, ep.t, ep.stats)
+        if offset > 0 and self.realtime is not None and self.realtime.align == "position":
+            offset = self.nearest_index(plan.actions, done.proprio_at_ask, ep.obs.get("proprio"))
         ep.chunk, ep.context, ep.idx, ep.first = plan.actions[: self.config.chunk], plan.context, offset, offset
         self.start_chunk(ep)
         fields = {"asked_at": done.asked_at, "start_index": offset} if self.realtime is not None else {}
@@ -416,6 +422,17 @@ class EdgeRuntime:
         )
 
     # ---- pieces --------------------------------------------------------------------------------
+
+    def nearest_index(self, actions: np.ndarray, proprio_at_ask: Any, proprio_now: Any) -> int:
+        """The index within the execution horizon whose planned end-effector position (the asked-from
+        position plus the chunk's position deltas before it) is nearest the robot's position now; the
+        earliest of equals. Proprio and actions start with the position (x, y, z)."""
+        assert self.realtime is not None
+        if proprio_at_ask is None or proprio_now is None or len(proprio_now) < 3:
+            raise ValueError("position alignment needs proprio that starts with the end-effector position")
+        deltas = np.asarray(actions[: self.config.horizon, :3], np.float64) * self.realtime.position_scale
+        path = np.asarray(proprio_at_ask[:3], np.float64) + np.cumsum(np.vstack([np.zeros(3), deltas[:-1]]), axis=0)
+        return int(np.argmin(np.linalg.norm(path - np.asarray(proprio_now[:3], np.float64), axis=1)))
 
     def start_chunk(self, ep: Episode) -> None:
         """A chunk starts executing at step t with action `first`. With `relative_check`, remember how far

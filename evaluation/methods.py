@@ -26,6 +26,7 @@ class Method:
     relative_check: bool = False  # E_t: the change of a'_t - a_t since the chunk's first action
     prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
     keep_moving: bool = False  # real-time sv only: on a deviation, go on with the chunk until the new one arrives
+    align_position: bool = False  # real time: a late chunk starts where its planned path is nearest the robot
     gate_miss: float = 0.1  # verifier "gate": the miss rate of its calibrated replan threshold
     replan_backoff: int = 0  # sv: double the replan gap after each quick replan, up to this many actions
     gate_correct: bool = False  # verifier "gate": execute its correction head's action between replans
@@ -117,18 +118,25 @@ _BASE_K = re.compile(r"base-k(?P<k>[1-9]\d*)")
 VGRIP = "-vgrip"
 PREFETCH = "+prefetch"
 MOVING = "+moving"
+ALIGN = "+align"
 
 
 def method_named(name: str) -> Method:
     """The method a name stands for: a listed one, base-k<N>, or a point of sv's tau x verify-every x
     gap grid; any of them with `-vgrip` (the gripper command of every executed action from the (full)
     verifier) and then `+prefetch` (real time: ask for the next chunk before this one runs out), and then
-    `+moving` (real time, sv: go on with the chunk while the replan after a deviation is computed)."""
+    `+moving` (real time, sv: go on with the chunk while the replan after a deviation is computed), and then
+    `+align` (real time: a late chunk starts at the action whose planned position is nearest the robot's)."""
     if name in METHODS:
         return METHODS[name]
     if name.endswith("]") and "[" in name:  # a method with --set overrides, as result rows name it
         base_name, _, label = name[:-1].partition("[")
         return with_settings(method_named(base_name), parse_settings(label.split(",")))
+    if name.endswith(ALIGN) and len(name) > len(ALIGN):
+        base = method_named(name[: -len(ALIGN)])
+        if base.align_position:
+            raise ValueError(f"method {name!r}: +align given twice")
+        return replace(base, name=name, align_position=True)
     if name.endswith(MOVING) and len(name) > len(MOVING):
         base = method_named(name[: -len(MOVING)])
         if base.policy != "sv" or base.keep_moving:
@@ -157,7 +165,7 @@ def method_named(name: str) -> Method:
             "sv[-plan|-no-image|-no-context|-self|-gate|-gate-correct][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>"
             "-gap<G>"
             "-backoff<B>-k<K> (any of the parts), "
-            "any of them with -vgrip and then +prefetch or +moving"
+            "any of them with -vgrip and then +prefetch or +moving, and then +align"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
     every = int(grid["every"]) if grid["every"] else 1
@@ -203,7 +211,7 @@ def resolve(names: list[str], realtime: bool = False) -> list[Method]:
         m = method_named(name)
         if m.missing:
             raise ValueError(f"method {name!r} cannot run: {m.missing}")
-        if (m.prefetch or m.keep_moving) and not realtime:
+        if (m.prefetch or m.keep_moving or m.align_position) and not realtime:
             raise ValueError(f"method {name!r} runs only with --realtime (it hides real latency)")
         if realtime and m.verifier == "self":
             raise ValueError(f"method {name!r} checks with a planner pass per step: no real-time variant")

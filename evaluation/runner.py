@@ -118,7 +118,11 @@ class _Bench:
             recorder = self._recorder()
             recorder.record_next_to(record)
         if cfg.realtime:
-            realtime = RealtimeConfig(prefetch=method.prefetch, keep_moving=method.keep_moving)
+            realtime = RealtimeConfig(
+                prefetch=method.prefetch,
+                keep_moving=method.keep_moving,
+                align="position" if method.align_position else "time",
+            )
             runtime: EdgeRuntime = RealtimeRuntime(
                 env, self.client, verifier, edge, self.info, realtime=realtime, observer=recorder
             )

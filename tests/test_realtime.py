@@ -166,3 +166,37 @@ def test_keep_moving_with_a_correcting_gate_executes_corrected_actions_while_the
         0.0
     )  # firsts as planned
     assert all(i < 64 for c, i in executed if c > 0)
+
+
+class PositionEnv(StepEnv):
+    """StepEnv whose proprio starts with the end-effector position the executed actions moved it to."""
+
+    def _obs(self) -> dict[str, Any]:
+        obs = super()._obs()
+        moved = sum((np.asarray(a[:3], np.float64) * 0.05 for a in self.executed), np.zeros(3))
+        obs["proprio"] = np.concatenate([moved, np.zeros(5)]).astype(np.float32)
+        return obs
+
+
+def test_position_alignment_starts_a_late_chunk_where_its_planned_path_is_nearest_the_robot() -> None:
+    env, planner = PositionEnv(length=60), SlowPlanner()
+    cfg = EdgeConfig(policy="sv", tau=0.3)
+    RealtimeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ)).run_episode(0)
+    deviated = first_steps(env)[1][0] + 5
+    env, planner = PositionEnv(length=60), SlowPlanner()
+    realtime = RealtimeConfig(hz=HZ, keep_moving=True, align="position")
+    RealtimeRuntime(env, planner, ScriptedVerifier({deviated}), cfg, realtime=realtime).run_episode(0)
+    step, index = first_steps(env)[2]
+    moves = moves_between(env, deviated, step)
+    # recomputed here: the robot's x when asked and now, and chunk 2's planned x before each of its actions
+    x_ask = sum(a[0] for a in env.executed[:deviated]) * 0.05
+    x_now = sum(a[0] for a in env.executed[:step]) * 0.05
+    path = [x_ask + 0.05 * sum(0.001 * (200 + i) for i in range(k)) for k in range(64)]
+    want = int(np.argmin([abs(p - x_now) for p in path]))
+    assert index == want and 0 < want < moves  # chunk 2 moves faster than chunk 1 did: not the time index
+    assert all(i < 64 for c, i in tags(env) if c > 0)
+
+
+def test_alignment_is_time_or_position() -> None:
+    with pytest.raises(ValueError):
+        RealtimeConfig(align="nearest")
