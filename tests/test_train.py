@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -383,6 +384,12 @@ def test_the_shipped_checkpoints_load_and_match_their_manifest() -> None:
     assert manifest["results"], "the manifest carries no evaluation of the shipped models"
     for result in manifest["results"].values():
         assert result.get("commands") or result.get("config")
+    # the records name paths relative to the repository or the run folder, never one machine's absolute ones
+    records = [(root / MANIFEST).read_text()] + [p.read_text() for p in sorted(root.glob("*/*.json"))]
+    for text in records:
+        assert not re.search(r'(?:"|\s|=)/(?:work|home|root|tmp|Users)/', text), (
+            "an absolute path in the shipped records"
+        )
 
 
 # goal seed 7 draws blue_on_red; recorded with that task fixed (`--task`), it places the cubes elsewhere
