@@ -142,6 +142,7 @@ def test_keep_moving_goes_on_with_the_chunk_after_a_deviation_and_aligns_the_new
     # it went on with chunk 1 without a single still step, and chunk 2 starts where the robot is
     assert all(c == 1 for c, _ in executed[deviated:step]) and step > deviated + 3
     assert index == moves_between(env, deviated, step)
+    start = first_steps(env)[1][0]  # this run's (a tick from the probe's, on a busy machine)
     assert [i for c, i in executed[start:step]] == list(range(step - start))  # chunk 1 in order, none skipped
 
 
@@ -160,6 +161,7 @@ def test_keep_moving_with_a_correcting_gate_executes_corrected_actions_while_the
     step, index = first_steps(env)[2]
     assert step > deviated + 3 and index == moves_between(env, deviated, step)  # aligned to the moves made
     # while the replan computed: chunk 1, in order, every action corrected (dimension 1 = 0.5), no still step
+    start = first_steps(env)[1][0]  # this run's (a tick from the probe's, on a busy machine)
     assert [i for c, i in executed[start:step]] == list(range(step - start))
     assert all(env.executed[t][1] == pytest.approx(0.5) for t in range(deviated, step))
     assert env.executed[start][1] == pytest.approx(0.0) and env.executed[step][1] == pytest.approx(
