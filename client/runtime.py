@@ -214,7 +214,7 @@ class EdgeRuntime:
                 elif use == "check":
                     override, reason = self._check(ep)
                 elif use == "adjust":
-                    override = self._corrected(ep, *self._gate_assess(ep))
+                    override = self._corrected(ep, self._gate_assess(ep)[1])
                 self._ask(ep, reason)
                 if ep.chunk is None:  # no valid action: hold still, keep the gripper as it was
                     if ep.faults_in_row >= cfg.max_consecutive_faults:
@@ -281,7 +281,7 @@ class EdgeRuntime:
         assert ep.chunk is not None and ep.context is not None
         if self.realtime is not None and self.realtime.keep_moving and ep.pending is not None:
             if ep.pending.reason == "deviation":  # the replan is on its way: go on unchecked (corrected)
-                return (self._corrected(ep, *self._gate_assess(ep)) if self.config.gate_correct else None), None
+                return (self._corrected(ep, self._gate_assess(ep)[1]) if self.config.gate_correct else None), None
         state = ep.state()
         planned = ep.chunk[ep.idx]
         corrected: np.ndarray | None = None
@@ -298,7 +298,7 @@ class EdgeRuntime:
         verdict = self.rule.judge(score, threshold, state)
         if verdict == "accept":
             self.emit("step_accepted", ep.t, index=ep.idx, deviation=score)
-            return self._corrected(ep, score, corrected), None
+            return self._corrected(ep, corrected), None
         if verdict == "correct":
             assert ref is not None
             ep.stats.fallbacks += 1
@@ -311,7 +311,7 @@ class EdgeRuntime:
             self.planner.cancel(ep.pending.future)
             ep.pending = None
         if self.realtime is not None and self.realtime.keep_moving:
-            moved = self._corrected(ep, score, corrected)
+            moved = self._corrected(ep, corrected)
             return (planned if moved is None else moved), "deviation"
         ep.chunk = None
         return None, "deviation"
@@ -330,7 +330,7 @@ class EdgeRuntime:
             self._reference = (ep.t, ep.context, fresh)  # what the recording shows as this step's a'_t
         return p, fresh
 
-    def _corrected(self, ep: Episode, score: float, fresh: np.ndarray | None) -> np.ndarray | None:
+    def _corrected(self, ep: Episode, fresh: np.ndarray | None) -> np.ndarray | None:
         """With `gate_correct`, the action to execute for the chunk's a_t in its place: the gate's estimate
         of a fresh plan's (normalised `fresh`), where it differs from a_t by more than `correct_min`
         (None: execute a_t as planned). Only ever a_t of the chunk held, never one past its end."""

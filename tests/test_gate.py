@@ -298,3 +298,13 @@ def test_backoff_doubles_the_gap_after_quick_replans_and_resets_when_a_chunk_out
         == 20
     )  # without it: every step
     assert method_named("sv-gate-miss0.2-backoff8").edge_config(5.0).replan_backoff == 8
+
+
+def test_rollouts_refuse_seeds_outside_the_training_ranges_and_a_correction_without_a_gate(tmp_path: Path) -> None:
+    from svvla.train.rollouts import RolloutConfig
+
+    with pytest.raises(ValueError, match="training rollouts"):
+        RolloutConfig(tmp_path, tmp_path, first_seed=10_000)
+    with pytest.raises(ValueError, match="needs a gate"):
+        RolloutConfig(tmp_path, tmp_path, gate_correct=True)
+    assert RolloutConfig(tmp_path, tmp_path, gate=tmp_path, gate_correct=True).gate_correct
