@@ -29,6 +29,7 @@ the paper's verifier and the bound from `heldout` (the same planner; its sv-gate
 RECORD_NOTES = {
     "heldout": "Its sv-gate rows are the earlier replan gate (no correction head), shipped before `heldout-correct`.",
     "heldout-realtime": "Its sv-gate rows are the earlier replan gate (no correction head).",
+    "frontier": "Its sv-gate rows are the earlier replan gate (no correction head).",
 }
 BEGIN, END = "<!-- results:begin (svvla checkpoints results --markdown) -->", "<!-- results:end -->"
 
