@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from PIL import Image
 from svvla.client.cli import main as edge_main
+from svvla.client.gate import TorchGate
 from svvla.client.local_planner import free_tcp_port
 from svvla.client.recording import (
     EpisodeRecorder,
@@ -62,15 +63,17 @@ def test_an_edge_episode_recording_holds_its_cameras_actions_and_the_reported_e_
     # the score and its threshold exactly on the steps the episode checked, with the values its report gives
     score, threshold = ("E_t", "tau") if checker == "verifier" else ("replan_probability", "threshold")
     e_t = read_entity(rrd, f"check/{score}")
-    assert [r["step"] for r in e_t] == episode["verify_steps"] and len(e_t) == episode["verifier_calls"] > 0
+    assert [r["step"] for r in e_t] == episode["verify_steps"] and 0 < len(e_t) <= episode["verifier_calls"]
     assert [r["Scalars:scalars"][0] for r in e_t] == pytest.approx(episode["deviations"], abs=1e-5)
     thresholds = {r["Scalars:scalars"][0] for r in read_entity(rrd, f"check/{threshold}")}
     if checker == "verifier":
         assert thresholds == {0.2}
         referenced = [r["step"] for r in read_entity(rrd, "action/reference") if r["step"] is not None]
         assert referenced == episode["verify_steps"]  # (the static row names the series' lines)
-    else:  # the gate judges no action: no a'_t, one calibrated threshold
-        assert len(thresholds) == 1 and 0 < next(iter(thresholds)) < 1 and "/action/reference" not in rows
+    else:  # one calibrated threshold; a correcting gate's estimate of a fresh plan's action on every pass
+        assert len(thresholds) == 1 and 0 < next(iter(thresholds)) < 1
+        corrects = TorchGate.load(checkpoint_root() / checker).corrects
+        assert rows.get("/action/reference", 0) == (episode["verifier_calls"] if corrects else 0)
     # a planned path per chunk received, a chunk_received event with the planner's times for each call
     assert rows["/world/planned_path"] == episode["planner_calls"]
     texts = [r["TextLog:text"][0] for r in read_entity(rrd, "events")]
