@@ -50,7 +50,8 @@ def main() -> int:
     cfg = VerifierConfig(context_dim=planner.spec().context_dim)
     verifier = TorchVerifier.fresh(cfg)
     torch.manual_seed(0)
-    gate = TorchGate(GateModel(GateConfig(image_size=64, patch=8, context_dim=cfg.context_dim)))  # the trained size
+    shipped = GateConfig(image_size=64, patch=8, context_dim=cfg.context_dim, correct=True)  # the shipped gate's
+    gate = TorchGate(GateModel(shipped))
     observation = Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])
     context = planner.plan([observation]).contexts[0]
     image = obs["images"]["agentview"]
