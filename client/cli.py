@@ -415,45 +415,49 @@ def main(argv: list[str] | None = None) -> int:
             verifier, verifier_what = load_checker(args.verifier, info.context_dim)
         except ValueError as exc:
             raise SystemExit(f"svvla-edge: {exc}") from None
-        if args.replan_backoff is None and getattr(verifier, "is_gate", False):
-            from svvla.client.gate import GATE_BACKOFF
+        try:  # the checker's defaults, --set and the flags must go together: one line and status 2 if not
+            if args.replan_backoff is None and getattr(verifier, "is_gate", False):
+                from svvla.client.gate import GATE_BACKOFF
 
-            edge_config = dataclasses.replace(edge_config, replan_backoff=GATE_BACKOFF)
-        if args.policy == "sv" and not args.no_correct and getattr(verifier, "corrects", False):
-            from svvla.client.gate import GATE_CORRECT_MIN
+                edge_config = dataclasses.replace(edge_config, replan_backoff=GATE_BACKOFF)
+            if args.policy == "sv" and not args.no_correct and getattr(verifier, "corrects", False):
+                from svvla.client.gate import GATE_CORRECT_MIN
 
-            edge_config = dataclasses.replace(edge_config, gate_correct=True, correct_min=GATE_CORRECT_MIN)
-        edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
-        env = TabletopEnv(
-            args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic
-        )
-        uses_verifier = args.policy != "open-loop"
-        _check_compatible(env, info, verifier if uses_verifier else None)
-        sinks = []
-        if args.events:
-            sinks.append(lambda e: print(json.dumps(e), flush=True))
-        if args.robot_id:
-            from svvla.protocol import keys
-
-            publisher = client.session.declare_publisher(keys.edge_events_key(args.robot_id))
-            sinks.append(lambda e: publisher.put(json.dumps(e)))
-        if args.realtime:
-            runtime: EdgeRuntime = RealtimeRuntime(
-                env,
-                client,
-                verifier if uses_verifier else None,
-                edge_config,
-                info,
-                tuple(sinks),
-                realtime=RealtimeConfig(
-                    hz=args.hz, prefetch=args.prefetch, keep_moving=args.keep_moving, align=args.align
-                ),
-                observer=recorder,
+                edge_config = dataclasses.replace(edge_config, gate_correct=True, correct_min=GATE_CORRECT_MIN)
+            edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
+            env = TabletopEnv(
+                args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic
             )
-        else:
-            runtime = EdgeRuntime(
-                env, client, verifier if uses_verifier else None, edge_config, info, tuple(sinks), observer=recorder
-            )
+            uses_verifier = args.policy != "open-loop"
+            _check_compatible(env, info, verifier if uses_verifier else None)
+            sinks = []
+            if args.events:
+                sinks.append(lambda e: print(json.dumps(e), flush=True))
+            if args.robot_id:
+                from svvla.protocol import keys
+
+                publisher = client.session.declare_publisher(keys.edge_events_key(args.robot_id))
+                sinks.append(lambda e: publisher.put(json.dumps(e)))
+            if args.realtime:
+                runtime: EdgeRuntime = RealtimeRuntime(
+                    env,
+                    client,
+                    verifier if uses_verifier else None,
+                    edge_config,
+                    info,
+                    tuple(sinks),
+                    realtime=RealtimeConfig(
+                        hz=args.hz, prefetch=args.prefetch, keep_moving=args.keep_moving, align=args.align
+                    ),
+                    observer=recorder,
+                )
+            else:
+                runtime = EdgeRuntime(
+                    env, client, verifier if uses_verifier else None, edge_config, info, tuple(sinks), observer=recorder
+                )
+        except ValueError as exc:
+            print(f"svvla-edge: {exc}", file=sys.stderr)
+            return 2
         print(
             f"running {args.episodes} episode(s) of {args.suite!r}"
             + (f" task {args.task!r}" if args.task else "")

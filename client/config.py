@@ -59,7 +59,10 @@ class EdgeConfig:
         if not 0.0 <= self.gate_miss < 1.0:
             raise ValueError("gate_miss must lie in [0, 1)")
         if self.gate_correct and (self.policy != "sv" or self.verifier_gripper or self.relative_check):
-            raise ValueError("gate_correct corrects a replan gate's chunk: policy 'sv' without -vgrip or -rel")
+            raise ValueError(
+                "gate_correct (a correcting replan gate) runs with policy 'sv' only, and has no reference action "
+                "for verifier_gripper or relative_check"
+            )
         if not 0.0 <= self.correct_min < 1.0:
             raise ValueError("correct_min must lie in [0, 1)")
         if self.gripper_check and self.verifier_gripper:

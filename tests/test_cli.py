@@ -129,6 +129,10 @@ def test_bad_arguments_fail_with_a_message() -> None:
     if importlib.util.find_spec("imageio_ffmpeg") is None:  # refused before any episode runs, not at its end
         run = edge("--video", "episode.mp4", "--episodes", "1")
         assert run.returncode == 2 and "needs imageio-ffmpeg" in run.stderr and ".gif" in run.stderr
+    for flag in ("--relative-check", "--gripper-check"):  # a replan gate (the default) has no a'_t for them
+        run = edge(flag, "--episodes", "1", "--max-steps", "5")
+        assert run.returncode == 2 and "svvla-edge: " in run.stderr and "Traceback" not in run.stderr
+        assert "replan gate" in run.stderr
     run = edge("--set", "nope=1", "--episodes", "1")  # a bad --set is refused before a planner is reached
     assert run.returncode == 2 and "--set 'nope=1'" in run.stderr and "Traceback" not in run.stderr
     assert "started a local planner" not in run.stdout
