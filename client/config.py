@@ -6,6 +6,7 @@ from dataclasses import dataclass, fields
 from typing import Any, Literal
 
 Policy = Literal["sv", "open-loop", "verifier-action"]
+Align = Literal["time", "position"]
 
 
 @dataclass(frozen=True)
@@ -87,7 +88,7 @@ class RealtimeConfig:
     # the robot stood still or ran that chunk's own prefix); "position", at the action whose planned
     # end-effector position (the observation's, plus the chunk's position deltas) is nearest where the
     # robot is now (right when it ran another chunk meanwhile: keep_moving, prefetch)
-    align: str = "time"
+    align: Align = "time"
     position_scale: float = 0.05  # metres per unit of an action's first three dimensions (LIBERO's OSC_POSE)
 
     def __post_init__(self) -> None:
