@@ -286,6 +286,13 @@ def build_parser() -> argparse.ArgumentParser:
     planner.add_argument("--augment-shift", type=int, default=4, help="random image shift in pixels (0: none)")
     planner.add_argument("--head-steps", type=int, default=8, help="first actions of a chunk that weigh more")
     planner.add_argument("--head-weight", type=float, default=3.0, help="their loss weight relative to the rest")
+    planner.add_argument(
+        "--path-weight",
+        type=float,
+        default=0.0,
+        help="weight of the L1 between the pose path the chunk's deltas add up to and the demonstration's "
+        "(the drift an open-loop chunk accumulates)",
+    )
     planner.add_argument("--init", type=Path, default=None, help="start from this planner checkpoint's weights")
     planner.add_argument(
         "--grow-depth",
@@ -333,6 +340,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also train a correction head: the fresh plan's a_0, which the edge executes between replans",
     )
+    gate.add_argument(
+        "--label",
+        default="stale",
+        choices=("stale", "corrected"),
+        help="a replan is needed where the planned a_t (stale) or, with --correct, the corrected a_t deviates "
+        "from the fresh plan by more than tau",
+    )
+    gate.add_argument("--init", type=Path, default=None, help="start from this exported gate (fine-tune)")
     gate.set_defaults(run=_train_gate)
 
     ev = commands.add_parser(

@@ -231,6 +231,43 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
             else:
                 assert p == 1.0
 
+    # fine-tuned from it with replans labelled by what the correction leaves: calibrated on that label
+    with pytest.raises(ValueError, match="needs --correct"):
+        train_gate(tcfg.model_copy(update={"correct": False, "label": "corrected", "gate": None}), log=lambda _: None)
+    tuned = TorchGate.load(
+        train_gate(
+            tcfg.model_copy(update={"label": "corrected", "init": tmp_path / "run" / "gate", "out": tmp_path / "run2"}),
+            log=lambda _: None,
+        )
+    )
+    probs2, dev2, left2 = scores(tuned.model, GateSamples(cal, np.arange(len(cal["index"])), gcfg.taus))
+    assert np.array_equal(dev2, dev) and left2 is not None
+    for i, tau in enumerate(gcfg.taus):
+        needed = left2 > tau
+        p = tuned.threshold(tau, 0.1)
+        if needed.any():
+            assert np.sum(probs2[needed, i] <= p) / (needed.sum() + 1) <= 0.1
+        else:
+            assert p == 1.0
+
+
+def test_corrected_labels_come_from_what_the_correction_leaves_and_do_not_train_it() -> None:
+    import torch
+    from svvla.train.gate import targets
+
+    taus = torch.tensor([0.1, 0.2])
+    fresh = torch.zeros(3, 7)
+    corrected = torch.stack([torch.zeros(7), torch.full((7,), 0.3), torch.full((7,), 0.5)]).requires_grad_()
+    dev = torch.tensor([0.9, 0.9, 0.0])  # the stale action's deviation says otherwise
+    labels, target = targets("corrected", dev, corrected, fresh, taus)
+    assert target.tolist() == pytest.approx([0.0, 0.15, 0.25])
+    assert labels.tolist() == [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]
+    assert not target.requires_grad  # the correction head learns the fresh plan, not to please the labels
+    stale, target = targets("stale", dev, corrected, fresh, taus)
+    assert stale.tolist() == [[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]] and target is dev
+    with pytest.raises(ValueError, match="correction head"):
+        targets("corrected", dev, None, None, taus)
+
 
 def _rows(method: str, successes: int, calls: float, n: int = 10) -> list[dict[str, Any]]:
     return [

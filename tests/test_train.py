@@ -481,6 +481,21 @@ def test_chunk_head_weighs_more_and_the_auxiliary_loss_is_optional(data: Path, t
     assert "history" not in record["init_training"]
 
 
+def test_path_error_is_the_drift_the_deltas_add_up_to_and_ignores_the_gripper_and_unsupervised_steps() -> None:
+    from svvla.train.planner import path_error
+
+    targets = torch.zeros(1, 4, 7)
+    pred = torch.zeros(1, 4, 7)
+    pred[0, 0, 0] = 0.6  # one early error in x stays in the path for the rest of the chunk
+    pred[0, 2, 0] = -0.6  # and an opposite one later cancels it
+    pred[0, :, 6] = 1.0  # the gripper is a command, not a delta: no path
+    mask = torch.ones(1, 4)
+    assert path_error(pred, targets, mask)[0].tolist() == pytest.approx([0.1, 0.1, 0.0, 0.0])
+    assert (pred - targets)[..., :6].abs().mean(-1)[0].tolist() == pytest.approx([0.1, 0.0, 0.1, 0.0])
+    mask[0, 2:] = 0.0  # a DAgger chunk's unsupervised tail
+    assert path_error(pred, targets, mask)[0].tolist() == pytest.approx([0.1, 0.1, 0.1, 0.1])
+
+
 def test_train_planner_command_line_passes_every_recipe_flag(data: Path, tmp_path: Path) -> None:
     from svvla.cli import main
 
@@ -490,11 +505,13 @@ def test_train_planner_command_line_passes_every_recipe_flag(data: Path, tmp_pat
     argv = ["train", "planner", "--data", str(data), "--out", str(tmp_path / "run"), "--steps", "2"]
     argv += ["--model-config", str(tmp_path / "tiny.json"), "--init", str(start), "--threads", "1"]
     argv += ["--head-steps", "4", "--head-weight", "2", "--aux-weight", "0.25", "--augment-shift", "2"]
+    argv += ["--path-weight", "0.1"]
     assert main(argv) == 0
     record = json.loads((tmp_path / "run" / "planner" / "config.json").read_text())["training"]
     assert record["init"] == str(start) and record["command"].startswith("svvla train planner")
     s = record["settings"]
     assert (s["head_steps"], s["head_weight"], s["aux_weight"], s["augment_shift"]) == (4, 2.0, 0.25, 2)
+    assert s["path_weight"] == 0.1
     assert s["steps"] == 2 and s["threads"] == 1
     assert record["invocations"][0]["command"] == record["command"]
 

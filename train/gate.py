@@ -15,6 +15,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -39,6 +40,10 @@ class GateTrainConfig(LoopConfig):
     lr: float = 5e-4
     miss_rates: tuple[float, ...] = MISS_RATES
     correct: bool = False  # train a correction head (the rollouts must record the fresh plans' a_0)
+    # what a replan is needed for: the stale a_t's deviation from the fresh plan, or (with a correction
+    # head) the deviation left after correcting, so the gate replans only what the correction cannot fix
+    label: Literal["stale", "corrected"] = "stale"
+    init: Path | None = None  # start from this exported gate (same architecture; it is fine-tuned)
 
 
 def load_rollouts(paths: list[Path]) -> dict[str, np.ndarray]:
@@ -80,14 +85,38 @@ class GateSamples(SampleSet):
         return inputs, labels, dev, fresh
 
 
-def _loss(model: GateModel, batch) -> torch.Tensor:
-    inputs, labels, dev, fresh = batch
-    logits, estimate, corrected = model(*inputs)
-    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits.float(), labels)
-    loss = bce + (estimate.float() - dev).abs().mean()
-    if corrected is not None:
-        loss = loss + (corrected.float() - fresh).abs().mean()
-    return loss
+def left_after(corrected: torch.Tensor, fresh: torch.Tensor) -> torch.Tensor:
+    """The deviation a corrected a_t leaves from the fresh plan's a_0, E_t's formula (B,)."""
+    return (corrected.float() - fresh).abs().sum(-1) / (2 * fresh.shape[-1])
+
+
+def targets(
+    label: str, dev: torch.Tensor, corrected: torch.Tensor | None, fresh: torch.Tensor | None, taus: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(labels (B, len(taus)), deviation target (B,)) for the replan heads: from the stale a_t's E*_t, or
+    with `label="corrected"` from what the correction (not trained through here) leaves of it."""
+    if label == "corrected":
+        if corrected is None or fresh is None:
+            raise ValueError("corrected labels need a correction head and the fresh plans' a_0")
+        dev = left_after(corrected.detach(), fresh)
+    return (dev[:, None] > taus[None, :]).float(), dev
+
+
+def make_loss(label: str, taus: tuple[float, ...]) -> Callable[[GateModel, tuple], torch.Tensor]:
+    """The gate's training loss for one labelling rule."""
+    tau_t = torch.tensor(taus, dtype=torch.float32)
+
+    def loss_fn(model: GateModel, batch) -> torch.Tensor:
+        inputs, _, dev, fresh = batch
+        logits, estimate, corrected = model(*inputs)
+        labels, target = targets(label, dev, corrected, fresh, tau_t)
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits.float(), labels)
+        loss = loss + (estimate.float() - target).abs().mean()
+        if corrected is not None:
+            loss = loss + (corrected.float() - fresh).abs().mean()
+        return loss
+
+    return loss_fn
 
 
 def scores(
@@ -103,28 +132,37 @@ def scores(
             probs.append(torch.sigmoid(logits.float()).numpy())
             devs.append(dev.numpy())
             if corrected is not None:
-                left.append(((corrected.float() - fresh).abs().sum(-1) / (2 * fresh.shape[-1])).numpy())
+                left.append(left_after(corrected, fresh).numpy())
     return np.concatenate(probs), np.concatenate(devs), (np.concatenate(left) if left else None)
 
 
-def evaluate(model: GateModel, samples: GateSamples) -> dict[str, float]:
+def evaluate(model: GateModel, samples: GateSamples, label: str = "stale") -> dict[str, float]:
     probs, dev, left = scores(model, samples, 4096)
+    judged = left if label == "corrected" and left is not None else dev
     out = {}
     for i, tau in enumerate(model.cfg.taus):
-        out[f"val_auc_tau{tau:g}"] = roc_auc(probs[:, i], dev > tau)
+        out[f"val_auc_tau{tau:g}"] = roc_auc(probs[:, i], judged > tau)
     if left is not None:
         out["val_deviation_stale"] = float(dev.mean())
         out["val_deviation_corrected"] = float(left.mean())
     return out
 
 
-def report(model: GateModel, samples: GateSamples, miss_rates: tuple[float, ...], paper: np.ndarray | None) -> dict:
-    """Thresholds per (tau, miss rate) from the calibration samples, with AUCs and replan shares."""
+def report(
+    model: GateModel,
+    samples: GateSamples,
+    miss_rates: tuple[float, ...],
+    paper: np.ndarray | None,
+    label: str = "stale",
+) -> dict:
+    """Thresholds per (tau, miss rate) from the calibration samples, with AUCs and replan shares; with
+    `label="corrected"` a replan is needed where the deviation left after correcting exceeds tau."""
     probs, dev, left = scores(model, samples)
+    judged = left if label == "corrected" and left is not None else dev
     calibration: dict[str, dict[str, float]] = {}
     summary: dict[str, dict] = {}
     for i, tau in enumerate(model.cfg.taus):
-        needed = dev > tau
+        needed = judged > tau
         table, share = {}, {}
         for miss in miss_rates:
             p = calibrate(probs[:, i], needed, miss)
@@ -139,7 +177,7 @@ def report(model: GateModel, samples: GateSamples, miss_rates: tuple[float, ...]
         }
         if left is not None:
             summary[f"{tau:g}"]["over_tau_after_correction"] = round(float((left > tau).mean()), 4)
-    out = {"calibration": calibration, "summary": summary, "samples": len(dev)}
+    out = {"calibration": calibration, "summary": summary, "samples": len(dev), "label": label}
     if left is not None:
         out["correction"] = {
             "mean_deviation_stale": round(float(dev.mean()), 4),
@@ -168,6 +206,11 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
         raise ValueError("the gate config's `correct` and --correct disagree")
     if gcfg.image_size != size:
         raise ValueError(f"the rollouts' frames are {size} px, the gate's image_size is {gcfg.image_size}")
+    if cfg.label == "corrected" and not cfg.correct:
+        raise ValueError("--label corrected needs --correct (the deviation left after the correction head)")
+    init = TorchGate.load(cfg.init) if cfg.init is not None else None
+    if init is not None and init.cfg != gcfg:
+        raise ValueError(f"--init {cfg.init} has another gate architecture than this run's")
     episodes = np.unique(data["episode"])
     rng = np.random.default_rng(cfg.seed)
     val_eps = set(rng.choice(episodes, size=round(len(episodes) * cfg.val_fraction), replace=False).tolist())
@@ -177,6 +220,9 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
     cal_s = GateSamples(cal, np.arange(len(cal["index"])), gcfg.taus)
     torch.manual_seed(cfg.seed)
     model = GateModel(gcfg)
+    if init is not None:
+        model.load_state_dict(init.model.state_dict())
+        log(f"weights initialised from {cfg.init}")
     log(
         f"gate {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; {len(train_s.rows)} train, "
         f"{len(val_s.rows) if val_s else 0} validation and {len(cal_s.rows)} calibration samples; "
@@ -207,17 +253,18 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
         cfg,
         identity={"trainer": "gate", "data_sha256": data_sha256},
         sample=lambda r: train_s.sample(r, cfg.batch_size),
-        loss_fn=_loss,
-        evaluate=(lambda m: evaluate(m, val_s)) if val_s is not None else None,
+        loss_fn=make_loss(cfg.label, gcfg.taus),
+        evaluate=(lambda m: evaluate(m, val_s, cfg.label)) if val_s is not None else None,
         log=log,
         on_checkpoint=lambda step, history: export(history, step),
         command=command,
     )
-    final = report(model, cal_s, cfg.miss_rates, cal.get("verifier_deviation"))
+    final = report(model, cal_s, cfg.miss_rates, cal.get("verifier_deviation"), cfg.label)
     export(history, cfg.steps, final)
     for tau, row in final["summary"].items():
         log(
-            f"tau {tau}: {row['needed']:.1%} of calibration states need a replan; AUC gate {row['gate_auc']:.3f}"
+            f"tau {tau}: {row['needed']:.1%} of calibration states need a replan ({final['label']} a_t); "
+            f"AUC gate {row['gate_auc']:.3f}"
             + (f", paper-style verifier {row['paper_verifier_auc']:.3f}" if row["paper_verifier_auc"] else "")
             + f"; replan share by miss rate {row['replan_share_by_miss_rate']}"
         )
@@ -235,7 +282,9 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
 def main_args(args, argv: list[str]) -> int:
     """Entry from `svvla train gate`."""
     try:
-        cfg = GateTrainConfig(calibration=args.calibration, correct=args.correct, **run_args(args))
+        cfg = GateTrainConfig(
+            calibration=args.calibration, correct=args.correct, label=args.label, init=args.init, **run_args(args)
+        )
         train_gate(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
     except (ValueError, OSError) as exc:
         print(f"svvla train gate: {exc}", file=sys.stderr)

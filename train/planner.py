@@ -56,6 +56,7 @@ class PlannerTrainConfig(LoopConfig):
     head_steps: int = Field(default=8, ge=0)  # the first actions of a chunk that weigh more
     head_weight: float = Field(default=3.0, ge=1.0)
     aux_weight: float = Field(default=0.5, ge=0.0)  # auxiliary offset loss (needs model.aux_dim and states)
+    path_weight: float = Field(default=0.0, ge=0.0)  # L1 of the chunk's integrated pose path (`path_error`)
     init: Path | None = None  # start from this exported planner (its architecture and normalisation)
     grow_depth: int = Field(default=0, ge=0)  # with init: this many more transformer layers (`load_grown`)
 
@@ -135,21 +136,44 @@ def chunk_weights(k: int, head_steps: int, head_weight: float) -> torch.Tensor:
     return w / w.mean()
 
 
+PATH_DIMS = 6
+"""The action dimensions that integrate into a pose (position and axis-angle deltas; not the gripper)."""
+
+
+def path_error(pred: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per chunk step, the L1 gap between the pose the planned deltas add up to and the one the
+    demonstration's add up to (normalised units, mean over the pose dimensions) (B, K). Executed
+    open loop, per-action errors accumulate into this drift; unsupervised steps add nothing."""
+    diff = (pred[..., :PATH_DIMS] - targets[..., :PATH_DIMS]) * mask[..., None]
+    return diff.cumsum(1).abs().mean(-1)
+
+
 def planner_loss(
-    model: torch.nn.Module, batch, weights: torch.Tensor, aux_weight: float, head_steps: int = 8
+    model: torch.nn.Module,
+    batch,
+    weights: torch.Tensor,
+    aux_weight: float,
+    head_steps: int = 8,
+    path_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Weighted chunk L1 (+ `aux_weight` x offset L1); also the plain terms (the whole chunk's L1,
-    its first `head_steps` actions' L1, the offsets' L1), for logging."""
+    """Weighted chunk L1 (+ `aux_weight` x offset L1, + `path_weight` x integrated-path L1); also the
+    plain terms (the whole chunk's L1, its first `head_steps` actions' L1, the path's, the offsets'),
+    for logging."""
     images, words, proprio, targets, offsets, mask = batch
     use_aux = aux_weight > 0 and offsets is not None
     out = model(images, words, proprio, with_aux=use_aux)
-    err = (out[0].float() - targets).abs().mean(-1)  # (B, K)
+    pred = out[0].float()
+    err = (pred - targets).abs().mean(-1)  # (B, K)
     head = max(head_steps, 1)
+    path = path_error(pred, targets, mask)
     terms = {
         "l1": (err * mask).sum() / mask.sum(),
         "l1_head": (err * mask)[:, :head].sum() / mask[:, :head].sum().clamp(min=1.0),
+        "path_l1": (path * mask).sum() / mask.sum(),
     }
     loss = (err * weights * mask).sum() / (weights * mask).sum()
+    if path_weight > 0:
+        loss = loss + path_weight * terms["path_l1"]
     if use_aux:
         terms["aux_l1"] = (out[2].float() - offsets).abs().mean()
         loss = loss + aux_weight * terms["aux_l1"]
@@ -157,14 +181,19 @@ def planner_loss(
 
 
 def evaluate(
-    model: torch.nn.Module, batches: Batches, weights: torch.Tensor, aux_weight: float, head_steps: int = 8
+    model: torch.nn.Module,
+    batches: Batches,
+    weights: torch.Tensor,
+    aux_weight: float,
+    head_steps: int = 8,
+    path_weight: float = 0.0,
 ) -> dict[str, float]:
     """Held-out plain chunk L1 (`val_l1`), L1 of the head of the chunk and of the auxiliary offsets,
     over `batches.fixed()` (the caller sets eval mode and autocast)."""
     sums: dict[str, float] = {}
     total = 0
     for rows in batches.fixed(512):
-        _, terms = planner_loss(model, batches.make(rows), weights, aux_weight, head_steps)
+        _, terms = planner_loss(model, batches.make(rows), weights, aux_weight, head_steps, path_weight)
         for name, value in terms.items():
             sums[name] = sums.get(name, 0.0) + value.item() * len(rows)
         total += len(rows)
@@ -254,8 +283,10 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         cfg,
         identity={"trainer": "planner"},
         sample=lambda rng: train_b.sample(rng, cfg.batch_size),
-        loss_fn=lambda m, batch: planner_loss(m, batch, weights, aux_weight, cfg.head_steps)[0],
-        evaluate=(lambda m: evaluate(m, val_b, weights, aux_weight, cfg.head_steps)) if val_b is not None else None,
+        loss_fn=lambda m, batch: planner_loss(m, batch, weights, aux_weight, cfg.head_steps, cfg.path_weight)[0],
+        evaluate=(lambda m: evaluate(m, val_b, weights, aux_weight, cfg.head_steps, cfg.path_weight))
+        if val_b is not None
+        else None,
         log=log,
         on_checkpoint=lambda step, history: export(history, step),
         command=command,
@@ -338,6 +369,7 @@ def main_args(args, argv: list[str]) -> int:
             augment_shift=args.augment_shift,
             head_steps=args.head_steps,
             head_weight=args.head_weight,
+            path_weight=args.path_weight,
             aux_weight=args.aux_weight,
             init=args.init,
             grow_depth=args.grow_depth,
