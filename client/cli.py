@@ -61,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         help="sv: never replan a chunk younger than G actions; a rejected action executes the verifier's a'_t "
-        "(default 0: every rejection replans, as in the paper)",
+        "(a gate leaves them unchecked, a correcting gate corrects them; default 0: every rejection replans, as in "
+        "the paper)",
     )
     p.add_argument(
         "--replan-backoff",
@@ -475,6 +476,7 @@ def main(argv: list[str] | None = None) -> int:
         on_frame = (lambda obs: video.append_data(obs["images"]["agentview"])) if video is not None else None
         config = {
             **{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+            "edge": dataclasses.asdict(edge_config),  # what ran: the flags with the checker's defaults and --set
             "planner": info.model_dump(mode="json"),
             "verifier": verifier_what,
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

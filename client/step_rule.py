@@ -63,11 +63,7 @@ class StepRule:
             return "reference"
         if cfg.policy != "sv":
             return "execute"
-        unchecked = (
-            bool(s.idx % cfg.verify_every)
-            or bool(cfg.replan_backoff and s.age < s.gap)
-            or (not self.corrects and s.age < cfg.min_replan_gap)
-        )
+        unchecked = bool(s.idx % cfg.verify_every) or s.age < self.youngest_checked(s)
         if unchecked:
             return "adjust" if self.adjusts else "execute"
         return "check"
@@ -81,13 +77,22 @@ class StepRule:
             return "correct"
         return "replan"
 
+    def youngest_checked(self, s: ChunkState) -> int:
+        """The youngest age of the chunk held that is checked: the backoff's gap, and for a checker
+        without a reference action (a replan gate) `min_replan_gap` too."""
+        cfg = self.config
+        floor = 0 if self.corrects else cfg.min_replan_gap
+        return max(s.gap if cfg.replan_backoff else 0, floor)
+
     def gap_after_replan(self, s: ChunkState) -> int:
         """The replan backoff's next gap: doubled (up to `replan_backoff`) after a quick replan (one made as
-        soon as the gap allowed, or of a chunk no older than `backoff_quick_age`), back to 1 after a chunk
+        soon as checks allowed, or of a chunk no older than `backoff_quick_age`), back to 1 after a chunk
         that outlived both. Without the age rule a checker that never fires on the first few actions of a
-        chunk (a replan gate) replans every few steps forever at gap 1."""
+        chunk (a replan gate) replans every few steps forever at gap 1. A gate's `min_replan_gap` is where
+        the doubling starts (the checks begin there, so a replan there is quick)."""
         cfg = self.config
         if not cfg.replan_backoff:
             return 1
-        quick = s.age <= max(s.gap, cfg.backoff_quick_age)
-        return min(2 * s.gap, cfg.replan_backoff) if quick else 1
+        youngest = self.youngest_checked(s)
+        quick = s.age <= max(youngest, cfg.backoff_quick_age)
+        return min(2 * max(youngest, 1), cfg.replan_backoff) if quick else 1

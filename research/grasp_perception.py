@@ -45,7 +45,7 @@ def main() -> int:
         if not len(closes):
             continue
         rows = np.array([(d, t) for t in range(max(0, closes[0] - 3), closes[0] + 1)])
-        images, words, proprio, _, offsets, _ = batches.make(rows)
+        images, words, proprio, _, offsets, *_ = batches.make(rows)
         with torch.inference_mode():
             aux = planner.model(images, words, proprio, with_aux=True)[-1].float().numpy()
         true_xy = offsets.numpy()[:, :2]

@@ -39,7 +39,7 @@ def main() -> int:
     val = demos if args.all else split_by_demo(demos, round(fraction, 3) or 0.1, record.get("seed", 0))[1]
     batches = Batches(val, planner.cfg, planner.norm)
     rows = batches.rows[np.linspace(0, len(batches.rows) - 1, min(args.samples, len(batches.rows))).astype(int)]
-    images, words, proprio, targets, _, _ = batches.make(rows)
+    images, words, proprio, targets, *_ = batches.make(rows)
     model = planner.model.eval()
     with torch.no_grad():
         err = (model(images, words, proprio)[0] - targets).abs()

@@ -55,6 +55,12 @@ def test_embedded_default_starts_a_local_planner_and_reports(tmp_path: Path) -> 
     data = json.loads(report.read_text())
     assert set(data) == {"config", "episodes", "summary"}
     assert data["config"]["policy"] == "sv" and data["config"]["tau"] == 0.2
+    if default_planner_checkpoint() is not None:  # what ran: the shipped correcting gate's defaults
+        from svvla.client.gate import GATE_BACKOFF, GATE_CORRECT_MIN
+
+        ran = data["config"]["edge"]
+        assert (ran["replan_backoff"], ran["gate_correct"]) == (GATE_BACKOFF, True)
+        assert ran["correct_min"] == GATE_CORRECT_MIN
     episodes = data["episodes"]
     assert [e["seed"] for e in episodes] == [7, 8]
     for e in episodes:

@@ -139,6 +139,7 @@ def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> 
     c = method_named("sv-gate-correct-tau0.25-miss0.2")
     assert (c.verifier, c.tau, c.gate_miss, c.replan_backoff) == ("gate", 0.25, 0.2, m.replan_backoff)
     assert c.edge_config(5.0).gate_correct and not m.edge_config(5.0).gate_correct
+    assert method_named("sv-gate-correct-gap4").edge_config(5.0).min_replan_gap == 4
 
 
 def test_a_saved_gate_loads_with_its_calibration_and_scores_alike(tmp_path: Path) -> None:

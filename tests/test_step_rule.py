@@ -76,3 +76,18 @@ def test_a_replan_of_a_chunk_no_older_than_the_quick_age_doubles_the_gap_too() -
     assert gaps == [2, 4, 8, 16, 16]
     with pytest.raises(ValueError, match="backoff_quick_age"):
         EdgeConfig(policy="sv", backoff_quick_age=65)
+
+
+def test_a_gates_min_replan_gap_is_where_the_backoff_starts_doubling() -> None:
+    """A gate checks nothing younger than `min_replan_gap`: a replan at that age is as quick as checks
+    allow, so the gap doubles from there (without it, a stuck gate replans every 4 actions for good)."""
+    gate = StepRule(EdgeConfig(policy="sv", replan_backoff=16, min_replan_gap=4), corrects=False)
+    assert gate.use(ChunkState(True, idx=3, gap=1)) == "execute" and gate.use(ChunkState(True, idx=4, gap=1)) == "check"
+    assert gate.gap_after_replan(ChunkState(True, idx=4, gap=1)) == 8
+    assert gate.use(ChunkState(True, idx=7, gap=8)) == "execute" and gate.use(ChunkState(True, idx=8, gap=8)) == "check"
+    assert gate.gap_after_replan(ChunkState(True, idx=8, gap=8)) == 16
+    assert gate.gap_after_replan(ChunkState(True, idx=5, gap=1)) == 1  # it outlived the checks' start: reset
+    # the paper's verifier checks young chunks (a rejected step executes a'_t), so its backoff is unchanged
+    verifier = StepRule(EdgeConfig(policy="sv", replan_backoff=16, min_replan_gap=4))
+    assert verifier.use(ChunkState(True, idx=2, gap=1)) == "check"
+    assert verifier.gap_after_replan(ChunkState(True, idx=4, gap=1)) == 1

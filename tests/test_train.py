@@ -464,7 +464,9 @@ def test_chunk_head_weighs_more_and_the_auxiliary_loss_is_optional(data: Path, t
     demos = load_demos([data])
     demos[1].driver = "policy"  # a DAgger episode: only the head of its chunks is supervised
     planner = OFTPlanner.fresh(TINY)
-    mask = Batches(demos, TINY, planner.norm, head_steps=8).make(np.array([[0, 2], [1, 2]]))[-1]
+    *_, mask, live = Batches(demos, TINY, planner.norm, head_steps=8).make(np.array([[0, 2], [1, 2]]))
+    # steps past a demonstration's end (its last action repeated) are not part of its path
+    assert [int(row.sum()) for row in live] == [min(64, len(demos[0].actions) - 2), min(64, len(demos[1].actions) - 2)]
     assert mask[0].sum() == 64 and mask[1, :8].sum() == 8 and mask[1, 8:].sum() == 0
     w = chunk_weights(64, 8, 3.0)
     assert w.mean().item() == pytest.approx(1.0) and w[0] / w[8] == pytest.approx(3.0)
@@ -481,19 +483,19 @@ def test_chunk_head_weighs_more_and_the_auxiliary_loss_is_optional(data: Path, t
     assert "history" not in record["init_training"]
 
 
-def test_path_error_is_the_drift_the_deltas_add_up_to_and_ignores_the_gripper_and_unsupervised_steps() -> None:
+def test_path_error_is_the_drift_the_position_deltas_add_up_to_and_ignores_the_rest() -> None:
     from svvla.train.planner import path_error
 
     targets = torch.zeros(1, 4, 7)
     pred = torch.zeros(1, 4, 7)
     pred[0, 0, 0] = 0.6  # one early error in x stays in the path for the rest of the chunk
     pred[0, 2, 0] = -0.6  # and an opposite one later cancels it
-    pred[0, :, 6] = 1.0  # the gripper is a command, not a delta: no path
+    pred[0, :, 3:] = 1.0  # rotation deltas and the gripper command are not part of the position path
     mask = torch.ones(1, 4)
-    assert path_error(pred, targets, mask)[0].tolist() == pytest.approx([0.1, 0.1, 0.0, 0.0])
-    assert (pred - targets)[..., :6].abs().mean(-1)[0].tolist() == pytest.approx([0.1, 0.0, 0.1, 0.0])
-    mask[0, 2:] = 0.0  # a DAgger chunk's unsupervised tail
-    assert path_error(pred, targets, mask)[0].tolist() == pytest.approx([0.1, 0.1, 0.1, 0.1])
+    assert path_error(pred, targets, mask)[0].tolist() == pytest.approx([0.2, 0.2, 0.0, 0.0])
+    assert (pred - targets)[..., :3].abs().mean(-1)[0].tolist() == pytest.approx([0.2, 0.0, 0.2, 0.0])
+    mask[0, 2:] = 0.0  # steps outside the mask (a DAgger chunk's tail, past a demonstration's end) add nothing
+    assert path_error(pred, targets, mask)[0].tolist() == pytest.approx([0.2, 0.2, 0.2, 0.2])
 
 
 def test_train_planner_command_line_passes_every_recipe_flag(data: Path, tmp_path: Path) -> None:

@@ -88,7 +88,7 @@ class Batches(SampleSet):
         self, rows: np.ndarray, rng: np.random.Generator | None = None
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
         """(images, words, proprio, normalised chunk targets, auxiliary offsets or None, the (B, K)
-        mask of supervised chunk steps)."""
+        mask of supervised chunk steps, the (B, K) mask of steps before the demonstration's end)."""
         demos = [self.demos[d] for d, _ in rows]
         images = {
             cam: torch.from_numpy(np.stack([demo.images[cam][t] for demo, (_, t) in zip(demos, rows, strict=True)]))
@@ -116,7 +116,9 @@ class Batches(SampleSet):
         for i, demo in enumerate(demos):
             if demo.driver == "policy":
                 mask[i, self.label_steps :] = 0.0
-        return images, words, proprio.float(), torch.from_numpy(targets), offsets, mask
+        ends = torch.tensor([len(demo.actions) - t for demo, (_, t) in zip(demos, rows, strict=True)])
+        live = (torch.arange(self.cfg.chunk_size)[None, :] < ends[:, None]).float()
+        return images, words, proprio.float(), torch.from_numpy(targets), offsets, mask, live
 
 
 def random_shift(images: torch.Tensor, shift: int, rng: np.random.Generator) -> torch.Tensor:
@@ -136,14 +138,15 @@ def chunk_weights(k: int, head_steps: int, head_weight: float) -> torch.Tensor:
     return w / w.mean()
 
 
-PATH_DIMS = 6
-"""The action dimensions that integrate into a pose (position and axis-angle deltas; not the gripper)."""
+PATH_DIMS = 3
+"""The action dimensions whose path is compared: the position deltas (the gripper is a command, and the
+small rotation deltas, widened by their narrow normalisation bounds, would outweigh them)."""
 
 
 def path_error(pred: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Per chunk step, the L1 gap between the pose the planned deltas add up to and the one the
-    demonstration's add up to (normalised units, mean over the pose dimensions) (B, K). Executed
-    open loop, per-action errors accumulate into this drift; unsupervised steps add nothing."""
+    """Per chunk step, the L1 gap between the position the planned deltas add up to and the one the
+    demonstration's add up to (normalised units, mean over x, y, z) (B, K). Executed open loop,
+    per-action errors accumulate into this drift; steps outside `mask` add nothing."""
     diff = (pred[..., :PATH_DIMS] - targets[..., :PATH_DIMS]) * mask[..., None]
     return diff.cumsum(1).abs().mean(-1)
 
@@ -159,17 +162,18 @@ def planner_loss(
     """Weighted chunk L1 (+ `aux_weight` x offset L1, + `path_weight` x integrated-path L1); also the
     plain terms (the whole chunk's L1, its first `head_steps` actions' L1, the path's, the offsets'),
     for logging."""
-    images, words, proprio, targets, offsets, mask = batch
+    images, words, proprio, targets, offsets, mask, live = batch
     use_aux = aux_weight > 0 and offsets is not None
     out = model(images, words, proprio, with_aux=use_aux)
     pred = out[0].float()
     err = (pred - targets).abs().mean(-1)  # (B, K)
     head = max(head_steps, 1)
-    path = path_error(pred, targets, mask)
+    walked = mask * live  # the path is the demonstration's only up to its end (past it, its last action repeats)
+    path = path_error(pred, targets, walked)
     terms = {
         "l1": (err * mask).sum() / mask.sum(),
         "l1_head": (err * mask)[:, :head].sum() / mask[:, :head].sum().clamp(min=1.0),
-        "path_l1": (path * mask).sum() / mask.sum(),
+        "path_l1": (path * walked).sum() / walked.sum().clamp(min=1.0),
     }
     loss = (err * weights * mask).sum() / (weights * mask).sum()
     if path_weight > 0:
