@@ -32,7 +32,6 @@ class Method:
     gate_correct: bool = False  # verifier "gate": execute its correction head's action between replans
     correct_min: float = 0.0  # gate_correct: a correction moving a_t by E_t <= this keeps a_t
     verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
-    missing: str | None = None  # why the method cannot run yet
     overrides: tuple[tuple[str, Any], ...] = ()  # EdgeConfig fields set by name (`--set key=value`)
 
     def edge_config(self, plan_timeout: float) -> EdgeConfig:
@@ -91,7 +90,6 @@ METHODS: dict[str, Method] = {
         Method("base-k8+prefetch", "open-loop", horizon=8, prefetch=True),
         Method("base-k64+prefetch", "open-loop", horizon=64, prefetch=True),
         Method("sv+prefetch", "sv", tau=0.2, verifier="full", prefetch=True),
-        Method("spec-decoding", "sv", missing="needs an autoregressive planner variant (its own issue)"),
     )
 }
 
@@ -205,12 +203,10 @@ def with_settings(method: Method, settings: dict[str, Any]) -> Method:
 
 
 def resolve(names: list[str], realtime: bool = False) -> list[Method]:
-    """The methods named, in order; a clear error for unknown or not-yet-runnable ones."""
+    """The methods named, in order; a clear error for unknown ones and for those this mode cannot run."""
     out = []
     for name in names:
         m = method_named(name)
-        if m.missing:
-            raise ValueError(f"method {name!r} cannot run: {m.missing}")
         if (m.prefetch or m.keep_moving or m.align_position) and not realtime:
             raise ValueError(f"method {name!r} runs only with --realtime (it hides real latency)")
         if realtime and m.verifier == "self":

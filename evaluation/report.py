@@ -17,7 +17,6 @@ from svvla.evaluation.tables import PAPER_COST, scene_title, wilson
 HEADLINE: tuple[tuple[str, str, str], ...] = (
     ("heldout-correct", "base-k8", "BASE, replan every 8"),
     ("heldout", "sv", "the paper's verifier"),
-    ("heldout-correct", "sv-gate", "replan gate"),
     ("heldout-correct", "sv-gate-correct", "**replan gate + correction, default**"),
     ("heldout", "sv-self", "bound: a fresh plan"),
     ("heldout-realtime-correct", "base-k8", "BASE, replan every 8"),
@@ -25,7 +24,8 @@ HEADLINE: tuple[tuple[str, str, str], ...] = (
 )
 """The README headline's rows: (manifest record, method, note), grouped by scene in this order. The shipped
 gate's rows and the base-k8 they are compared with come from the records made with it, in one run each;
-the paper's verifier and the bound from `heldout` (the same planner; its sv-gate rows are an earlier gate's)."""
+the paper's verifier and the bound from `heldout` (the same planner; its sv-gate rows are an earlier gate's).
+docs/results.md has every row of every record."""
 RECORD_NOTES = {
     "heldout": "Its sv-gate rows are the earlier replan gate (no correction head), shipped before `heldout-correct`.",
     "heldout-realtime": "Its sv-gate rows are the earlier replan gate (no correction head).",

@@ -22,10 +22,10 @@ def test_wilson_interval_matches_the_published_values() -> None:
     assert lo == pytest.approx(0.9287, abs=1e-4) and hi == 1.0
 
 
-def test_unknown_and_unbuilt_methods_are_refused_with_a_reason() -> None:
+def test_unknown_methods_and_methods_this_mode_cannot_run_are_refused_with_a_reason() -> None:
     with pytest.raises(ValueError, match="unknown method"):
         resolve(["base-kx"])
-    with pytest.raises(ValueError, match="autoregressive planner"):
+    with pytest.raises(ValueError, match="unknown method"):  # no method without an implementation behind it
         resolve(["spec-decoding"])
     with pytest.raises(ValueError, match="only with --realtime"):
         resolve(["sv+prefetch"])
