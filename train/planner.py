@@ -56,9 +56,15 @@ class PlannerTrainConfig(LoopConfig):
     head_steps: int = Field(default=8, ge=0)  # the first actions of a chunk that weigh more
     head_weight: float = Field(default=3.0, ge=1.0)
     aux_weight: float = Field(default=0.5, ge=0.0)  # auxiliary offset loss (needs model.aux_dim and states)
-    path_weight: float = Field(default=0.0, ge=0.0)  # L1 of the chunk's integrated pose path (`path_error`)
+    path_weight: float = Field(default=0.0, ge=0.0)  # L1 of the position path the chunk's deltas add up to
     init: Path | None = None  # start from this exported planner (its architecture and normalisation)
     grow_depth: int = Field(default=0, ge=0)  # with init: this many more transformer layers (`load_grown`)
+
+
+PlannerBatch = tuple[
+    dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor
+]
+"""What `Batches.make` gives: images, words, proprio, targets, offsets, supervised mask, live mask."""
 
 
 class Batches(SampleSet):
@@ -84,9 +90,7 @@ class Batches(SampleSet):
         """A random batch; training images are shifted with the same generator (so a resume is exact)."""
         return self.make(self.rows[rng.integers(0, len(self.rows), batch_size)], rng)
 
-    def make(
-        self, rows: np.ndarray, rng: np.random.Generator | None = None
-    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    def make(self, rows: np.ndarray, rng: np.random.Generator | None = None) -> PlannerBatch:
         """(images, words, proprio, normalised chunk targets, auxiliary offsets or None, the (B, K)
         mask of supervised chunk steps, the (B, K) mask of steps before the demonstration's end)."""
         demos = [self.demos[d] for d, _ in rows]
@@ -192,8 +196,9 @@ def evaluate(
     head_steps: int = 8,
     path_weight: float = 0.0,
 ) -> dict[str, float]:
-    """Held-out plain chunk L1 (`val_l1`), L1 of the head of the chunk and of the auxiliary offsets,
-    over `batches.fixed()` (the caller sets eval mode and autocast)."""
+    """Held-out plain chunk L1 (`val_l1`), L1 of the head of the chunk, of the position path
+    (`val_path_l1`) and of the auxiliary offsets, over `batches.fixed()` (the caller sets eval mode and
+    autocast)."""
     sums: dict[str, float] = {}
     total = 0
     for rows in batches.fixed(512):
