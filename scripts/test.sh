@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Install what the tests need into .venv, lint, and run the test suite (slow runs are skipped;
-# SVVLA_SLOW=1 includes them).
+# Install what the tests need into .venv, lint, and run the whole test suite (CI runs every test;
+# trainings, full evaluations and benchmarks are commands, not tests).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh test,viz

@@ -14,15 +14,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from svvla.client.local_planner import free_tcp_port
 
 
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    if os.environ.get("SVVLA_SLOW") == "1":
-        return
-    skip = pytest.mark.skip(reason="slow run; set SVVLA_SLOW=1 to include it")
-    for item in items:
-        if "slow" in item.keywords:
-            item.add_marker(skip)
-
-
 @pytest.fixture
 def endpoint() -> str:
     return f"tcp/127.0.0.1:{free_tcp_port()}"
