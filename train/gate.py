@@ -3,7 +3,8 @@
 Loss: binary cross-entropy of P(E*_t > tau) for every tau of the gate's heads, plus L1 on E*_t
 itself (a dense signal that shapes the features the thresholds share), plus, with `--correct`, L1 of
 the correction head's estimate of the fresh plan's normalised a_0 (what the edge executes instead of
-the stale a_t between replans). Held-out rollouts (whole
+the stale a_t between replans); with `label="corrected"` the replan heads learn instead where the
+deviation the correction leaves exceeds tau. `init` fine-tunes an exported gate. Held-out rollouts (whole
 episodes, `--val-fraction`) give the AUC per tau while it trains. At the end, the calibration
 rollouts (other seeds, never trained on) give the threshold for each (tau, miss rate) and the
 report: the gate's ROC AUC against the fresh-plan decision beside the paper-style verifier's (when
