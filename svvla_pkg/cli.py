@@ -290,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--path-weight",
         type=float,
         default=0.0,
-        help="weight of the L1 between the pose path the chunk's deltas add up to and the demonstration's "
+        help="weight of the L1 between the position path the chunk's deltas add up to and the demonstration's "
         "(the drift an open-loop chunk accumulates)",
     )
     planner.add_argument("--init", type=Path, default=None, help="start from this planner checkpoint's weights")

@@ -214,7 +214,7 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
     )
     gate = TorchGate.load(train_gate(tcfg, log=lambda _: None))
     cal = load_rollouts([tmp_path / "cal"])
-    probs, dev, left = scores(gate.model, GateSamples(cal, np.arange(len(cal["index"])), gcfg.taus))
+    probs, dev, left = scores(gate.model, GateSamples(cal, np.arange(len(cal["index"]))))
     # the correction head's deviation left from the fresh plan, as the gate's own estimate recomputes it
     assert gate.corrects and left is not None and left.shape == dev.shape
     j = int(np.argmax(dev))
@@ -241,7 +241,7 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
             log=lambda _: None,
         )
     )
-    probs2, dev2, left2 = scores(tuned.model, GateSamples(cal, np.arange(len(cal["index"])), gcfg.taus))
+    probs2, dev2, left2 = scores(tuned.model, GateSamples(cal, np.arange(len(cal["index"]))))
     assert np.array_equal(dev2, dev) and left2 is not None
     for i, tau in enumerate(gcfg.taus):
         needed = left2 > tau

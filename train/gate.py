@@ -64,10 +64,11 @@ def load_rollouts(paths: list[Path]) -> dict[str, np.ndarray]:
 
 
 class GateSamples(SampleSet):
-    """Rollout samples as gate batches."""
+    """Rollout samples as gate batches: (inputs, E*_t, the fresh plans' a_0 or None); the replan labels
+    come from `targets`, which knows the labelling rule."""
 
-    def __init__(self, data: dict[str, np.ndarray], rows: np.ndarray, taus: tuple[float, ...]) -> None:
-        self.data, self.rows, self.taus = data, rows, np.asarray(taus, np.float32)
+    def __init__(self, data: dict[str, np.ndarray], rows: np.ndarray) -> None:
+        self.data, self.rows = data, rows
 
     def make(self, rows: np.ndarray):
         d = self.data
@@ -81,9 +82,8 @@ class GateSamples(SampleSet):
             torch.from_numpy(actions),
             torch.from_numpy(d["index"][rows].astype(np.int64)),
         )
-        labels = (dev[:, None] > torch.from_numpy(self.taus)[None, :]).float()
         fresh = torch.from_numpy(d["fresh"][rows].astype(np.float32)) if "fresh" in d else None
-        return inputs, labels, dev, fresh
+        return inputs, dev, fresh
 
 
 def left_after(corrected: torch.Tensor, fresh: torch.Tensor) -> torch.Tensor:
@@ -108,7 +108,7 @@ def make_loss(label: str, taus: tuple[float, ...]) -> Callable[[GateModel, tuple
     tau_t = torch.tensor(taus, dtype=torch.float32)
 
     def loss_fn(model: GateModel, batch) -> torch.Tensor:
-        inputs, _, dev, fresh = batch
+        inputs, dev, fresh = batch
         logits, estimate, corrected = model(*inputs)
         labels, target = targets(label, dev, corrected, fresh, tau_t)
         loss = torch.nn.functional.binary_cross_entropy_with_logits(logits.float(), labels)
@@ -128,7 +128,7 @@ def scores(
     probs, devs, left = [], [], []
     with torch.no_grad():
         for rows in samples.fixed(limit, 256):
-            inputs, _, dev, fresh = samples.make(rows)
+            inputs, dev, fresh = samples.make(rows)
             logits, _, corrected = model(*inputs)
             probs.append(torch.sigmoid(logits.float()).numpy())
             devs.append(dev.numpy())
@@ -137,12 +137,17 @@ def scores(
     return np.concatenate(probs), np.concatenate(devs), (np.concatenate(left) if left else None)
 
 
+def judged(label: str, dev: np.ndarray, left: np.ndarray | None) -> np.ndarray:
+    """The deviation a replan is needed for under `label` (`targets`' rule, on `scores`' arrays)."""
+    return left if label == "corrected" and left is not None else dev
+
+
 def evaluate(model: GateModel, samples: GateSamples, label: str = "stale") -> dict[str, float]:
     probs, dev, left = scores(model, samples, 4096)
-    judged = left if label == "corrected" and left is not None else dev
+    needed_dev = judged(label, dev, left)
     out = {}
     for i, tau in enumerate(model.cfg.taus):
-        out[f"val_auc_tau{tau:g}"] = roc_auc(probs[:, i], judged > tau)
+        out[f"val_auc_tau{tau:g}"] = roc_auc(probs[:, i], needed_dev > tau)
     if left is not None:
         out["val_deviation_stale"] = float(dev.mean())
         out["val_deviation_corrected"] = float(left.mean())
@@ -159,11 +164,11 @@ def report(
     """Thresholds per (tau, miss rate) from the calibration samples, with AUCs and replan shares; with
     `label="corrected"` a replan is needed where the deviation left after correcting exceeds tau."""
     probs, dev, left = scores(model, samples)
-    judged = left if label == "corrected" and left is not None else dev
+    needed_dev = judged(label, dev, left)
     calibration: dict[str, dict[str, float]] = {}
     summary: dict[str, dict] = {}
     for i, tau in enumerate(model.cfg.taus):
-        needed = judged > tau
+        needed = needed_dev > tau
         table, share = {}, {}
         for miss in miss_rates:
             p = calibrate(probs[:, i], needed, miss)
@@ -216,9 +221,9 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
     rng = np.random.default_rng(cfg.seed)
     val_eps = set(rng.choice(episodes, size=round(len(episodes) * cfg.val_fraction), replace=False).tolist())
     is_val = np.isin(data["episode"], list(val_eps))
-    train_s = GateSamples(data, np.flatnonzero(~is_val), gcfg.taus)
-    val_s = GateSamples(data, np.flatnonzero(is_val), gcfg.taus) if is_val.any() else None
-    cal_s = GateSamples(cal, np.arange(len(cal["index"])), gcfg.taus)
+    train_s = GateSamples(data, np.flatnonzero(~is_val))
+    val_s = GateSamples(data, np.flatnonzero(is_val)) if is_val.any() else None
+    cal_s = GateSamples(cal, np.arange(len(cal["index"])))
     torch.manual_seed(cfg.seed)
     model = GateModel(gcfg)
     if init is not None:
