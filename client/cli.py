@@ -131,6 +131,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="--realtime sv: after a deviation, go on with the chunk until the new one arrives (instead of holding)",
     )
+    p.add_argument(
+        "--stretch",
+        type=int,
+        default=1,
+        metavar="N",
+        help="--prefetch/--keep-moving: spread each action executed while the next chunk computes over N steps "
+        "(creep; default 1)",
+    )
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--plan-timeout", type=float, default=5.0, help="seconds to wait for one chunk")
     p.add_argument("--server-id", default=None, help="use this planner server only")
@@ -367,6 +375,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--prefetch needs --realtime")
         if args.keep_moving and not (args.realtime and args.policy == "sv"):
             raise ValueError("--keep-moving needs --realtime and policy sv")
+        if args.stretch != 1 and not (args.keep_moving or args.prefetch):
+            raise ValueError("--stretch slows what runs while the next chunk computes: needs --prefetch/--keep-moving")
         if args.planner is not None and (args.connect or args.config):
             raise ValueError("--planner starts a local planner; it does not go with --connect/--config")
         if args.planner is not None and not (args.planner / "config.json").is_file():
@@ -448,7 +458,11 @@ def main(argv: list[str] | None = None) -> int:
                     info,
                     tuple(sinks),
                     realtime=RealtimeConfig(
-                        hz=args.hz, prefetch=args.prefetch, keep_moving=args.keep_moving, align=args.align
+                        hz=args.hz,
+                        prefetch=args.prefetch,
+                        keep_moving=args.keep_moving,
+                        align=args.align,
+                        stretch=args.stretch,
                     ),
                     observer=recorder,
                 )

@@ -80,7 +80,7 @@ class RealtimeConfig:
 
     hz: float = 20.0
     prefetch: bool = False
-    lead_steps: int | None = None  # prefetch this many steps before the chunk's end (None: measured latency + 1)
+    lead_steps: int | None = None  # prefetch this many actions before the chunk's end (None: from the measured latency)
     # sv: on a deviation, ask for a new chunk but keep executing the current one (unchecked) until it arrives,
     # then start the new one where the robot is (index = moves since the request); hold only past its end
     keep_moving: bool = False
@@ -89,6 +89,10 @@ class RealtimeConfig:
     # end-effector position (the observation's, plus the chunk's position deltas) is nearest where the
     # robot is now (right when it ran another chunk meanwhile: keep_moving, prefetch)
     align: Align = "time"
+    # with prefetch or keep_moving: each action executed while the next chunk computes is spread over this many
+    # steps (its motion split in equal parts, the gripper as planned), so the robot creeps along the chunk it
+    # holds and uses fewer of its actions before the new one arrives (1: at full speed)
+    stretch: int = 1
     position_scale: float = 0.05  # metres per unit of an action's first three dimensions (LIBERO's OSC_POSE)
 
     def __post_init__(self) -> None:
@@ -98,6 +102,10 @@ class RealtimeConfig:
             raise ValueError(f"align must be 'time' or 'position', not {self.align!r}")
         if self.position_scale <= 0:
             raise ValueError("position_scale must be positive")
+        if self.stretch < 1:
+            raise ValueError("stretch must be >= 1")
+        if self.stretch > 1 and not (self.keep_moving or self.prefetch):
+            raise ValueError("stretch slows moves made while the next chunk computes: it needs prefetch or keep_moving")
         if self.lead_steps is not None and self.lead_steps < 1:
             raise ValueError("lead_steps must be >= 1")
 

@@ -19,9 +19,12 @@ chunk. `prefetch` asks `lead` steps before the chunk ends (from the measured lat
 not when the lead is not shorter than the horizon, whose reply would start past it); a deviation
 drops the chunk and cancels an in-flight request asked from an older observation; with
 `keep_moving` the chunk is executed on, unchecked (corrected, with a correcting gate), until the new
-one arrives. The safety rules are the loop's, not a mode's: never an action past the
-end of the chunk held; hold still (zero motion, gripper as it was) when no valid action is left;
-give the episode up after `max_consecutive_faults` failed requests in a row while holding.
+one arrives. With a `stretch`, each action executed while a prefetch or such a replan computes is
+spread over that many steps (the robot creeps: fewer of the old chunk's actions run before the new
+one takes over, so it starts nearer its beginning; the prefetch lead is counted in those slow
+actions). The safety rules are the loop's, not a mode's: never an action past the end of the chunk
+held; hold still (zero motion, gripper as it was) when no valid action is left; give the episode up
+after `max_consecutive_faults` failed requests in a row while holding.
 """
 
 from __future__ import annotations
@@ -66,6 +69,7 @@ class EpisodeStats:
     fallbacks: int = 0  # rejected actions of a chunk too young to replan, replaced by the verifier's
     corrections: int = 0  # planned actions replaced by a correcting gate's estimate of a fresh plan's
     hold_steps: int = 0
+    slow_steps: int = 0  # real time with a stretch: steps that executed part of an action while a replan computed
     faults: int = 0
     planner_ms: float = 0.0
     transport_ms: float = 0.0
@@ -124,6 +128,7 @@ class Episode:
     idx: int = 0
     first: int = 0
     gap: int = 1  # replan backoff
+    part: int = 0  # real time with a stretch: steps already spent on chunk[idx] while a replan computes
     last_action: np.ndarray | None = None
     faults_in_row: int = 0
     pending: _Request | None = None
@@ -227,8 +232,15 @@ class EdgeRuntime:
                     action = ep.chunk[ep.idx] if override is None else override
                     if cfg.verifier_gripper:
                         action = self.with_verifier_gripper(action, ep)
-                    ep.idx += 1
-                    ep.moves += 1
+                    stretch = self._stretch(ep)
+                    if stretch > 1:  # a part of the action: the chunk moves on after `stretch` of them
+                        action = self.slowed(action, stretch)
+                        ep.stats.slow_steps += 1
+                        ep.part += 1
+                    if ep.part == 0 or ep.part >= stretch:
+                        ep.part = 0
+                        ep.idx += 1
+                        ep.moves += 1
                 ep.last_action = np.asarray(action, np.float32)
                 if self.observer is not None:
                     self.observer.frame(self._frame(ep))
@@ -377,7 +389,7 @@ class EdgeRuntime:
             return self.realtime.lead_steps
         if ep.latency_s is None:
             return 1
-        return math.ceil(ep.latency_s * self.realtime.hz) + 1
+        return math.ceil(ep.latency_s * self.realtime.hz / self.realtime.stretch) + 1
 
     def _receive(self, ep: Episode) -> None:
         """Take a reply that has arrived: a fault (counted), a cancelled request (nothing), a chunk too
@@ -407,6 +419,7 @@ class EdgeRuntime:
         if offset > 0 and self.realtime is not None and self.realtime.align == "position":
             offset = self.nearest_index(plan.actions, done.proprio_at_ask, ep.obs.get("proprio"))
         ep.chunk, ep.context, ep.idx, ep.first = plan.actions[: self.config.chunk], plan.context, offset, offset
+        ep.part = 0
         self.start_chunk(ep)
         fields = {"asked_at": done.asked_at, "start_index": offset} if self.realtime is not None else {}
         self.emit(
@@ -433,6 +446,23 @@ class EdgeRuntime:
         deltas = np.asarray(actions[: self.config.horizon, :3], np.float64) * self.realtime.position_scale
         path = np.asarray(proprio_at_ask[:3], np.float64) + np.cumsum(np.vstack([np.zeros(3), deltas[:-1]]), axis=0)
         return int(np.argmin(np.linalg.norm(path - np.asarray(proprio_now[:3], np.float64), axis=1)))
+
+    def _stretch(self, ep: Episode) -> int:
+        """Steps each action of the chunk held takes now: `stretch` while the next chunk is computed and
+        this one is executed on (real time: a prefetch, or the replan after a deviation with `keep_moving`),
+        else 1."""
+        rt = self.realtime
+        if rt is not None and ep.chunk is not None and ep.pending is not None:
+            if ep.pending.reason in ("prefetch", "deviation"):
+                return rt.stretch
+        return 1
+
+    def slowed(self, action: np.ndarray, parts: int) -> np.ndarray:
+        """One of `parts` equal parts of `action`'s motion (every dimension but the gripper's is a delta),
+        the gripper command as it is."""
+        out = np.asarray(action, np.float32) / parts
+        out[self.config.gripper_index] = action[self.config.gripper_index]
+        return out
 
     def start_chunk(self, ep: Episode) -> None:
         """A chunk starts executing at step t with action `first`. With `relative_check`, remember how far
@@ -552,6 +582,7 @@ def episode_means(episodes: list[EpisodeStats]) -> dict[str, Any]:
                 "fallbacks",
                 "corrections",
                 "hold_steps",
+                "slow_steps",
                 "faults",
                 "planner_ms",
                 "transport_ms",

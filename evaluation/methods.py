@@ -26,6 +26,7 @@ class Method:
     relative_check: bool = False  # E_t: the change of a'_t - a_t since the chunk's first action
     prefetch: bool = False  # real-time mode only: ask for the next chunk before this one runs out
     keep_moving: bool = False  # real-time sv only: on a deviation, go on with the chunk until the new one arrives
+    stretch: int = 1  # real time with keep_moving: steps each action takes while the replan computes
     align_position: bool = False  # real time: a late chunk starts where its planned path is nearest the robot
     gate_miss: float = 0.1  # verifier "gate": the miss rate of its calibrated replan threshold
     replan_backoff: int = 0  # sv: double the replan gap after each quick replan, up to this many actions
@@ -116,6 +117,7 @@ _BASE_K = re.compile(r"base-k(?P<k>[1-9]\d*)")
 VGRIP = "-vgrip"
 PREFETCH = "+prefetch"
 MOVING = "+moving"
+_CREEP = re.compile(r"(?P<base>.+)\+creep(?P<n>[1-9]\d*)")
 ALIGN = "+align"
 
 
@@ -123,7 +125,9 @@ def method_named(name: str) -> Method:
     """The method a name stands for: a listed one, base-k<N>, or a point of sv's tau x verify-every x
     gap grid; any of them with `-vgrip` (the gripper command of every executed action from the (full)
     verifier) and then `+prefetch` (real time: ask for the next chunk before this one runs out), and then
-    `+moving` (real time, sv: go on with the chunk while the replan after a deviation is computed), and then
+    `+moving` (real time, sv: go on with the chunk while the replan after a deviation is computed) or
+    `+creep<N>` (the same for sv, and each action executed while a prefetch or that replan computes spread
+    over N steps), and then
     `+align` (real time: a late chunk starts at the action whose planned position is nearest the robot's)."""
     if name in METHODS:
         return METHODS[name]
@@ -135,6 +139,12 @@ def method_named(name: str) -> Method:
         if base.align_position:
             raise ValueError(f"method {name!r}: +align given twice")
         return replace(base, name=name, align_position=True)
+    creep = _CREEP.fullmatch(name)
+    if creep is not None:
+        base = method_named(creep["base"])
+        if base.keep_moving or not (base.policy == "sv" or base.prefetch):
+            raise ValueError(f"method {name!r}: +creep slows a chunk while the next computes: sv, or +prefetch")
+        return replace(base, name=name, keep_moving=base.policy == "sv", stretch=int(creep["n"]))
     if name.endswith(MOVING) and len(name) > len(MOVING):
         base = method_named(name[: -len(MOVING)])
         if base.policy != "sv" or base.keep_moving:
@@ -163,7 +173,7 @@ def method_named(name: str) -> Method:
             "sv[-plan|-no-image|-no-context|-self|-gate|-gate-correct][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>"
             "-gap<G>"
             "-backoff<B>-k<K> (any of the parts), "
-            "any of them with -vgrip and then +prefetch or +moving, and then +align"
+            "any of them with -vgrip and then +prefetch, +moving or +creep<N>, and then +align"
         )
     tau = float(grid["tau"]) if grid["tau"] else METHODS["sv"].tau
     every = int(grid["every"]) if grid["every"] else 1
@@ -207,7 +217,7 @@ def resolve(names: list[str], realtime: bool = False) -> list[Method]:
     out = []
     for name in names:
         m = method_named(name)
-        if (m.prefetch or m.keep_moving or m.align_position) and not realtime:
+        if (m.prefetch or m.keep_moving or m.align_position or m.stretch > 1) and not realtime:
             raise ValueError(f"method {name!r} runs only with --realtime (it hides real latency)")
         if realtime and m.verifier == "self":
             raise ValueError(f"method {name!r} checks with a planner pass per step: no real-time variant")

@@ -121,6 +121,7 @@ class _Bench:
             realtime = RealtimeConfig(
                 prefetch=method.prefetch,
                 keep_moving=method.keep_moving,
+                stretch=method.stretch,
                 align="position" if method.align_position else "time",
             )
             runtime: EdgeRuntime = RealtimeRuntime(

@@ -87,7 +87,14 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
     with pytest.raises(ValueError, match="only with --realtime"):
         resolve(["base-k3+prefetch"])
     assert resolve(["sv-tau0.3-every8+prefetch"], realtime=True)[0].verify_every == 8
+    c = method_named("sv-gate-correct+creep4+align")
+    assert (c.keep_moving, c.stretch, c.align_position, c.gate_correct) == (True, 4, True, True)
+    c = method_named("base-k12+prefetch+creep3")
+    assert (c.policy, c.horizon, c.prefetch, c.keep_moving, c.stretch) == ("open-loop", 12, True, False, 3)
+    with pytest.raises(ValueError, match="only with --realtime"):
+        resolve(["sv+creep2"])
     bad_names += ("sv-no-replan+prefetch", "sv+prefetch+prefetch", "+prefetch")
+    bad_names += ("base-k8+creep4", "sv+moving+creep2", "sv+creep0", "sv+creep4+creep4")
     for bad in bad_names:
         with pytest.raises(ValueError):
             method_named(bad)

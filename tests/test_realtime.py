@@ -92,6 +92,34 @@ def test_no_prefetch_when_the_latency_outlasts_the_horizon() -> None:
     assert all(index == 0 for _step, index in first_steps(env).values())  # each asked while the robot held
 
 
+def test_a_stretch_lets_a_prefetch_beat_a_latency_longer_than_the_horizon() -> None:
+    # 10 ticks per plan against an 8-action horizon: at full speed the prefetch would come too late (above);
+    # at four steps an action while it computes, the chunk lasts and the robot never stands still once running
+    env, planner = StepEnv(length=80), SlowPlanner()
+    cfg = EdgeConfig(policy="open-loop", execute_horizon=8)
+    realtime = RealtimeConfig(hz=HZ, prefetch=True, stretch=4)
+    stats = RealtimeRuntime(env, planner, None, cfg, realtime=realtime).run_episode(0)
+    firsts = first_steps(env)
+    assert len(firsts) >= 3 and stats.slow_steps > 0
+    assert stats.hold_steps <= firsts[1][0] + 2  # (almost) no stalls after the first chunk
+    slow_steps: set[int] = set()
+    for call in sorted(firsts)[1:]:
+        asked, (step, index) = planner.seen_steps[call - 1], firsts[call]
+        slowed = [divmod(round(a[0] * 4000), 100) for a in env.executed[asked:step]]  # each a quarter action
+        assert len(slowed) > 4 and all(c == call - 1 for c, _ in slowed)
+        assert [i for _, i in slowed] == [slowed[0][1] + k // 4 for k in range(len(slowed))]  # four steps each
+        assert index == len(slowed) // 4  # it starts after the actions completed since it was asked
+        assert all(i < 8 for _, i in slowed)
+        slow_steps.update(range(asked, step))
+    if len(planner.seen_steps) > len(firsts):  # the last prefetch was still computing at the end
+        tail = env.executed[planner.seen_steps[-1] :]
+        assert all(divmod(round(a[0] * 4000), 100)[1] < 8 for a in tail)
+        slow_steps.update(range(planner.seen_steps[-1], len(env.executed)))
+    assert stats.slow_steps == len(slow_steps)
+    full = [t for step, t in enumerate(tags(env)) if step not in slow_steps and t[0] > 0]
+    assert all(i < 8 for _, i in full)  # never past the execution horizon
+
+
 def test_deviation_cancels_the_chunk_and_the_prefetch_and_asks_from_the_current_step() -> None:
     env, planner = StepEnv(length=100), SlowPlanner()
     cfg = EdgeConfig(policy="sv", tau=0.3)
@@ -168,6 +196,34 @@ def test_keep_moving_with_a_correcting_gate_executes_corrected_actions_while_the
         0.0
     )  # firsts as planned
     assert all(i < 64 for c, i in executed if c > 0)
+
+
+def test_a_stretch_creeps_along_the_chunk_while_the_replan_computes() -> None:
+    env, planner = StepEnv(length=60), SlowPlanner()
+    cfg = EdgeConfig(policy="sv", tau=0.3)
+    RealtimeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ)).run_episode(0)
+    deviated = first_steps(env)[1][0] + 5
+    env, planner = StepEnv(length=60), SlowPlanner()
+    realtime = RealtimeConfig(hz=HZ, keep_moving=True, stretch=3)
+    stats = RealtimeRuntime(env, planner, ScriptedVerifier({deviated}), cfg, realtime=realtime).run_episode(0)
+    step, index = first_steps(env)[2]
+    slow = env.executed[deviated:step]
+    assert len(slow) > 6 and stats.slow_steps == len(slow) and stats.hold_steps == first_steps(env)[1][0]
+    # each part carries a third of chunk 1's motion and its gripper command in full
+    parts = [divmod(round(a[0] * 3000), 100) for a in slow]
+    assert all(c == 1 for c, _ in parts) and all(a[6] == pytest.approx(1.0) for a in slow)
+    before = tags(env)[deviated - 1][1]  # chunk 1's index executed at full speed just before
+    assert [i for _, i in parts] == [before + 1 + k // 3 for k in range(len(slow))]  # three steps an action
+    assert index == len(slow) // 3  # chunk 2 starts after the actions completed since it was asked
+    full = tags(env)[:deviated] + tags(env)[step:]
+    assert all(i < 64 for c, i in full + parts if c > 0)  # never an index past the chunk's end
+
+
+def test_a_stretch_needs_keep_moving() -> None:
+    with pytest.raises(ValueError, match="keep_moving"):
+        RealtimeConfig(stretch=2)
+    with pytest.raises(ValueError):
+        RealtimeConfig(keep_moving=True, stretch=0)
 
 
 class PositionEnv(StepEnv):
