@@ -26,6 +26,7 @@ from svvla.client.planner_client import PlannerClient
 from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
 from svvla.client.runtime import EdgeConfig, EdgeRuntime, EpisodeStats, episode_means
 from svvla.protocol.session import DEFAULT_ENDPOINT, add_session_args, session_config_from_args
+from svvla.sim.libero import LIBERO_SUITES
 from svvla.sim.tasks import SUITES
 
 log = logging.getLogger("svvla.edge")
@@ -35,9 +36,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="svvla-edge", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--sim", choices=["mujoco"], default="mujoco", help="environment backend")
-    p.add_argument("--suite", default="spatial", choices=sorted(SUITES), help="task suite")
-    p.add_argument("--task", default=None, help="one task of the suite (default: each episode draws one)")
+    p.add_argument(
+        "--sim",
+        choices=["mujoco", "libero"],
+        default="mujoco",
+        help="environment: the tabletop suites (mujoco) or LIBERO's (libero; pip install 'svvla[libero]')",
+    )
+    p.add_argument(
+        "--suite",
+        default=None,
+        choices=[*sorted(SUITES), *LIBERO_SUITES],
+        help="task suite (default: spatial, or libero_spatial with --sim libero)",
+    )
+    p.add_argument(
+        "--task",
+        default=None,
+        help="one task of the suite: a name, or LIBERO's task index (default: each episode draws one; on LIBERO "
+        "seed s runs initial state s mod 50 of task (s // 50) mod the suite's tasks)",
+    )
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i")
     p.add_argument("--tau", type=float, default=0.2, help="deviation threshold in (0, 1)")
@@ -259,6 +275,20 @@ def _connect(args: argparse.Namespace) -> tuple[PlannerClient, LocalPlanner | No
     return client, local
 
 
+def _environment(args: argparse.Namespace) -> Any:
+    """The simulator `--sim` names, for `--suite` and `--task`."""
+    if args.sim == "libero":
+        from svvla.sim.libero import LiberoEnv
+
+        task = None if args.task is None else int(args.task)
+        return LiberoEnv(args.suite, task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic)
+    from svvla.sim.env import TabletopEnv
+
+    return TabletopEnv(
+        args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic
+    )
+
+
 def _check_compatible(env: Any, info: Any, verifier: Any) -> None:
     """Refuse to start when the planner or verifier cannot consume what the environment renders."""
     rendered = {cam: space.shape for cam, space in env.observation_space["images"].spaces.items()}
@@ -387,9 +417,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         print("svvla-edge: --episodes must be >= 1", file=sys.stderr)
         return 2
-    tasks = SUITES[args.suite].tasks
-    if args.task is not None and args.task not in tasks:
-        print(f"svvla-edge: suite {args.suite!r} has no task {args.task!r}; tasks: {', '.join(tasks)}", file=sys.stderr)
+    args.suite = args.suite or ("libero_spatial" if args.sim == "libero" else "spatial")
+    if (args.sim == "libero") != (args.suite in LIBERO_SUITES):
+        print(f"svvla-edge: suite {args.suite!r} is not one of --sim {args.sim}'s", file=sys.stderr)
+        return 2
+    if args.sim == "libero":
+        if args.task is not None and not args.task.isdigit():
+            print(f"svvla-edge: a LIBERO task is its index (0, 1, ...), not {args.task!r}", file=sys.stderr)
+            return 2
+    elif args.task is not None and args.task not in SUITES[args.suite].tasks:
+        tasks = ", ".join(SUITES[args.suite].tasks)
+        print(f"svvla-edge: suite {args.suite!r} has no task {args.task!r}; tasks: {tasks}", file=sys.stderr)
         return 2
     try:
         recorder, rerun_server = _recorder(args)
@@ -407,7 +445,6 @@ def main(argv: list[str] | None = None) -> int:
             return 2
 
     import torch
-    from svvla.sim.env import TabletopEnv
 
     torch.set_num_threads(1)  # the edge shares its cores with the simulator
     try:
@@ -436,9 +473,7 @@ def main(argv: list[str] | None = None) -> int:
 
                 edge_config = dataclasses.replace(edge_config, gate_correct=True, correct_min=GATE_CORRECT_MIN)
             edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
-            env = TabletopEnv(
-                args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic
-            )
+            env = _environment(args)
             uses_verifier = args.policy != "open-loop"
             _check_compatible(env, info, verifier if uses_verifier else None)
             sinks = []

@@ -3,7 +3,7 @@
 # trainings, full evaluations and benchmarks are commands, not tests).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-scripts/setup.sh test,viz
+scripts/setup.sh test,viz,libero
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
