@@ -99,10 +99,12 @@ class _Bench:
         from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
         from svvla.client.runtime import EdgeRuntime
         from svvla.sim.env import TabletopEnv
+        from svvla.sim.libero import LIBERO_SUITES, LiberoEnv
 
         cfg = self.cfg
         if suite not in self.envs:
-            self.envs[suite] = TabletopEnv(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
+            make = LiberoEnv if suite in LIBERO_SUITES else TabletopEnv
+            self.envs[suite] = make(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
         verifier = None
         if method.verifier == "self":  # the bound of evaluation/oracles.py, one per environment
             verifier = self._self_verifier(suite)

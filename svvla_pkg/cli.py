@@ -78,6 +78,9 @@ def _train_gate(args: argparse.Namespace) -> int:
     return main_args(args, args.argv)
 
 
+_DEFAULT_SUITES = {"mujoco": "spatial,object,goal", "libero": "libero_spatial,libero_object,libero_goal"}
+
+
 def _eval(args: argparse.Namespace) -> int:
     from svvla.client.config import parse_settings
     from svvla.evaluation.runner import EvalConfig, run_eval
@@ -85,7 +88,7 @@ def _eval(args: argparse.Namespace) -> int:
     try:
         cfg = EvalConfig(
             out=args.out,
-            suites=args.suites.split(","),
+            suites=(args.suites or _DEFAULT_SUITES[args.sim]).split(","),
             methods=args.methods.split(","),
             episodes=args.episodes,
             first_seed=args.first_seed,
@@ -106,11 +109,19 @@ def _eval(args: argparse.Namespace) -> int:
             planner_latency_ms=args.planner_latency_ms,
             settings=parse_settings(args.set),
         )
+        from svvla.sim.libero import LIBERO_SUITES
         from svvla.sim.tasks import SUITES
 
-        unknown = [s for s in cfg.suites if s not in SUITES]
+        known = LIBERO_SUITES if args.sim == "libero" else tuple(SUITES)
+        unknown = [s for s in cfg.suites if s not in known]
         if unknown or cfg.episodes < 1:
-            raise ValueError(f"unknown suites {unknown}" if unknown else "--episodes must be >= 1")
+            raise ValueError(
+                f"unknown suites {unknown} for --sim {args.sim} (known: {', '.join(known)})"
+                if unknown
+                else "--episodes must be >= 1"
+            )
+        if args.sim == "libero" and args.dynamic:
+            raise ValueError("dynamic scenes are the tabletop's (--sim mujoco); LIBERO runs its fixed initial states")
         tables = run_eval(cfg, progress=lambda line: print(line, flush=True))
     except ValueError as exc:
         print(f"svvla eval: {exc}", file=sys.stderr)
@@ -355,7 +366,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="suites x methods x seeds through the real planner and edge; tables "
         "(`svvla eval analyze calls|perturbations|replans RESULTS`: questions asked of a results file)",
     )
-    ev.add_argument("--suites", default="spatial,object,goal")
+    ev.add_argument(
+        "--sim",
+        choices=["mujoco", "libero"],
+        default="mujoco",
+        help="the tabletop suites (mujoco) or LIBERO's (libero: pip install 'svvla[libero]', docs/libero.md)",
+    )
+    ev.add_argument(
+        "--suites", default=None, help="comma-separated (default: spatial,object,goal; on LIBERO libero_spatial,...)"
+    )
     ev.add_argument("--methods", default="base-k8,base-k64,sv", help="comma-separated, see svvla.evaluation.methods")
     ev.add_argument("--episodes", type=int, default=50, help="per suite and method")
     ev.add_argument("--first-seed", type=int, default=10_000, help="held-out seeds start here")

@@ -122,3 +122,16 @@ def test_a_libero_episode_through_the_real_server_and_edge(endpoint: str, tmp_pa
     assert run.returncode == 2 and "not one of --sim libero's" in run.stderr
     run = edge("--sim", "libero", "--task", "bowl")
     assert run.returncode == 2 and "LIBERO task is its index" in run.stderr
+
+
+def test_eval_on_libero_takes_libero_suites_only(tmp_path: Path) -> None:
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        cmd = [sys.executable, "-m", "svvla.cli", "eval", "--sim", "libero", "--out", str(tmp_path), *args]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+    bad = run("--suites", "spatial")
+    assert bad.returncode == 2 and "unknown suites ['spatial'] for --sim libero" in bad.stderr
+    assert "libero_spatial" in bad.stderr
+    bad = run("--dynamic")
+    assert bad.returncode == 2 and "dynamic scenes are the tabletop's" in bad.stderr
+    assert not (tmp_path / "results.jsonl").exists()  # refused before anything ran
