@@ -155,6 +155,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="--prefetch/--keep-moving: spread each action executed while the next chunk computes over N steps "
         "(creep; default 1)",
     )
+    p.add_argument(
+        "--any-planner",
+        action="store_true",
+        help="run a verifier or gate trained for another planner than the server serves (refused by default)",
+    )
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--plan-timeout", type=float, default=5.0, help="seconds to wait for one chunk")
     p.add_argument("--server-id", default=None, help="use this planner server only")
@@ -287,6 +292,27 @@ def _environment(args: argparse.Namespace) -> Any:
     return TabletopEnv(
         args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic
     )
+
+
+def _check_planner(checker: Any, what: str, info: Any, allow_any: bool) -> None:
+    """Refuse a checker trained for another planner than the server serves (its F0 and chunks mean
+    nothing to it), unless `allow_any`; a checker whose record predates the planner's identity is not checked."""
+    from svvla.protocol.identity import PlannerIdentity
+
+    trained_for = getattr(checker, "trained_for", None)
+    serving = PlannerIdentity.of(info)
+    if trained_for is None or trained_for.matches(serving):
+        return
+    message = f"the {what} was trained for planner {trained_for}, the server serves {serving}"
+    if allow_any:
+        print(f"svvla-edge: warning: {message} (--any-planner)", file=sys.stderr)
+        return
+    print(
+        f"svvla-edge: {message}; train one against it (svvla train verifier --planner-connect ENDPOINT, or "
+        "svvla data rollouts + svvla train gate) or pass --any-planner",
+        file=sys.stderr,
+    )
+    raise SystemExit(2)
 
 
 def _check_compatible(env: Any, info: Any, verifier: Any) -> None:
@@ -463,6 +489,8 @@ def main(argv: list[str] | None = None) -> int:
             verifier, verifier_what = load_checker(args.verifier, info.context_dim)
         except ValueError as exc:
             raise SystemExit(f"svvla-edge: {exc}") from None
+        if args.policy != "open-loop":
+            _check_planner(verifier, verifier_what, info, args.any_planner)
         try:  # the checker's defaults, --set and the flags must go together: one line and status 2 if not
             if args.replan_backoff is None and getattr(verifier, "is_gate", False):
                 from svvla.client.gate import GATE_BACKOFF

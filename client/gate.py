@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from safetensors.torch import load_file, save_file
-from svvla.client.verifier import TinyViT, Verifier, VerifierConfig
+from svvla.client.verifier import TinyViT, Verifier, VerifierConfig, recorded_planner
 from torch import nn
 
 GATE_CONFIG_FILE = "gate.json"
@@ -176,7 +176,9 @@ class TorchGate(Verifier):
         meta = json.loads((path / GATE_CONFIG_FILE).read_text())
         model = GateModel(GateConfig.model_validate(meta["config"]))
         model.load_state_dict(load_file(path / GATE_WEIGHTS_FILE))
-        return cls(model, meta.get("calibration"), checkpoint=str(path), trained=True)
+        gate = cls(model, meta.get("calibration"), checkpoint=str(path), trained=True)
+        gate.trained_for = recorded_planner(meta)
+        return gate
 
     @staticmethod
     def is_gate_folder(path: str | Path) -> bool:

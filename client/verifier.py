@@ -13,11 +13,13 @@ from __future__ import annotations
 import json
 from abc import ABC, abstractmethod
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from safetensors.torch import load_file, save_file
+from svvla.protocol.identity import PlannerIdentity
 from torch import nn
 
 WEIGHTS_FILE = "verifier.safetensors"
@@ -224,11 +226,18 @@ class VerifierModel(nn.Module):
         )
 
 
+def recorded_planner(meta: dict[str, Any]) -> PlannerIdentity | None:
+    """The planner a checkpoint's training record says it was trained for (None: the record predates it)."""
+    found = (meta.get("training") or {}).get("planner_identity")
+    return PlannerIdentity.from_json(found) if found else None
+
+
 class Verifier(ABC):
     """What the edge runtime needs from a verifier: a reference action for (image, F0)."""
 
     camera: str = "agentview"
     uses_plan: bool = False  # whether reference_action needs the planned a_t (the runtime skips it otherwise)
+    trained_for: PlannerIdentity | None = None  # the planner its training record names (None: not recorded)
 
     @abstractmethod
     def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
@@ -258,7 +267,9 @@ class TorchVerifier(Verifier):
         meta = json.loads((path / CONFIG_FILE).read_text())
         model = VerifierModel(VerifierConfig.model_validate(meta["config"]))
         model.load_state_dict(load_file(path / WEIGHTS_FILE))
-        return cls(model, trained=True, checkpoint=str(path))
+        verifier = cls(model, trained=True, checkpoint=str(path))
+        verifier.trained_for = recorded_planner(meta)
+        return verifier
 
     def save(self, path: str | Path, extra: dict | None = None) -> None:
         path = Path(path)

@@ -316,7 +316,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     verifier = train.add_parser("verifier", help="train the verifier against a frozen planner (paper Sec. 3.3)")
     _add_run_args(verifier, steps=2000, lr=8e-4)
-    verifier.add_argument("--planner", type=Path, required=True, help="the frozen planner checkpoint folder")
+    verifier.add_argument("--planner", type=Path, default=None, help="the frozen planner checkpoint folder")
+    verifier.add_argument(
+        "--planner-connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="or the planner a service serves (svvla-planner-server at tcp/HOST:PORT), asked over the protocol",
+    )
+    verifier.add_argument("--planner-model", default="oft", help="with --planner-connect: the model the service serves")
     verifier.add_argument("--window-stride", type=int, default=4, help="a planning window every N demo steps")
     verifier.add_argument("--no-context", action="store_true", help="ablation: verifier without F0")
     verifier.add_argument("--no-image", action="store_true", help="ablation: verifier without I_t")

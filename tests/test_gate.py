@@ -223,6 +223,12 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
     assert est is not None and np.abs(est - cal["fresh"][j]).sum() / 14 == pytest.approx(left[j], abs=1e-5)
     record = json.loads((tmp_path / "run" / "gate" / "gate.json").read_text())["training"]
     assert record["correction"]["mean_deviation_stale"] == pytest.approx(float(dev.mean()), abs=1e-4)
+    # the gate is for the planner that drove its rollouts: the identity a server of it reports
+    from svvla.protocol.identity import PlannerIdentity
+
+    spec = planner.spec()
+    assert gate.trained_for == PlannerIdentity.from_parts(spec.model, spec.checkpoint) and gate.trained_for.weights
+    assert record["planner_identity"] == gate.trained_for.to_json()
     for i, tau in enumerate(gcfg.taus):
         needed = dev > tau
         for miss in (0.1, 0.3):
@@ -346,3 +352,18 @@ def test_rollouts_refuse_seeds_outside_the_training_ranges_and_a_correction_with
     with pytest.raises(ValueError, match="needs a gate"):
         RolloutConfig(tmp_path, tmp_path, gate_correct=True)
     assert RolloutConfig(tmp_path, tmp_path, gate=tmp_path, gate_correct=True).gate_correct
+
+
+def test_a_gate_learns_from_one_planners_rollouts(tmp_path: Path) -> None:
+    from svvla.train.rollouts import ROLLOUT_FILE, rollouts_planner
+
+    for name, weights in (("a", "1" * 16), ("b", "1" * 16), ("c", "2" * 16)):
+        (tmp_path / name).mkdir()
+        meta = {"suite": "spatial", "planner_identity": {"model": "oft", "weights": weights}}
+        (tmp_path / name / ROLLOUT_FILE).write_text(json.dumps(meta))
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / ROLLOUT_FILE).write_text(json.dumps({"suite": "spatial"}))
+    assert rollouts_planner([tmp_path / "a", tmp_path / "b"]) == {"model": "oft", "weights": "1" * 16}
+    assert rollouts_planner([tmp_path / "a", tmp_path / "old"]) is None  # a folder from before the record
+    with pytest.raises(ValueError, match="different planners"):
+        rollouts_planner([tmp_path / "a", tmp_path / "c"])

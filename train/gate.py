@@ -24,6 +24,7 @@ from pydantic import Field
 from svvla.client.gate import TAUS, GateConfig, GateModel, TorchGate, calibrate, lookahead, roc_auc
 from svvla.train.data import SampleSet, content_hash
 from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop, training_record
+from svvla.train.rollouts import rollouts_planner
 
 MISS_RATES = (0.05, 0.1, 0.2, 0.3, 0.4)
 CAMERAS = ("agentview", "wrist")
@@ -235,6 +236,7 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
         f"share needing a replan at tau 0.2: {(data['deviation'] > 0.2).mean():.3f}"
     )
     data_sha256, cal_sha256 = _dir_hash(cfg.data), _dir_hash(cfg.calibration)
+    planner_identity = rollouts_planner([*cfg.data, *cfg.calibration])  # the planner the gate is for
     target = cfg.out / "gate"
 
     def export(history: list[dict], step: int, final: dict | None = None) -> None:
@@ -247,6 +249,7 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
             data_sha256=data_sha256,
             calibration_data=[str(p) for p in cfg.calibration],
             calibration_sha256=cal_sha256,
+            planner_identity=planner_identity,
             report=final["summary"] if final else None,
             correction=final.get("correction") if final else None,
         )

@@ -22,11 +22,27 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 EXEC_TAUS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4)
 ROLLOUT_FILE = "rollouts.json"
+
+
+def rollouts_planner(folders: list[Path]) -> dict[str, Any] | None:
+    """The planner identity (`PlannerIdentity.to_json`) every one of these rollout folders records; None
+    when any predates the record; an error when they name different planners (a gate learns one)."""
+    found = []
+    for folder in folders:
+        meta_file = Path(folder) / ROLLOUT_FILE
+        meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
+        if "planner_identity" not in meta:
+            return None
+        found.append(meta["planner_identity"])
+    if any(f != found[0] for f in found):
+        raise ValueError(f"these rollouts come from different planners: {sorted({str(f) for f in found})}")
+    return found[0] if found else None
 
 
 @dataclass(frozen=True)
@@ -124,13 +140,17 @@ def _episode(
 def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print) -> list[Path]:
     """Record what is missing of `cfg` into `cfg.out`; the shard files."""
     import torch
+    from svvla.protocol.identity import PlannerIdentity
     from svvla.server.oft import OFTPlanner
     from svvla.sim.env import TabletopEnv
 
     torch.set_num_threads(1)
     cfg.out.mkdir(parents=True, exist_ok=True)
-    (cfg.out / ROLLOUT_FILE).write_text(json.dumps({k: str(v) for k, v in asdict(cfg).items()}, indent=2))
     planner = OFTPlanner.load(cfg.planner)
+    spec = planner.spec()
+    meta = {k: str(v) for k, v in asdict(cfg).items()}
+    meta["planner_identity"] = PlannerIdentity.from_parts(spec.model, spec.checkpoint, spec.trained).to_json()
+    (cfg.out / ROLLOUT_FILE).write_text(json.dumps(meta, indent=2))
     verifier = None
     if cfg.verifier is not None:
         from svvla.client.verifier import TorchVerifier

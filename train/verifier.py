@@ -18,6 +18,8 @@ t0+t and learns the correction it needs toward the same target.
 from __future__ import annotations
 
 import hashlib
+import json
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -26,8 +28,11 @@ from typing import Literal
 import numpy as np
 import torch
 from pydantic import Field
+from svvla.client.errors import PlannerException
 from svvla.client.verifier import VIT_TINY, TorchVerifier, VerifierConfig, VerifierModel, load_timm_vit
+from svvla.protocol.identity import PlannerIdentity
 from svvla.server.oft import OFTPlanner
+from svvla.server.planner import Planner
 from svvla.train.data import Demo, SampleSet, content_hash, load_demos, normalize, observation, split_by_demo
 from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop, training_record
 
@@ -39,7 +44,9 @@ class VerifierTrainConfig(LoopConfig):
 
     data: list[Path]
     out: Path
-    planner: Path
+    planner: Path | None = None  # an exported planner, loaded here
+    planner_connect: list[str] = Field(default_factory=list)  # or a planner service's endpoints (ServedPlanner)
+    planner_model: str = "oft"  # the model name the service serves (with planner_connect)
     verifier: VerifierConfig | None = None  # default: the standard verifier sized to the planner's F0
     window_stride: int = Field(default=4, ge=1)
     val_fraction: float = Field(default=0.1, ge=0, lt=1)
@@ -51,14 +58,18 @@ class VerifierTrainConfig(LoopConfig):
     reference: Literal["expert", "planner"] = "expert"  # the target: the demonstrated action (paper) or a fresh plan's
 
 
-def fresh_actions(demos: list[Demo], planner: OFTPlanner, batch: int = 32) -> list[np.ndarray]:
+def fresh_actions(demos: list[Demo], planner: Planner, batch: int = 32) -> list[np.ndarray]:
     """The planner's first action at every state of every demonstration: what a replan there would do."""
     obs = [(d, t) for d, demo in enumerate(demos) for t in range(len(demo.actions))]
     first = []
     for i in range(0, len(obs), batch):
         first.append(planner.plan([observation(demos[d], t) for d, t in obs[i : i + batch]]).actions[:, 0])
-    flat = np.concatenate(first).astype(np.float32) if first else np.zeros((0, planner.cfg.action_dim), np.float32)
+    empty = np.zeros((0, planner.spec().action_dim), np.float32)
+    flat = np.concatenate(first).astype(np.float32) if first else empty
     return np.split(flat, np.cumsum([len(demo.actions) for demo in demos])[:-1])
+
+
+CACHE_BLOCK = 256  # windows per cached shard of planner outputs
 
 
 class Windows(SampleSet):
@@ -67,24 +78,47 @@ class Windows(SampleSet):
     def __init__(
         self,
         demos: list[Demo],
-        planner: OFTPlanner,
+        planner: Planner,
         camera: str,
         stride: int,
         reference: Literal["expert", "planner"] = "expert",
+        cache: Path | None = None,
+        log: Callable[[str], None] | None = None,
     ) -> None:
+        """`cache`: a folder keeping the planner's outputs in shards of `CACHE_BLOCK` windows, so an
+        interrupted run computes only what is missing (it belongs to one run folder: one planner, data
+        and stride)."""
         self.demos, self.camera = demos, camera
         # the action each state's target is: the demonstration's label, or a fresh plan's first action
         self.targets = [d.actions for d in demos] if reference == "expert" else fresh_actions(demos, planner)
-        k = planner.cfg.chunk_size
+        spec = planner.spec()
+        k = spec.chunk_size
         self.starts = [(d, t0) for d, demo in enumerate(demos) for t0 in range(0, len(demo.actions) - 1, stride)]
-        self.low = np.asarray(planner.norm.action_low, np.float32)
-        self.high = np.asarray(planner.norm.action_high, np.float32)
+        self.low = np.asarray(spec.action_low, np.float32)
+        self.high = np.asarray(spec.action_high, np.float32)
         contexts, plans = [], []
-        for i in range(0, len(self.starts), 32):
-            obs = [observation(demos[d], t0) for d, t0 in self.starts[i : i + 32]]
-            out = planner.plan(obs)
-            contexts.append(out.contexts)
-            plans.append(normalize(out.actions, self.low, self.high))
+        for b, i in enumerate(range(0, len(self.starts), CACHE_BLOCK)):
+            shard = cache / f"shard-{b:05d}.npz" if cache is not None else None
+            if shard is not None and shard.exists():
+                with np.load(shard) as f:
+                    contexts.append(f["contexts"])
+                    plans.append(f["plans"])
+                continue
+            block_c, block_p = [], []
+            for j in range(i, min(i + CACHE_BLOCK, len(self.starts)), 32):
+                obs = [observation(demos[d], t0) for d, t0 in self.starts[j : min(j + 32, i + CACHE_BLOCK)]]
+                out = planner.plan(obs)
+                block_c.append(out.contexts.astype(np.float32))
+                block_p.append(normalize(out.actions, self.low, self.high).astype(np.float32))
+            contexts.append(np.concatenate(block_c))
+            plans.append(np.concatenate(block_p))
+            if shard is not None:
+                shard.parent.mkdir(parents=True, exist_ok=True)
+                tmp = shard.with_suffix(".tmp.npz")
+                np.savez(tmp, contexts=contexts[-1], plans=plans[-1])
+                os.replace(tmp, shard)
+            if log is not None:
+                log(f"planner outputs: {min(i + CACHE_BLOCK, len(self.starts))}/{len(self.starts)} windows")
         self.contexts = np.concatenate(contexts).astype(np.float32)
         self.plans = np.concatenate(plans)  # (W, K, A), normalised
         self.rows = np.array(
@@ -143,25 +177,61 @@ def _file_hash(folder: Path) -> str:
     return h.hexdigest()
 
 
-def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[str], None] = print) -> Path:
-    """Train (or resume) and export `cfg.out/verifier`; returns that checkpoint folder."""
+def _outputs_cache(cfg: VerifierTrainConfig, key: dict) -> Path:
+    """The run folder's cache of planner outputs, made for `key` (planner, data) and this run's windows;
+    refused, not mixed, when an earlier run made it for others."""
+    cache = cfg.out / "planner-outputs"
+    want = {**key, "window_stride": cfg.window_stride, "val_fraction": cfg.val_fraction, "seed": cfg.seed}
+    stamp = cache / "made-for.json"
+    if stamp.exists():
+        if json.loads(stamp.read_text()) != json.loads(json.dumps(want)):
+            raise ValueError(f"{cache} holds another planner's or data's outputs; use a new --out")
+    else:
+        cache.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(json.dumps(want, indent=2))
+    return cache
+
+
+def open_planner(cfg: VerifierTrainConfig) -> Planner:
+    """The planner `cfg` trains against: the exported one it names, or the service it connects to."""
+    if (cfg.planner is None) == (not cfg.planner_connect):
+        raise ValueError("give the planner to train against: --planner FOLDER or --planner-connect ENDPOINT")
+    if cfg.planner is not None:
+        return OFTPlanner.load(cfg.planner)
+    from svvla.train.served import ServedPlanner
+
+    return ServedPlanner(cfg.planner_connect, model=cfg.planner_model)
+
+
+def train_verifier(
+    cfg: VerifierTrainConfig,
+    command: str = "",
+    log: Callable[[str], None] = print,
+    planner: Planner | None = None,
+) -> Path:
+    """Train (or resume) and export `cfg.out/verifier`; returns that checkpoint folder. `planner`: the one
+    `cfg` names, already opened (`open_planner`)."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     cfg.out.mkdir(parents=True, exist_ok=True)
-    planner = OFTPlanner.load(cfg.planner)
-    vcfg = cfg.verifier or VerifierConfig(image_size=planner.cfg.image_size, context_dim=planner.spec().context_dim)
-    if vcfg.use_context and vcfg.context_dim != planner.spec().context_dim:
-        raise ValueError(f"verifier context_dim {vcfg.context_dim} != planner F0 size {planner.spec().context_dim}")
+    planner = planner or open_planner(cfg)
+    spec = planner.spec()
+    identity = PlannerIdentity.from_parts(spec.model, spec.checkpoint, spec.trained)
+    vcfg = cfg.verifier or VerifierConfig(image_size=spec.image_shapes["agentview"][0], context_dim=spec.context_dim)
+    if vcfg.use_context and vcfg.context_dim != spec.context_dim:
+        raise ValueError(f"verifier context_dim {vcfg.context_dim} != planner F0 size {spec.context_dim}")
     demos = load_demos(cfg.data)
     train, val = split_by_demo(demos, cfg.val_fraction, cfg.seed)
     log(
-        f"caching planner outputs for {len(train) + len(val)} demonstrations (every {cfg.window_stride} steps"
-        + ("; and at every state, the target" if cfg.reference == "planner" else "")
-        + ")"
+        f"caching the outputs of planner {identity} for {len(train) + len(val)} demonstrations (every "
+        f"{cfg.window_stride} steps" + ("; and at every state, the target" if cfg.reference == "planner" else "") + ")"
     )
-    train_w = Windows(train, planner, vcfg.camera, cfg.window_stride, cfg.reference)
-    val_w = Windows(val, planner, vcfg.camera, cfg.window_stride, cfg.reference) if val else None
-    planner_sha256 = _file_hash(cfg.planner)
+    planner_sha256 = _file_hash(cfg.planner) if cfg.planner is not None else None
+    run_identity = {"trainer": "verifier", "planner_sha256": planner_sha256, "planner": identity.to_json()}
+    data_sha256 = content_hash(cfg.data)
+    cache = _outputs_cache(cfg, {**run_identity, "data_sha256": data_sha256})
+    train_w = Windows(train, planner, vcfg.camera, cfg.window_stride, cfg.reference, cache / "train", log)
+    val_w = Windows(val, planner, vcfg.camera, cfg.window_stride, cfg.reference, cache / "val", log) if val else None
     torch.manual_seed(cfg.seed)
     model = VerifierModel(vcfg)
     if cfg.freeze_encoder and cfg.encoder_weights is None:
@@ -180,7 +250,6 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
         f"{len(train_w.rows)} train samples from {len(train_w.starts)} windows"
     )
     target = cfg.out / "verifier"
-    data_sha256 = content_hash(cfg.data)
 
     def export(history: list[dict], step: int) -> dict | None:
         last_eval = next((h for h in reversed(history) if "val_l1" in h), None)
@@ -189,8 +258,9 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
             command,
             step,
             history,
-            planner=str(cfg.planner),
+            planner=str(cfg.planner) if cfg.planner is not None else f"served at {', '.join(cfg.planner_connect)}",
             planner_sha256=planner_sha256,
+            planner_identity=identity.to_json(),
             data=[str(p) for p in cfg.data],
             data_sha256=data_sha256,
             train_demonstrations=len(train),
@@ -205,7 +275,7 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
         model,
         cfg.out,
         cfg,
-        identity={"trainer": "verifier", "planner_sha256": planner_sha256},
+        identity=run_identity,
         sample=lambda rng: train_w.sample(rng, cfg.batch_size),
         loss_fn=_l1,
         evaluate=(lambda m: evaluate(m, val_w)) if val_w is not None else None,
@@ -227,8 +297,16 @@ def train_verifier(cfg: VerifierTrainConfig, command: str = "", log: Callable[[s
 
 def main_args(args, argv: list[str]) -> int:
     """Entry from `svvla train verifier`."""
+    planner: Planner | None = None
     try:
-        spec = OFTPlanner.load(args.planner).spec()
+        cfg = VerifierTrainConfig(
+            planner=args.planner,
+            planner_connect=args.planner_connect,
+            planner_model=args.planner_model,
+            **run_args(args),
+        )
+        planner = open_planner(cfg)
+        spec = planner.spec()
         vcfg = VerifierConfig(
             image_size=spec.image_shapes[args.camera][0],
             camera=args.camera,
@@ -238,17 +316,20 @@ def main_args(args, argv: list[str]) -> int:
             use_plan=args.plan,
             **(VIT_TINY if args.vit_tiny else {}),
         )
-        cfg = VerifierTrainConfig(
-            planner=args.planner,
-            verifier=vcfg,
-            window_stride=args.window_stride,
-            encoder_weights=args.encoder_weights,
-            freeze_encoder=args.freeze_encoder,
-            reference=args.reference,
-            **run_args(args),
+        cfg = cfg.model_copy(
+            update={
+                "verifier": vcfg,
+                "window_stride": args.window_stride,
+                "encoder_weights": args.encoder_weights,
+                "freeze_encoder": args.freeze_encoder,
+                "reference": args.reference,
+            }
         )
-        train_verifier(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
-    except (ValueError, OSError) as exc:
+        train_verifier(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True), planner=planner)
+    except (ValueError, OSError, PlannerException) as exc:
         print(f"svvla train verifier: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if planner is not None and hasattr(planner, "close"):
+            planner.close()
     return 0
