@@ -40,6 +40,17 @@ def dataset_file(path: Path) -> Path:
     return path / DATASET_FILE if path.is_dir() else path
 
 
+def dataset_files(path: Path) -> list[Path]:
+    """The HDF5 files a `--data` argument names: a file, a dataset folder's `demo.hdf5`, or else every
+    `*.hdf5` of a folder in name order (LIBERO ships a suite as one file per task)."""
+    if not path.is_dir() or (path / DATASET_FILE).exists():
+        return [dataset_file(path)]
+    files = sorted(path.glob("*.hdf5"))
+    if not files:
+        raise ValueError(f"{path}: no {DATASET_FILE} and no *.hdf5 files")
+    return files
+
+
 @dataclass(frozen=True)
 class CollectConfig:
     """What to record: which suite (and task, or all of its tasks), which seeds, how much noise."""

@@ -560,3 +560,41 @@ def test_a_grown_planner_starts_as_its_source_and_then_learns(data: Path, tmp_pa
     assert record["settings"]["grow_depth"] == 2 and record["init"] == str(start)
     # growing needs a planner to grow
     assert main(["train", "planner", "--data", str(data), "--out", str(tmp_path / "x"), "--grow-depth", "1"]) == 2
+
+
+def test_libero_demonstration_files_load_upright_with_their_instruction(tmp_path: Path) -> None:
+    """A folder in LIBERO's own layout (one file per task, the instruction in `problem_info`, frames
+    upside down, robosuite's states) loads as demonstrations `--sim libero` observations match."""
+    import h5py
+
+    rng = np.random.default_rng(0)
+    frames = {}
+    for i, task in enumerate(("pick_up_the_bowl", "open_the_drawer")):
+        with h5py.File(tmp_path / f"{task}_demo.hdf5", "w") as f:
+            data = f.create_group("data")
+            words = f'"{task.replace("_", " ")}"'
+            data.attrs["problem_info"] = json.dumps({"problem_name": "libero", "language_instruction": words})
+            for d in range(2):
+                g = data.create_group(f"demo_{d}")
+                n = 5 + d
+                g.create_dataset("actions", data=rng.uniform(-1, 1, (n, 7)))
+                g.create_dataset("states", data=rng.normal(size=(n, 79)))
+                obs = g.create_group("obs")
+                for key in ("agentview_rgb", "eye_in_hand_rgb"):
+                    frames[(i, d, key)] = rng.integers(0, 255, (n, 32, 32, 3), dtype=np.uint8)
+                    obs.create_dataset(key, data=frames[(i, d, key)])
+                obs.create_dataset("ee_pos", data=rng.normal(size=(n, 3)))
+                obs.create_dataset("ee_ori", data=rng.normal(size=(n, 3)))
+                obs.create_dataset("gripper_states", data=rng.normal(size=(n, 2)))
+    demos = load_demos([tmp_path])
+    assert [(d.task, d.seed, len(d.actions)) for d in demos] == [
+        ("open_the_drawer_demo", 0, 5),
+        ("open_the_drawer_demo", 1, 6),
+        ("pick_up_the_bowl_demo", 0, 5),
+        ("pick_up_the_bowl_demo", 1, 6),
+    ]
+    assert demos[0].instruction == "open the drawer" and demos[3].instruction == "pick up the bowl"
+    np.testing.assert_array_equal(demos[1].images["agentview"][4], frames[(1, 1, "agentview_rgb")][4][::-1, ::-1])
+    np.testing.assert_array_equal(demos[2].images["wrist"][0], frames[(0, 0, "eye_in_hand_rgb")][0][::-1, ::-1])
+    assert demos[0].proprio.shape == (5, 8) and demos[0].states is None  # robosuite's states are not the tabletop's
+    assert content_hash([tmp_path]) != content_hash([tmp_path / "open_the_drawer_demo.hdf5"])

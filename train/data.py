@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 from svvla.protocol import Observation
 from svvla.protocol.actions import normalize as actions_normalize
-from svvla.sim.record import dataset_file
+from svvla.sim.record import dataset_files
 
 
 @dataclass
@@ -47,29 +47,31 @@ class Frames:
     thousands of demonstrations fit in RAM, for a few per cent of a training step
     (`research/frame_memory.py` measures both)."""
 
-    def __init__(self, blobs: list[bytes], shape: tuple[int, ...]) -> None:
-        self.blobs, self.frame_shape = blobs, shape
+    def __init__(self, blobs: list[bytes], shape: tuple[int, ...], upright: bool = False) -> None:
+        self.blobs, self.frame_shape, self.upright = blobs, shape, upright
 
     @classmethod
-    def read(cls, ds: h5py.Dataset) -> np.ndarray | Frames:
+    def read(cls, ds: h5py.Dataset, upright: bool = False) -> np.ndarray | Frames:
         """The dataset's frames, compressed when it is stored as plain gzip chunks of one frame each
-        (what `svvla data collect` writes), else decoded in full."""
+        (what `svvla data collect` writes), else decoded in full; `upright`: each frame turned by 180
+        degrees (LIBERO's cameras render upside down)."""
         one_frame = ds.chunks == (1, *ds.shape[1:])
         if ds.compression != "gzip" or not one_frame or ds.shuffle or ds.fletcher32 or ds.dtype != np.uint8:
-            return ds[:]
+            return np.ascontiguousarray(ds[:][:, ::-1, ::-1]) if upright else ds[:]
         blobs = []
         for t in range(ds.shape[0]):
             mask, blob = ds.id.read_direct_chunk((t,) + (0,) * (ds.ndim - 1))
             if mask:  # a filter was skipped for this chunk: its bytes are not plain deflate
-                return ds[:]
+                return np.ascontiguousarray(ds[:][:, ::-1, ::-1]) if upright else ds[:]
             blobs.append(blob)
-        return cls(blobs, tuple(ds.shape[1:]))
+        return cls(blobs, tuple(ds.shape[1:]), upright)
 
     def __len__(self) -> int:
         return len(self.blobs)
 
     def __getitem__(self, t: int) -> np.ndarray:
-        return np.frombuffer(bytearray(zlib.decompress(self.blobs[t])), np.uint8).reshape(self.frame_shape)
+        frame = np.frombuffer(bytearray(zlib.decompress(self.blobs[t])), np.uint8).reshape(self.frame_shape)
+        return np.ascontiguousarray(frame[::-1, ::-1]) if self.upright else frame
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -83,40 +85,58 @@ def observation(demo: Demo, t: int) -> Observation:
     )
 
 
+def _libero_instruction(data: h5py.Group) -> str:
+    """The task's instruction from a LIBERO file's `problem_info` (its words, without the quotes)."""
+    words = json.loads(data.attrs["problem_info"])["language_instruction"]
+    return ("".join(words) if isinstance(words, list) else str(words)).strip('"').strip()
+
+
 def load_demos(paths: list[Path]) -> list[Demo]:
-    """Every demo of every file (a `demo.hdf5` or a folder holding one), in file and demo order."""
+    """Every demo of every file (a `demo.hdf5`, a folder holding one, or a folder of LIBERO's per-task
+    files), in file and demo order. LIBERO's own files name their instruction in `problem_info` and
+    hold its upside-down camera frames, turned upright here as `--sim libero` turns its observations."""
     demos = []
     for path in paths:
-        with h5py.File(dataset_file(path), "r") as f:
-            for name in sorted(f["data"], key=lambda n: int(n.split("_")[1])):
-                g = f["data"][name]
-                obs = g["obs"]
-                demos.append(
-                    Demo(
-                        images={cam: Frames.read(obs[key]) for cam, key in CAMERA_KEYS.items()},
-                        proprio=np.concatenate([obs["ee_pos"][:], obs["ee_ori"][:], obs["gripper_states"][:]], 1),
-                        actions=g["actions"][:].astype(np.float32),
-                        instruction=str(g.attrs["instruction"]),
-                        seed=int(g.attrs["seed"]),
-                        suite=str(g.attrs.get("suite", "")),
-                        task=str(g.attrs.get("task", "")),
-                        states=g["states"][:] if "states" in g else None,
-                        driver=str(g.attrs.get("driver", "expert")),
-                        success=bool(g.attrs.get("success", True)),
-                        executed=g["executed"][:].astype(np.float32) if "executed" in g else None,
-                        perturbation=json.loads(g.attrs["perturbation"]) if "perturbation" in g.attrs else None,
-                    )
-                )
+        for file in dataset_files(path):
+            with h5py.File(file, "r") as f:
+                demos.extend(_file_demos(f, file))
     if not demos:
         raise ValueError(f"no demonstrations in {', '.join(map(str, paths))}")
+    return demos
+
+
+def _file_demos(f: h5py.File, file: Path) -> list[Demo]:
+    demos = []
+    data = f["data"]
+    libero = "problem_info" in data.attrs and "svvla" not in data.attrs
+    for name in sorted(data, key=lambda n: int(n.split("_")[1])):
+        g = data[name]
+        obs = g["obs"]
+        images = {cam: Frames.read(obs[key], upright=libero) for cam, key in CAMERA_KEYS.items()}
+        demos.append(
+            Demo(
+                images=images,
+                proprio=np.concatenate([obs["ee_pos"][:], obs["ee_ori"][:], obs["gripper_states"][:]], 1),
+                actions=g["actions"][:].astype(np.float32),
+                instruction=str(g.attrs["instruction"]) if "instruction" in g.attrs else _libero_instruction(data),
+                seed=int(g.attrs.get("seed", int(name.split("_")[1]))),
+                suite=str(g.attrs.get("suite", "")),
+                task=str(g.attrs.get("task", file.stem if libero else "")),
+                states=g["states"][:] if "states" in g and not libero else None,  # (robosuite's layout, not ours)
+                driver=str(g.attrs.get("driver", "expert")),
+                success=bool(g.attrs.get("success", True)),
+                executed=g["executed"][:].astype(np.float32) if "executed" in g else None,
+                perturbation=json.loads(g.attrs["perturbation"]) if "perturbation" in g.attrs else None,
+            )
+        )
     return demos
 
 
 def content_hash(paths: list[Path]) -> str:
     """sha256 over the data files' bytes: names the exact data a checkpoint was trained on."""
     h = hashlib.sha256()
-    for path in paths:
-        with open(dataset_file(path), "rb") as f:
+    for file in (file for path in paths for file in dataset_files(path)):
+        with open(file, "rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
                 h.update(block)
     return h.hexdigest()
