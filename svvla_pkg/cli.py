@@ -120,8 +120,6 @@ def _eval(args: argparse.Namespace) -> int:
                 if unknown
                 else "--episodes must be >= 1"
             )
-        if args.sim == "libero" and args.dynamic:
-            raise ValueError("dynamic scenes are the tabletop's (--sim mujoco); LIBERO runs its fixed initial states")
         tables = run_eval(cfg, progress=lambda line: print(line, flush=True))
     except ValueError as exc:
         print(f"svvla eval: {exc}", file=sys.stderr)

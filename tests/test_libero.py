@@ -60,12 +60,36 @@ def test_libero_proprio_rotation_is_robosuites_axis_angle() -> None:
 
 
 def test_bad_libero_settings_are_refused_clearly() -> None:
-    with pytest.raises(ValueError, match="dynamic scenes"):
-        LiberoEnv("libero_spatial", dynamic=True)
     with pytest.raises(ValueError, match=r"tasks 0\.\.9"):
         LiberoEnv("libero_spatial", task=10)
     with pytest.raises(ValueError, match="libero_goal"):
         LiberoEnv("spatial")
+
+
+def test_a_dynamic_libero_scene_slides_the_object_of_interest() -> None:
+    env = LiberoEnv("libero_spatial", task=0, max_steps=12, dynamic=True)
+    try:
+        seed = 0
+        while True:  # the first seed whose drawn perturbation is a displacement
+            env.reset(seed=seed)
+            assert env._perturbation is not None
+            if env._perturbation["kind"] == "displace":
+                break
+            seed += 1
+        name = env._objects_of_interest()[0]
+        events = []
+        for _ in range(12):
+            before = env._object_pos(name)
+            _, _, _, truncated, info = env.step(np.zeros(7))
+            if "perturbation" in info:
+                events.append((info["perturbation"], before, env._object_pos(name)))
+        ((event, before, after),) = events  # once per episode, at its drawn step
+        assert event["kind"] == "displace" and event["object"] == name and event["step"] == env._perturbation["step"]
+        moved = np.linalg.norm(after[:2] - before[:2])
+        assert 0.025 <= moved <= 0.055 and np.allclose(after[:2], event["to"][:2], atol=0.01)
+        assert truncated
+    finally:
+        env.close()
 
 
 def test_one_environment_holds_both_simulators(libero_env: LiberoEnv) -> None:
@@ -132,6 +156,4 @@ def test_eval_on_libero_takes_libero_suites_only(tmp_path: Path) -> None:
     bad = run("--suites", "spatial")
     assert bad.returncode == 2 and "unknown suites ['spatial'] for --sim libero" in bad.stderr
     assert "libero_spatial" in bad.stderr
-    bad = run("--dynamic")
-    assert bad.returncode == 2 and "dynamic scenes are the tabletop's" in bad.stderr
     assert not (tmp_path / "results.jsonl").exists()  # refused before anything ran
