@@ -98,8 +98,10 @@ def test_a_stretch_lets_a_prefetch_beat_a_latency_longer_than_the_horizon() -> N
     env, planner = StepEnv(length=80), SlowPlanner()
     cfg = EdgeConfig(policy="open-loop", execute_horizon=8)
     realtime = RealtimeConfig(hz=HZ, prefetch=True, stretch=4)
-    stats = RealtimeRuntime(env, planner, None, cfg, realtime=realtime).run_episode(0)
+    rt = RealtimeRuntime(env, planner, None, cfg, realtime=realtime)
+    stats = rt.run_episode(0)
     firsts = first_steps(env)
+    asks = [e["step"] for e in rt.events if e["kind"] == "plan_requested"]  # (a request may still be computing)
     assert len(firsts) >= 3 and stats.slow_steps > 0
     assert stats.hold_steps <= firsts[1][0] + 2  # (almost) no stalls after the first chunk
     slow_steps: set[int] = set()
@@ -111,10 +113,10 @@ def test_a_stretch_lets_a_prefetch_beat_a_latency_longer_than_the_horizon() -> N
         assert index == len(slowed) // 4  # it starts after the actions completed since it was asked
         assert all(i < 8 for _, i in slowed)
         slow_steps.update(range(asked, step))
-    if len(planner.seen_steps) > len(firsts):  # the last prefetch was still computing at the end
-        tail = env.executed[planner.seen_steps[-1] :]
+    if len(asks) > len(firsts):  # the last prefetch was still computing at the end
+        tail = env.executed[asks[-1] :]
         assert all(divmod(round(a[0] * 4000), 100)[1] < 8 for a in tail)
-        slow_steps.update(range(planner.seen_steps[-1], len(env.executed)))
+        slow_steps.update(range(asks[-1], len(env.executed)))
     assert stats.slow_steps == len(slow_steps)
     full = [t for step, t in enumerate(tags(env)) if step not in slow_steps and t[0] > 0]
     assert all(i < 8 for _, i in full)  # never past the execution horizon

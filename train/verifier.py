@@ -35,6 +35,7 @@ from svvla.server.oft import OFTPlanner
 from svvla.server.planner import Planner
 from svvla.train.data import Demo, SampleSet, content_hash, load_demos, normalize, observation, split_by_demo
 from svvla.train.loop import LoopConfig, export_atomic, run_args, run_loop, training_record
+from svvla.train.served import ServedPlanner
 
 T_BUCKETS = ((1, 8), (8, 16), (16, 32), (32, 64))
 
@@ -198,8 +199,6 @@ def open_planner(cfg: VerifierTrainConfig) -> Planner:
         raise ValueError("give the planner to train against: --planner FOLDER or --planner-connect ENDPOINT")
     if cfg.planner is not None:
         return OFTPlanner.load(cfg.planner)
-    from svvla.train.served import ServedPlanner
-
     return ServedPlanner(cfg.planner_connect, model=cfg.planner_model)
 
 
@@ -210,11 +209,21 @@ def train_verifier(
     planner: Planner | None = None,
 ) -> Path:
     """Train (or resume) and export `cfg.out/verifier`; returns that checkpoint folder. `planner`: the one
-    `cfg` names, already opened (`open_planner`)."""
+    `cfg` names, already opened (`open_planner`; else it is opened here, and closed at the end)."""
+    if planner is not None:
+        return _train_verifier(cfg, command, log, planner)
+    opened = open_planner(cfg)
+    try:
+        return _train_verifier(cfg, command, log, opened)
+    finally:
+        if isinstance(opened, ServedPlanner):
+            opened.close()
+
+
+def _train_verifier(cfg: VerifierTrainConfig, command: str, log: Callable[[str], None], planner: Planner) -> Path:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     cfg.out.mkdir(parents=True, exist_ok=True)
-    planner = planner or open_planner(cfg)
     spec = planner.spec()
     identity = PlannerIdentity.from_parts(spec.model, spec.checkpoint, spec.trained)
     vcfg = cfg.verifier or VerifierConfig(image_size=spec.image_shapes["agentview"][0], context_dim=spec.context_dim)
@@ -330,6 +339,6 @@ def main_args(args, argv: list[str]) -> int:
         print(f"svvla train verifier: {exc}", file=sys.stderr)
         return 2
     finally:
-        if planner is not None and hasattr(planner, "close"):
+        if isinstance(planner, ServedPlanner):
             planner.close()
     return 0
