@@ -160,7 +160,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run a verifier or gate trained for another planner than the server serves (refused by default)",
     )
-    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument(
+        "--image-size",
+        type=int,
+        default=None,
+        help="camera images' size in pixels (default: the size the planner's ServerInfo asks for)",
+    )
     p.add_argument("--plan-timeout", type=float, default=5.0, help="seconds to wait for one chunk")
     p.add_argument("--server-id", default=None, help="use this planner server only")
     p.add_argument("--model", default="oft", help="the planner model the servers serve (a plugin's name for its own)")
@@ -280,18 +285,26 @@ def _connect(args: argparse.Namespace) -> tuple[PlannerClient, LocalPlanner | No
     return client, local
 
 
-def _environment(args: argparse.Namespace) -> Any:
-    """The simulator `--sim` names, for `--suite` and `--task`."""
+def _environment(args: argparse.Namespace, info: Any) -> Any:
+    """The simulator `--sim` names, for `--suite` and `--task`, rendering at `--image-size` or else at
+    the size the planner asks for."""
+    size = args.image_size or _planner_image_size(info)
     if args.sim == "libero":
         from svvla.sim.libero import LiberoEnv
 
         task = None if args.task is None else int(args.task)
-        return LiberoEnv(args.suite, task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic)
+        return LiberoEnv(args.suite, task, image_size=size, max_steps=args.max_steps, dynamic=args.dynamic)
     from svvla.sim.env import TabletopEnv
 
-    return TabletopEnv(
-        args.suite, args.task, image_size=args.image_size, max_steps=args.max_steps, dynamic=args.dynamic
-    )
+    return TabletopEnv(args.suite, args.task, image_size=size, max_steps=args.max_steps, dynamic=args.dynamic)
+
+
+def _planner_image_size(info: Any) -> int:
+    """The one square image size every camera of the planner's `ServerInfo` has."""
+    sizes = {tuple(shape[:2]) for shape in info.image_shapes.values()}
+    if len(sizes) != 1 or len(next(iter(sizes))) != 2 or len(set(next(iter(sizes)))) != 1:
+        raise ValueError(f"planner {info.server_id} asks for images of {sorted(sizes)}: give --image-size")
+    return next(iter(sizes))[0]
 
 
 def _check_planner(checker: Any, what: str, info: Any, allow_any: bool) -> None:
@@ -501,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
 
                 edge_config = dataclasses.replace(edge_config, gate_correct=True, correct_min=GATE_CORRECT_MIN)
             edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
-            env = _environment(args)
+            env = _environment(args, info)
             uses_verifier = args.policy != "open-loop"
             _check_compatible(env, info, verifier if uses_verifier else None)
             sinks = []

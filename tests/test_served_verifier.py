@@ -102,8 +102,6 @@ def test_a_verifier_trained_against_a_served_planner_and_refused_by_another(
                     endpoint,
                     "--verifier",
                     str(path),
-                    "--image-size",
-                    "32",
                     "--episodes",
                     "1",
                     "--max-steps",
@@ -122,5 +120,6 @@ def test_a_verifier_trained_against_a_served_planner_and_refused_by_another(
     other = edge(planner_b)
     assert other.returncode == 2 and "was trained for planner oft (weights sha256" in other.stderr
     assert "--any-planner" in other.stderr and "Traceback" not in other.stderr
-    same = edge(planner_a)
+    same = edge(planner_a)  # its own planner: it runs, at the 32 px the planner asks for (no --image-size)
     assert same.returncode == 0, same.stderr
+    assert "success :" in same.stdout
