@@ -185,6 +185,21 @@ class OFTModel(nn.Module):
     ) -> tuple[torch.Tensor, ...]:
         """(actions (B, K, A), F0), and the auxiliary prediction (B, aux_dim) with `with_aux`."""
         cfg = self.cfg
+        tokens, _, context = self.encode(images, words, proprio)
+        q = tokens[:, -cfg.num_queries :]
+        actions = self.head(q).reshape(proprio.shape[0], cfg.chunk_size, cfg.action_dim)
+        if with_aux:
+            if self.aux_head is None:
+                raise ValueError("this model has no auxiliary head (aux_dim = 0)")
+            return actions, context, self.aux_head(q.mean(1))
+        return actions, context
+
+    def encode(
+        self, images: dict[str, torch.Tensor], words: torch.Tensor, proprio: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The top layer's tokens (layer-normed, (B, T, width)), their padding mask (B, T) and F0: what the
+        action head reads, and what an autoregressive decoder can attend to (`server/ar.py`)."""
+        cfg = self.cfg
         batch = proprio.shape[0]
         word_tokens = self.word_embed(words)
         cond = None
@@ -203,16 +218,10 @@ class OFTModel(nn.Module):
             x = layer(x, src_key_padding_mask=pad)
             if i == len(self.layers) - 2:
                 context = x
-        q = self.norm(x[:, -cfg.num_queries :])
-        actions = self.head(q).reshape(batch, cfg.chunk_size, cfg.action_dim)
         if cfg.context_mode == "pooled":
             keep = (~pad).unsqueeze(-1).to(context.dtype)
             context = (context * keep).sum(1) / keep.sum(1)
-        if with_aux:
-            if self.aux_head is None:
-                raise ValueError("this model has no auxiliary head (aux_dim = 0)")
-            return actions, context, self.aux_head(q.mean(1))
-        return actions, context
+        return self.norm(x), pad, context
 
 
 class OFTPlanner(Planner):

@@ -1,0 +1,178 @@
+"""`ar`: an autoregressive planner (OpenVLA's action tokens) and speculative decoding of its chunks.
+
+The paper's third family of baselines (Spec-VLA) speeds up an autoregressive VLA: a small draft
+model proposes action tokens and the big model checks them in one pass. This module holds the
+pieces that do not depend on training:
+
+- `ActionTokenizer`: OpenVLA's tokenisation. Each dimension of a normalised action in [-1, 1] falls
+  in one of 256 equal bins, and a token decodes to its bin's centre.
+- `ARModel`: the `oft` planner's observation encoder (`OFTModel.encode`, whose F0 comes from the same
+  layer as `oft`'s, so a verifier can use it too) under a causal decoder. The decoder emits a chunk
+  of `horizon` actions as `horizon * action_dim` tokens, dimension by dimension, cross-attending to
+  the observation's tokens.
+- `DraftModel`: a one-layer, narrow decoder over the same observation tokens. The target computes
+  those once per chunk anyway, so a draft pass costs only its own small decoder. This is EAGLE's
+  idea, reading the target's features, without its feature regression.
+- `greedy_decode` and `speculative_decode`. The draft proposes `gamma` tokens, and the target scores
+  all of them in one decoder pass. The longest accepted prefix is kept, then the target's own token
+  at the first rejection (or after the last acceptance). Acceptance is exact (the draft token is the
+  target's greedy choice) or relaxed, as in Spec-VLA (the bins lie at most `relax` apart). With exact
+  acceptance the chunk is the one greedy decoding returns; both functions count their passes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from svvla.server.oft import OFTConfig, OFTModel
+from torch import nn
+
+BINS = 256
+
+
+class ActionTokenizer:
+    """Normalised actions in [-1, 1] <-> bin indices 0 .. bins-1 (bins of equal width; OpenVLA's 256)."""
+
+    def __init__(self, bins: int = BINS) -> None:
+        self.bins = bins
+
+    def encode(self, actions: np.ndarray | torch.Tensor) -> torch.Tensor:
+        x = torch.as_tensor(actions, dtype=torch.float32).clamp(-1.0, 1.0)
+        return ((x + 1.0) * (self.bins / 2.0)).floor().clamp(0, self.bins - 1).long()
+
+    def decode(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Each token's bin centre."""
+        return (tokens.float() + 0.5) * (2.0 / self.bins) - 1.0
+
+
+class ARConfig(BaseModel):
+    """An `ar` planner: the observation encoder's architecture, the decoder's, the chunk it decodes."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    observation: OFTConfig = OFTConfig(aux_dim=0)
+    horizon: int = Field(default=4, ge=1)  # actions per chunk (the paper's speculative-decoding row: 4)
+    bins: int = Field(default=BINS, ge=2)
+    decoder_depth: int = Field(default=2, ge=1)
+    draft_width: int = Field(default=64, ge=8)
+    draft_heads: int = Field(default=2, ge=1)
+
+    @property
+    def length(self) -> int:
+        """Tokens per chunk."""
+        return self.horizon * self.observation.action_dim
+
+
+class _Decoder(nn.Module):
+    """A causal token decoder cross-attending to observation tokens (projected to its width)."""
+
+    def __init__(self, cfg: ARConfig, width: int, heads: int, depth: int) -> None:
+        super().__init__()
+        self.embed = nn.Embedding(cfg.bins + 1, width)  # the last index is the start token
+        self.pos = nn.Parameter(torch.randn(cfg.length + 1, width) * 0.02)
+        self.memory = nn.Linear(cfg.observation.width, width) if width != cfg.observation.width else nn.Identity()
+        layer = nn.TransformerDecoderLayer(
+            width, heads, 2 * width, 0.0, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.layers = nn.TransformerDecoder(layer, depth)
+        self.out = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, cfg.bins))
+        self.start = cfg.bins
+
+    def forward(self, prefix: torch.Tensor, memory: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+        """Logits (B, n + 1, bins) for the tokens after the start token and each of `prefix` (B, n)."""
+        start = torch.full((prefix.shape[0], 1), self.start, dtype=torch.long, device=prefix.device)
+        seq = torch.cat([start, prefix], 1)
+        x = self.embed(seq) + self.pos[: seq.shape[1]]
+        causal = nn.Transformer.generate_square_subsequent_mask(seq.shape[1], device=seq.device, dtype=x.dtype)
+        x = self.layers(x, self.memory(memory), tgt_mask=causal, tgt_is_causal=True, memory_key_padding_mask=pad)
+        return self.out(x)
+
+
+class ARModel(nn.Module):
+    """The target: `OFTModel`'s encoder (F0 from its second-to-top layer) and a causal action decoder."""
+
+    def __init__(self, cfg: ARConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = OFTModel(cfg.observation)
+        obs = cfg.observation
+        self.decoder = _Decoder(cfg, obs.width, obs.heads, cfg.decoder_depth)
+
+
+class DraftModel(nn.Module):
+    """The draft: a narrow one-layer decoder over the target's observation tokens."""
+
+    def __init__(self, cfg: ARConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.decoder = _Decoder(cfg, cfg.draft_width, cfg.draft_heads, 1)
+
+
+@dataclass
+class Decoded:
+    """A batch of decoded chunks and what they cost."""
+
+    tokens: torch.Tensor  # (B, horizon * action_dim)
+    context: torch.Tensor  # F0 (B, ...)
+    target_passes: int  # decoder passes of the target (its one encoder pass not counted)
+    draft_passes: int = 0
+    accepted: list[int] | None = None  # draft tokens accepted at each verification pass
+
+
+@torch.inference_mode()
+def greedy_decode(
+    model: ARModel, images: dict[str, torch.Tensor], words: torch.Tensor, proprio: torch.Tensor
+) -> Decoded:
+    """Plain greedy decoding: one target decoder pass per token."""
+    memory, pad, context = model.encoder.encode(images, words, proprio)
+    tokens = torch.zeros((proprio.shape[0], 0), dtype=torch.long, device=proprio.device)
+    for _ in range(model.cfg.length):
+        nxt = model.decoder(tokens, memory, pad)[:, -1].argmax(-1, keepdim=True)
+        tokens = torch.cat([tokens, nxt], 1)
+    return Decoded(tokens, context, target_passes=model.cfg.length)
+
+
+@torch.inference_mode()
+def speculative_decode(
+    model: ARModel,
+    draft: DraftModel,
+    images: dict[str, torch.Tensor],
+    words: torch.Tensor,
+    proprio: torch.Tensor,
+    gamma: int = 4,
+    relax: int = 0,
+) -> Decoded:
+    """Draft `gamma` tokens, verify them in one target pass, keep the accepted prefix and the target's
+    next token; `relax` > 0 accepts a draft token within that many bins of the target's choice
+    (Spec-VLA's relaxed acceptance; 0: exact). One observation at a time (accepted lengths differ)."""
+    if proprio.shape[0] != 1:
+        raise ValueError("speculative decoding runs one observation at a time")
+    if gamma < 1 or relax < 0:
+        raise ValueError("gamma must be >= 1 and relax >= 0")
+    memory, pad, context = model.encoder.encode(images, words, proprio)
+    length = model.cfg.length
+    tokens = torch.zeros((1, 0), dtype=torch.long, device=proprio.device)
+    target_passes = draft_passes = 0
+    accepted: list[int] = []
+    while tokens.shape[1] < length:
+        n = min(gamma, length - tokens.shape[1])
+        proposal = tokens
+        for _ in range(n):  # the draft's greedy proposal, one draft pass per token
+            nxt = draft.decoder(proposal, memory, pad)[:, -1].argmax(-1, keepdim=True)
+            proposal = torch.cat([proposal, nxt], 1)
+            draft_passes += 1
+        drafted = proposal[:, tokens.shape[1] :]
+        # one target pass scores every drafted position and the one after the last
+        choice = model.decoder(proposal, memory, pad)[:, tokens.shape[1] :].argmax(-1)  # (1, n + 1)
+        target_passes += 1
+        ok = (drafted - choice[:, :n]).abs() <= relax
+        k = int(ok[0].long().cumprod(0).sum())  # the accepted prefix
+        accepted.append(k)
+        keep = drafted[:, :k]
+        if tokens.shape[1] + k < length:  # the target's own token where the draft was rejected (or after it)
+            keep = torch.cat([keep, choice[:, k : k + 1]], 1)
+        tokens = torch.cat([tokens, keep], 1)
+    return Decoded(tokens[:, :length], context, target_passes, draft_passes, accepted)
