@@ -58,6 +58,10 @@ class ServerTiming(BaseModel):
     queue_ms: float = Field(ge=0)
     inference_ms: float = Field(ge=0)
     batch_size: int = Field(default=1, ge=1)
+    # a planner that decodes token by token (`ar`): its decoder passes for this chunk, the big model's
+    # and a draft model's (speculative decoding); None for one that decodes a chunk in one pass (`oft`)
+    target_passes: int | None = Field(default=None, ge=0)
+    draft_passes: int | None = Field(default=None, ge=0)
 
 
 class Plan(_Base):

@@ -22,12 +22,19 @@ pieces that do not depend on training:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
-from svvla.server.oft import OFTConfig, OFTModel
+from safetensors.torch import load_file, save_file
+from svvla.protocol import Observation
+from svvla.server.oft import Normalization, OFTConfig, OFTModel, OFTPlanner
+from svvla.server.planner import PlanBatch, Planner, PlannerSpec
 from torch import nn
 
 BINS = 256
@@ -176,3 +183,121 @@ def speculative_decode(
             keep = torch.cat([keep, choice[:, k : k + 1]], 1)
         tokens = torch.cat([tokens, keep], 1)
     return Decoded(tokens[:, :length], context, target_passes, draft_passes, accepted)
+
+
+MODEL_NAME = "ar"
+WEIGHTS_FILE = "model.safetensors"
+DRAFT_FILE = "draft.safetensors"
+CONFIG_FILE = "config.json"
+
+
+class ARPlanner(Planner):
+    """`ARModel` (and a `DraftModel`, for speculative decoding) behind the `Planner` interface: chunks of
+    `horizon` actions decoded token by token; each chunk's decoder passes go back in its reply."""
+
+    def __init__(
+        self,
+        model: ARModel,
+        draft: DraftModel | None = None,
+        norm: Normalization | None = None,
+        device: str = "cpu",
+        trained: bool = False,
+        checkpoint: str | None = None,
+        gamma: int = 4,
+        relax: int = 0,
+    ) -> None:
+        self.model = model.to(device).eval()
+        self.draft = draft.to(device).eval() if draft is not None else None
+        self.cfg = model.cfg
+        self.gamma, self.relax = gamma, relax
+        # observations are read as the `oft` planner reads them (its preprocessing and bounds)
+        self._obs = OFTPlanner(model.encoder, norm, device, trained, checkpoint)
+        self.tokenizer = ActionTokenizer(self.cfg.bins)
+
+    @classmethod
+    def fresh(cls, cfg: ARConfig | None = None, seed: int = 0, device: str = "cpu", draft: bool = True) -> ARPlanner:
+        """Randomly initialised (untrained), deterministic per seed; with a draft model unless `draft` is False."""
+        torch.manual_seed(seed)
+        cfg = cfg or ARConfig()
+        return cls(ARModel(cfg), DraftModel(cfg) if draft else None, device=device)
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu") -> ARPlanner:
+        path = Path(path)
+        meta = json.loads((path / CONFIG_FILE).read_text())
+        if meta.get("model") != MODEL_NAME:
+            raise ValueError(f"{path} holds a {meta.get('model')!r} checkpoint, not {MODEL_NAME!r}")
+        cfg = ARConfig.model_validate(meta["config"])
+        model = ARModel(cfg)
+        model.load_state_dict(load_file(path / WEIGHTS_FILE, device="cpu"))
+        draft = None
+        if (path / DRAFT_FILE).is_file():
+            draft = DraftModel(cfg)
+            draft.load_state_dict(load_file(path / DRAFT_FILE, device="cpu"))
+        digest = hashlib.sha256((path / WEIGHTS_FILE).read_bytes()).hexdigest()[:16]
+        decoding = meta.get("decoding", {})
+        return cls(
+            model,
+            draft,
+            Normalization.model_validate(meta["normalization"]),
+            device,
+            trained=True,
+            checkpoint=f"{path.resolve().name} (weights sha256 {digest})",
+            gamma=int(decoding.get("gamma", 4)),
+            relax=int(decoding.get("relax", 0)),
+        )
+
+    def save(self, path: str | Path, extra: dict | None = None) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        save_file({k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}, path / WEIGHTS_FILE)
+        if self.draft is not None:
+            state = {k: v.detach().cpu().contiguous() for k, v in self.draft.state_dict().items()}
+            save_file(state, path / DRAFT_FILE)
+        meta = {
+            "model": MODEL_NAME,
+            "config": self.cfg.model_dump(mode="json"),
+            "normalization": self._obs.norm.model_dump(mode="json"),
+            "decoding": {"gamma": self.gamma, "relax": self.relax},
+            **(extra or {}),
+        }
+        (path / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
+
+    def spec(self) -> PlannerSpec:
+        return replace(self._obs.spec(), model=MODEL_NAME, chunk_size=self.cfg.horizon)
+
+    @torch.inference_mode()
+    def plan(self, observations: Sequence[Observation]) -> PlanBatch:
+        images, words, proprio = self._obs.preprocess(observations)
+        if self.draft is None:  # plain greedy decoding, the whole batch at once
+            out = greedy_decode(self.model, images, words, proprio)
+            tokens, contexts = out.tokens, out.context
+            passes = np.array([[out.target_passes, 0]] * len(observations))
+        else:  # speculative decoding, one observation at a time
+            outs = [
+                speculative_decode(
+                    self.model,
+                    self.draft,
+                    {cam: x[i : i + 1] for cam, x in images.items()},
+                    words[i : i + 1],
+                    proprio[i : i + 1],
+                    self.gamma,
+                    self.relax,
+                )
+                for i in range(len(observations))
+            ]
+            tokens = torch.cat([o.tokens for o in outs])
+            contexts = torch.cat([o.context for o in outs])
+            passes = np.array([[o.target_passes, o.draft_passes] for o in outs])
+        normalised = self.tokenizer.decode(tokens).reshape(len(observations), self.cfg.horizon, -1)
+        return PlanBatch(
+            actions=self._obs.unnormalize(normalised.cpu().numpy()),
+            contexts=np.ascontiguousarray(contexts.float().cpu().numpy()),
+            passes=passes,
+        )
+
+
+def serve(checkpoint: Path | None, device: str, seed: int) -> ARPlanner:
+    """`svvla-planner-server --model ar` (the `svvla.planners` entry point): the checkpoint, or a fresh
+    (untrained) planner with its draft model."""
+    return ARPlanner.load(checkpoint, device) if checkpoint is not None else ARPlanner.fresh(seed=seed, device=device)

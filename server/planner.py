@@ -29,10 +29,12 @@ class PlannerSpec:
 
 @dataclass(frozen=True)
 class PlanBatch:
-    """Chunks (B, K, action_dim) in environment units and contexts F0 (B, context_dim), float32."""
+    """Chunks (B, K, action_dim) in environment units and contexts F0 (B, context_dim), float32; for a
+    planner that decodes token by token, the passes each chunk took (B, 2: target, draft)."""
 
     actions: np.ndarray
     contexts: np.ndarray
+    passes: np.ndarray | None = None
 
 
 class Planner(ABC):

@@ -323,7 +323,11 @@ class PlannerService:
                     actions=out.actions[i],
                     context=out.contexts[i],
                     server_timing=ServerTiming(
-                        queue_ms=(start - p.received) * 1000.0, inference_ms=inference_ms, batch_size=len(batch)
+                        queue_ms=(start - p.received) * 1000.0,
+                        inference_ms=inference_ms,
+                        batch_size=len(batch),
+                        target_passes=None if out.passes is None else int(out.passes[i, 0]),
+                        draft_passes=None if out.passes is None else int(out.passes[i, 1]),
                     ),
                 )
                 with p.query as query:

@@ -83,3 +83,44 @@ def test_relaxed_acceptance_trades_exactness_for_target_passes(models: tuple[ARM
     with pytest.raises(ValueError, match="one observation"):
         speculative_decode(model, draft, batch, observation(0)[1].repeat(2, 1), torch.zeros(2, 8))
     assert np.isfinite(ActionTokenizer().decode(specs[0].tokens).numpy()).all()
+
+
+def test_an_ar_planner_is_served_and_says_what_each_chunk_cost(tmp_path, endpoint: str) -> None:
+    from svvla.client import PlannerClient
+    from svvla.protocol import Observation
+    from svvla.protocol.actions import normalize
+    from svvla.server.ar import ARPlanner
+
+    from .conftest import start_server
+
+    torch.manual_seed(3)
+    planner = ARPlanner(ARModel(TINY), DraftModel(TINY), gamma=3)
+    planner.save(tmp_path / "ar")
+    loaded = ARPlanner.load(tmp_path / "ar")
+    assert loaded.gamma == 3 and loaded.draft is not None and loaded.spec().chunk_size == TINY.horizon
+    rng = np.random.default_rng(0)
+    obs = Observation(
+        images={c: rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for c in ("agentview", "wrist")},
+        proprio=rng.normal(size=8).astype(np.float32),
+        instruction="put the bowl on the plate",
+    )
+    here = loaded.plan([obs])
+    np.testing.assert_array_equal(here.actions, planner.plan([obs]).actions)  # the saved weights, exactly
+    server = start_server(endpoint, "srv-ar", "--model", "ar", "--checkpoint", str(tmp_path / "ar"))
+    try:
+        with PlannerClient([endpoint], model="ar") as client:
+            client.wait_for_server(timeout=60)
+            info = client.info()
+            assert (info.model, info.chunk_size, info.trained) == ("ar", TINY.horizon, True)
+            plan = client.plan(obs, timeout=30)
+    finally:
+        server.kill()
+        server.wait()
+    assert plan.actions.shape == (TINY.horizon, 7)
+    np.testing.assert_allclose(plan.actions, here.actions[0], atol=1e-6)  # the same greedy-exact chunk
+    # every action dimension decodes to a bin centre, and the reply counts the passes it took
+    bins = (normalize(plan.actions, np.array(info.action_low), np.array(info.action_high)) + 1) * 128 - 0.5
+    np.testing.assert_allclose(bins, np.round(bins), atol=1e-3)
+    timing = plan.server_timing
+    assert timing.target_passes == int(here.passes[0, 0]) and 1 <= timing.target_passes <= TINY.length
+    assert timing.draft_passes == int(here.passes[0, 1]) and timing.draft_passes >= timing.target_passes - 1
