@@ -89,6 +89,11 @@ class Perturber:
         return event
 
 
+def directions(angle: float) -> list[float]:
+    """The 16 directions a moved object tries: `angle`, then alternately 22.5 degrees either side of it."""
+    return [angle + ((k + 1) // 2) * (np.pi / 8) * (-1) ** k for k in range(16)]
+
+
 def _move(env: TabletopEnv, name: str, distance: float, angle: float) -> np.ndarray | None:
     """Put `name` on the table `distance` away, first towards `angle`, else the nearest free direction."""
     start = env.body_pos(name)[:2]
@@ -101,8 +106,7 @@ def _move(env: TabletopEnv, name: str, distance: float, angle: float) -> np.ndar
         for o in env.suite.objects()
         if o.name not in skip
     ]
-    for k in range(16):  # angle, then alternately 22.5 degrees either side of it
-        a = angle + ((k + 1) // 2) * (np.pi / 8) * (-1) ** k
+    for a in directions(angle):
         xy = start + distance * np.array([np.cos(a), np.sin(a)])
         if not (AREA[0][0] <= xy[0] <= AREA[0][1] and AREA[1][0] <= xy[1] <= AREA[1][1]):
             continue

@@ -30,7 +30,7 @@ START_Z = 0.25
 # every other live renderer in the process returns wrong images (measured: mean abs error 35/255
 # against a fresh process). So renderers of closed environments are kept, not freed; each holds
 # only a 128x128 offscreen buffer.
-_RETIRED_RENDERERS: list[mujoco.Renderer] = []
+_RETIRED_RENDERERS: list[Any] = []  # MuJoCo renderers, and LIBERO environments (their renderers inside)
 
 
 class SceneHook(Protocol):
@@ -42,6 +42,23 @@ class SceneHook(Protocol):
     def after_step(self, env: TabletopEnv) -> dict[str, Any] | None:
         """The event to report in `info["perturbation"]` when the scene changed at this step, else None."""
         ...
+
+
+def observation_space(image_size: int, cameras: tuple[str, ...] | list[str]) -> spaces.Dict:
+    """What every environment here observes (the runtime's and the planner's contract): square RGB
+    images per camera, an 8-D proprio, the instruction."""
+    img = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
+    return spaces.Dict(
+        {
+            "images": spaces.Dict({name: img for name in cameras}),
+            "proprio": spaces.Box(-np.inf, np.inf, (8,), np.float32),
+            "instruction": spaces.Text(max_length=256, charset=" abcdefghijklmnopqrstuvwxyz0123456789,.'-"),
+        }
+    )
+
+
+ACTION_SPACE = spaces.Box(-1.0, 1.0, (7,), np.float32)
+"""End-effector position and axis-angle deltas, and the gripper (-1 open, +1 closed)."""
 
 
 class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
@@ -89,15 +106,8 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.episode: Episode | None = None
         self.steps = 0
         self._gripper_cmd = -1.0
-        img = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
-        self.observation_space = spaces.Dict(
-            {
-                "images": spaces.Dict({name: img for name in CAMERAS}),
-                "proprio": spaces.Box(-np.inf, np.inf, (8,), np.float32),
-                "instruction": spaces.Text(max_length=256, charset=" abcdefghijklmnopqrstuvwxyz0123456789,.'-"),
-            }
-        )
-        self.action_space = spaces.Box(-1.0, 1.0, (7,), np.float32)
+        self.observation_space = observation_space(image_size, CAMERAS)
+        self.action_space = ACTION_SPACE
 
     # ---- gymnasium API -------------------------------------------------------------------------
 

@@ -27,7 +27,8 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
+from svvla.sim.dynamic import directions
+from svvla.sim.env import _RETIRED_RENDERERS, ACTION_SPACE, observation_space
 
 SUITE_MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
 """OpenVLA-OFT's step limits per suite (the longest demonstration of each, with a margin)."""
@@ -96,15 +97,8 @@ class LiberoEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.steps = 0
         self.instruction = ""
         self.current_task = -1
-        img = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
-        self.observation_space = spaces.Dict(
-            {
-                "images": spaces.Dict({name: img for name in CAMERAS}),
-                "proprio": spaces.Box(-np.inf, np.inf, (8,), np.float32),
-                "instruction": spaces.Text(max_length=256, charset=" abcdefghijklmnopqrstuvwxyz0123456789,.'-"),
-            }
-        )
-        self.action_space = spaces.Box(-1.0, 1.0, (7,), np.float32)
+        self.observation_space = observation_space(image_size, list(CAMERAS))
+        self.action_space = ACTION_SPACE
 
     def _make(self, task: int) -> Any:
         """LIBERO's offscreen environment for `task` (kept while episodes stay on that task)."""
@@ -206,8 +200,7 @@ class LiberoEnv(gym.Env[dict[str, Any], np.ndarray]):
         joint = env.objects_dict[name].joints[0]
         qpos = np.asarray(env.sim.data.get_joint_qpos(joint), np.float64).copy()
         others = [self._object_pos(o)[:2] for o in env.objects_dict if o not in (name, self._objects_of_interest()[0])]
-        for k in range(16):  # angle, then alternately 22.5 degrees either side of it
-            a = angle + ((k + 1) // 2) * (np.pi / 8) * (-1) ** k
+        for a in directions(angle):
             xy = qpos[:2] + distance * np.array([np.cos(a), np.sin(a)])
             if all(np.linalg.norm(xy - o) >= CLEARANCE for o in others):
                 qpos[:2] = xy
@@ -235,6 +228,8 @@ class LiberoEnv(gym.Env[dict[str, Any], np.ndarray]):
         raise NotImplementedError("LiberoEnv renders through its observations (obs['images'])")
 
     def close(self) -> None:
+        """Let the environment go without freeing its renderer: freeing an EGL context breaks every other
+        renderer of the process (`svvla.sim.env._RETIRED_RENDERERS`), the tabletop's included."""
         if self._env is not None:
-            self._env.close()
+            _RETIRED_RENDERERS.append(self._env)
             self._env, self._env_task = None, None
