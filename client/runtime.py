@@ -69,7 +69,7 @@ class EpisodeStats:
     fallbacks: int = 0  # rejected actions of a chunk too young to replan, replaced by the verifier's
     corrections: int = 0  # planned actions replaced by a correcting gate's estimate of a fresh plan's
     hold_steps: int = 0
-    slow_steps: int = 0  # real time with a stretch: steps that executed part of an action while a replan computed
+    slow_steps: int = 0  # real time with a stretch: steps that ran part of an action while the next chunk computed
     faults: int = 0
     planner_ms: float = 0.0
     transport_ms: float = 0.0
@@ -128,7 +128,7 @@ class Episode:
     idx: int = 0
     first: int = 0
     gap: int = 1  # replan backoff
-    part: int = 0  # real time with a stretch: steps already spent on chunk[idx] while a replan computes
+    part: int = 0  # real time with a stretch: steps already spent on chunk[idx] while the next chunk computes
     last_action: np.ndarray | None = None
     faults_in_row: int = 0
     pending: _Request | None = None

@@ -33,6 +33,11 @@ START_Z = 0.25
 _RETIRED_RENDERERS: list[Any] = []  # MuJoCo renderers, and LIBERO environments (their renderers inside)
 
 
+def retire(renderer: Any) -> None:
+    """Keep a closed environment's renderer (or a whole LIBERO environment) alive instead of freeing it."""
+    _RETIRED_RENDERERS.append(renderer)
+
+
 class SceneHook(Protocol):
     """Changes the scene while an episode runs (dynamic scenes): told when an episode starts, with the
     environment's seeded generator, and called after every control step."""
@@ -162,7 +167,7 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
 
     def close(self) -> None:
         if getattr(self, "_renderer", None) is not None:  # (__init__ may have failed before it was set)
-            _RETIRED_RENDERERS.append(self._renderer)  # see _RETIRED_RENDERERS: never freed
+            retire(self._renderer)  # see _RETIRED_RENDERERS: never freed
             self._renderer = None
 
     def __del__(self) -> None:

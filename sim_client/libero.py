@@ -28,7 +28,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from svvla.sim.dynamic import directions
-from svvla.sim.env import _RETIRED_RENDERERS, ACTION_SPACE, observation_space
+from svvla.sim.env import ACTION_SPACE, observation_space, retire
 
 SUITE_MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
 """OpenVLA-OFT's step limits per suite (the longest demonstration of each, with a margin)."""
@@ -229,7 +229,7 @@ class LiberoEnv(gym.Env[dict[str, Any], np.ndarray]):
 
     def close(self) -> None:
         """Let the environment go without freeing its renderer: freeing an EGL context breaks every other
-        renderer of the process (`svvla.sim.env._RETIRED_RENDERERS`), the tabletop's included."""
+        renderer of the process (`svvla.sim.env.retire`), the tabletop's included."""
         if self._env is not None:
-            _RETIRED_RENDERERS.append(self._env)
+            retire(self._env)
             self._env, self._env_task = None, None
