@@ -25,8 +25,9 @@ from svvla.client.local_planner import LocalPlanner
 from svvla.client.planner_client import PlannerClient
 from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
 from svvla.client.runtime import EdgeConfig, EdgeRuntime, EpisodeStats, episode_means
+from svvla.client.verifier import Verifier
 from svvla.protocol.session import DEFAULT_ENDPOINT, add_session_args, session_config_from_args
-from svvla.sim.libero import LIBERO_SUITES
+from svvla.sim.simulators import DEFAULT_SUITES, SIMULATORS
 from svvla.sim.tasks import SUITES
 
 log = logging.getLogger("svvla.edge")
@@ -38,14 +39,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--sim",
-        choices=["mujoco", "libero"],
+        choices=list(SIMULATORS),
         default="mujoco",
         help="environment: the tabletop suites (mujoco) or LIBERO's (libero; pip install 'svvla[libero]')",
     )
     p.add_argument(
         "--suite",
         default=None,
-        choices=[*sorted(SUITES), *LIBERO_SUITES],
+        choices=[suite for suites in SIMULATORS.values() for suite in suites],
         help="task suite (default: spatial, or libero_spatial with --sim libero)",
     )
     p.add_argument(
@@ -285,34 +286,20 @@ def _connect(args: argparse.Namespace) -> tuple[PlannerClient, LocalPlanner | No
     return client, local
 
 
-def _environment(args: argparse.Namespace, info: Any) -> Any:
-    """The simulator `--sim` names, for `--suite` and `--task`, rendering at `--image-size` or else at
-    the size the planner asks for."""
-    size = args.image_size or _planner_image_size(info)
-    if args.sim == "libero":
-        from svvla.sim.libero import LiberoEnv
-
-        task = None if args.task is None else int(args.task)
-        return LiberoEnv(args.suite, task, image_size=size, max_steps=args.max_steps, dynamic=args.dynamic)
-    from svvla.sim.env import TabletopEnv
-
-    return TabletopEnv(args.suite, args.task, image_size=size, max_steps=args.max_steps, dynamic=args.dynamic)
-
-
 def _planner_image_size(info: Any) -> int:
     """The one square image size every camera of the planner's `ServerInfo` has."""
     sizes = {tuple(shape[:2]) for shape in info.image_shapes.values()}
-    if len(sizes) != 1 or len(next(iter(sizes))) != 2 or len(set(next(iter(sizes)))) != 1:
+    if len(sizes) != 1 or len(set(next(iter(sizes)))) != 1:
         raise ValueError(f"planner {info.server_id} asks for images of {sorted(sizes)}: give --image-size")
     return next(iter(sizes))[0]
 
 
-def _check_planner(checker: Any, what: str, info: Any, allow_any: bool) -> None:
+def _check_planner(checker: Verifier, what: str, info: Any, allow_any: bool) -> None:
     """Refuse a checker trained for another planner than the server serves (its F0 and chunks mean
     nothing to it), unless `allow_any`; a checker whose record predates the planner's identity is not checked."""
     from svvla.protocol.identity import PlannerIdentity
 
-    trained_for = getattr(checker, "trained_for", None)
+    trained_for = checker.trained_for
     serving = PlannerIdentity.of(info)
     if trained_for is None or trained_for.matches(serving):
         return
@@ -456,8 +443,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         print("svvla-edge: --episodes must be >= 1", file=sys.stderr)
         return 2
-    args.suite = args.suite or ("libero_spatial" if args.sim == "libero" else "spatial")
-    if (args.sim == "libero") != (args.suite in LIBERO_SUITES):
+    args.suite = args.suite or DEFAULT_SUITES[args.sim][0]
+    if args.suite not in SIMULATORS[args.sim]:
         print(f"svvla-edge: suite {args.suite!r} is not one of --sim {args.sim}'s", file=sys.stderr)
         return 2
     if args.sim == "libero":
@@ -484,6 +471,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
 
     import torch
+    from svvla.sim.simulators import make_environment
 
     torch.set_num_threads(1)  # the edge shares its cores with the simulator
     try:
@@ -514,7 +502,13 @@ def main(argv: list[str] | None = None) -> int:
 
                 edge_config = dataclasses.replace(edge_config, gate_correct=True, correct_min=GATE_CORRECT_MIN)
             edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
-            env = _environment(args, info)
+            env = make_environment(
+                args.suite,
+                args.task,
+                image_size=args.image_size or _planner_image_size(info),
+                max_steps=args.max_steps,
+                dynamic=args.dynamic,
+            )
             uses_verifier = args.policy != "open-loop"
             _check_compatible(env, info, verifier if uses_verifier else None)
             sinks = []

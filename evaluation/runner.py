@@ -98,13 +98,11 @@ class _Bench:
         """One episode through the real server; its results row. `record`: its Rerun recording goes here."""
         from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
         from svvla.client.runtime import EdgeRuntime
-        from svvla.sim.env import TabletopEnv
-        from svvla.sim.libero import LIBERO_SUITES, LiberoEnv
+        from svvla.sim.simulators import make_environment
 
         cfg = self.cfg
         if suite not in self.envs:
-            make = LiberoEnv if suite in LIBERO_SUITES else TabletopEnv
-            self.envs[suite] = make(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
+            self.envs[suite] = make_environment(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
         verifier = None
         if method.verifier == "self":  # the bound of evaluation/oracles.py, one per environment
             verifier = self._self_verifier(suite)

@@ -10,12 +10,18 @@ from __future__ import annotations
 
 import re
 from dataclasses import asdict, dataclass
-from typing import Any
-
-from svvla.protocol.messages import ServerInfo
+from typing import Any, Protocol
 
 _WEIGHTS = re.compile(r"weights sha256 ([0-9a-f]{8,64})")
 _HEX = re.compile(r"[0-9a-f]{8,64}")
+
+
+class Describes(Protocol):
+    """What names a planner: a server's `ServerInfo`, or a planner's own `PlannerSpec`."""
+
+    model: str
+    checkpoint: str | None
+    trained: bool
 
 
 @dataclass(frozen=True)
@@ -34,8 +40,8 @@ class PlannerIdentity:
         return cls(model, found.group(1) if found else checkpoint)
 
     @classmethod
-    def of(cls, info: ServerInfo) -> PlannerIdentity:
-        """The identity of what a server serves."""
+    def of(cls, info: Describes) -> PlannerIdentity:
+        """The identity of what a server serves (its `ServerInfo`), or of a planner (its `PlannerSpec`)."""
         return cls.from_parts(info.model, info.checkpoint, info.trained)
 
     def matches(self, other: PlannerIdentity) -> bool:

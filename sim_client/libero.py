@@ -28,11 +28,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from svvla.sim.dynamic import directions
-from svvla.sim.env import ACTION_SPACE, observation_space, retire
-
-SUITE_MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
-"""OpenVLA-OFT's step limits per suite (the longest demonstration of each, with a margin)."""
-LIBERO_SUITES = tuple(SUITE_MAX_STEPS)
+from svvla.sim.simulators import LIBERO_SUITES, SUITE_MAX_STEPS
 
 SETTLE_STEPS = 10  # no-op steps before the policy acts: objects dropped into the scene come to rest
 NOOP = np.array([0, 0, 0, 0, 0, 0, -1], np.float64)  # no motion, gripper open
@@ -97,6 +93,8 @@ class LiberoEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.steps = 0
         self.instruction = ""
         self.current_task = -1
+        from svvla.sim.env import ACTION_SPACE, observation_space  # (MuJoCo's import: not for the suite names)
+
         self.observation_space = observation_space(image_size, list(CAMERAS))
         self.action_space = ACTION_SPACE
 
@@ -231,5 +229,7 @@ class LiberoEnv(gym.Env[dict[str, Any], np.ndarray]):
         """Let the environment go without freeing its renderer: freeing an EGL context breaks every other
         renderer of the process (`svvla.sim.env.retire`), the tabletop's included."""
         if self._env is not None:
+            from svvla.sim.env import retire
+
             retire(self._env)
             self._env, self._env_task = None, None

@@ -78,17 +78,15 @@ def _train_gate(args: argparse.Namespace) -> int:
     return main_args(args, args.argv)
 
 
-_DEFAULT_SUITES = {"mujoco": "spatial,object,goal", "libero": "libero_spatial,libero_object,libero_goal"}
-
-
 def _eval(args: argparse.Namespace) -> int:
     from svvla.client.config import parse_settings
     from svvla.evaluation.runner import EvalConfig, run_eval
+    from svvla.sim.simulators import DEFAULT_SUITES, SIMULATORS
 
     try:
         cfg = EvalConfig(
             out=args.out,
-            suites=(args.suites or _DEFAULT_SUITES[args.sim]).split(","),
+            suites=args.suites.split(",") if args.suites else list(DEFAULT_SUITES[args.sim]),
             methods=args.methods.split(","),
             episodes=args.episodes,
             first_seed=args.first_seed,
@@ -109,10 +107,7 @@ def _eval(args: argparse.Namespace) -> int:
             planner_latency_ms=args.planner_latency_ms,
             settings=parse_settings(args.set),
         )
-        from svvla.sim.libero import LIBERO_SUITES
-        from svvla.sim.tasks import SUITES
-
-        known = LIBERO_SUITES if args.sim == "libero" else tuple(SUITES)
+        known = SIMULATORS[args.sim]
         unknown = [s for s in cfg.suites if s not in known]
         if unknown or cfg.episodes < 1:
             raise ValueError(
@@ -230,6 +225,7 @@ def _add_run_args(parser: argparse.ArgumentParser, steps: int, lr: float) -> Non
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from svvla.sim.simulators import SIMULATORS
     from svvla.sim.tasks import SUITES
 
     parser = argparse.ArgumentParser(prog="svvla", description=__doc__)
@@ -374,7 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument(
         "--sim",
-        choices=["mujoco", "libero"],
+        choices=list(SIMULATORS),
         default="mujoco",
         help="the tabletop suites (mujoco) or LIBERO's (libero: pip install 'svvla[libero]', docs/libero.md)",
     )

@@ -55,14 +55,18 @@ class Frames:
         """The dataset's frames, compressed when it is stored as plain gzip chunks of one frame each
         (what `svvla data collect` writes), else decoded in full; `upright`: each frame turned by 180
         degrees (LIBERO's cameras render upside down)."""
+
+        def decoded() -> np.ndarray:
+            return np.ascontiguousarray(ds[:][:, ::-1, ::-1]) if upright else ds[:]
+
         one_frame = ds.chunks == (1, *ds.shape[1:])
         if ds.compression != "gzip" or not one_frame or ds.shuffle or ds.fletcher32 or ds.dtype != np.uint8:
-            return np.ascontiguousarray(ds[:][:, ::-1, ::-1]) if upright else ds[:]
+            return decoded()
         blobs = []
         for t in range(ds.shape[0]):
             mask, blob = ds.id.read_direct_chunk((t,) + (0,) * (ds.ndim - 1))
             if mask:  # a filter was skipped for this chunk: its bytes are not plain deflate
-                return np.ascontiguousarray(ds[:][:, ::-1, ::-1]) if upright else ds[:]
+                return decoded()
             blobs.append(blob)
         return cls(blobs, tuple(ds.shape[1:]), upright)
 

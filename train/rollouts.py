@@ -147,9 +147,8 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
     torch.set_num_threads(1)
     cfg.out.mkdir(parents=True, exist_ok=True)
     planner = OFTPlanner.load(cfg.planner)
-    spec = planner.spec()
     meta = {k: str(v) for k, v in asdict(cfg).items()}
-    meta["planner_identity"] = PlannerIdentity.from_parts(spec.model, spec.checkpoint, spec.trained).to_json()
+    meta["planner_identity"] = PlannerIdentity.of(planner.spec()).to_json()
     (cfg.out / ROLLOUT_FILE).write_text(json.dumps(meta, indent=2))
     verifier = None
     if cfg.verifier is not None:

@@ -13,7 +13,6 @@ from collections.abc import Sequence
 import numpy as np
 from svvla.client.planner_client import PlannerClient
 from svvla.protocol import Observation, ServerInfo
-from svvla.protocol.identity import PlannerIdentity
 from svvla.server.planner import PlanBatch, Planner, PlannerSpec
 
 
@@ -28,15 +27,13 @@ class ServedPlanner(Planner):
         wait: float = 30.0,
         concurrency: int = 16,
     ) -> None:
-        probe = PlannerClient(connect, model=model, timeout=timeout)
+        self.client = PlannerClient(connect, model=model, timeout=timeout, max_async=concurrency)
         try:
-            server_id = probe.wait_for_server(timeout=wait)
-        finally:
-            probe.close()
-        self.client = PlannerClient(connect, model=model, server_id=server_id, timeout=timeout, max_async=concurrency)
-        self.client.wait_for_server(timeout=wait)
-        self.info: ServerInfo = self.client.info()
-        self.identity = PlannerIdentity.of(self.info)
+            self.client.server_id = self.client.wait_for_server(timeout=wait)  # pinned from here on
+            self.info: ServerInfo = self.client.info()
+        except BaseException:
+            self.client.close()
+            raise
 
     def spec(self) -> PlannerSpec:
         i = self.info

@@ -225,7 +225,7 @@ def _train_verifier(cfg: VerifierTrainConfig, command: str, log: Callable[[str],
         torch.set_num_threads(cfg.threads)
     cfg.out.mkdir(parents=True, exist_ok=True)
     spec = planner.spec()
-    identity = PlannerIdentity.from_parts(spec.model, spec.checkpoint, spec.trained)
+    identity = PlannerIdentity.of(spec)
     vcfg = cfg.verifier or VerifierConfig(image_size=spec.image_shapes["agentview"][0], context_dim=spec.context_dim)
     if vcfg.use_context and vcfg.context_dim != spec.context_dim:
         raise ValueError(f"verifier context_dim {vcfg.context_dim} != planner F0 size {spec.context_dim}")
