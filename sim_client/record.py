@@ -9,6 +9,8 @@ LIBERO conversion scripts read it as is. Layout of the merged `demo.hdf5`::
         actions   (N, 7) f4      the expert's clean action for each state (the label)
         executed  (N, 7) f4      what was executed: the label plus action noise
         rewards (N,) f4, dones (N,) u1, states (N, nq+nv) f8 (MuJoCo qpos|qvel, for replay)
+        branch_steps (M,) i4,    policy-driven episodes with `branch_length`: every `branch_every`-th
+        branch_actions (M, L, 7) state's whole-chunk label, the expert run on from it (`svvla.sim.branch`)
         obs/agentview_rgb (N,H,W,3) u1, obs/eye_in_hand_rgb, obs/ee_pos, obs/ee_ori, obs/gripper_states
 
 Crash safety: each episode is written to `episodes/<seed>.hdf5` through a temporary file and an
@@ -27,6 +29,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from svvla.sim.branch import expert_continuation
 from svvla.sim.env import TabletopEnv
 from svvla.sim.expert import MAX_GRASP_OFFSET, ExpertConfig, ScriptedExpert
 
@@ -69,10 +72,18 @@ class CollectConfig:
     horizon: int = 8
     max_steps: int | None = None  # episode step limit (default: the suite's)
     dynamic: bool = False  # one seeded perturbation per episode (`svvla.sim.dynamic`); the expert recovers
+    # with `policy`: every `branch_every`-th visited state also gets a whole-chunk label of
+    # `branch_length` actions, the expert run on from it in a copy of the scene (0: none)
+    branch_length: int = 0
+    branch_every: int = 4
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.noise < 0 or self.first_seed < 0 or self.horizon < 1:
             raise ValueError("episodes must be >= 1, noise >= 0, first_seed >= 0, horizon >= 1")
+        if self.branch_length < 0 or self.branch_every < 1:
+            raise ValueError("branch_length must be >= 0 and branch_every >= 1")
+        if self.branch_length and self.policy is None:
+            raise ValueError("branch labels are for policy-driven episodes (--policy); demonstrations are whole chunks")
         if not 0.0 <= self.grasp_offset <= MAX_GRASP_OFFSET:
             raise ValueError(f"grasp_offset must lie in [0, {MAX_GRASP_OFFSET}] m (further off, the expert backs up)")
 
@@ -102,20 +113,27 @@ def record_episode(
     policy: Policy | None = None,
     horizon: int = 8,
     grasp_offset: float = 0.0,
+    branch_length: int = 0,
+    branch_every: int = 4,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """One episode as arrays (every state with the expert's label) and its attributes. The expert
     (plus `noise` and off-centre descents up to `grasp_offset`) drives, or with `policy` the policy
-    does, executing `horizon` actions per chunk."""
+    does, executing `horizon` actions per chunk; with `branch_length` every `branch_every`-th state
+    also gets the expert's continuation from it (`branch_steps`, `branch_actions`)."""
     obs, info = env.reset(seed=seed)
     config = ExpertConfig(noise=noise, grasp_offset=grasp_offset)
     expert = ScriptedExpert(env, config, np.random.default_rng(seed + 1_000_003))
     rows: dict[str, list[np.ndarray]] = {
         k: [] for k in ("actions", "executed", "rewards", "dones", "states", *OBS_KEYS)
     }
+    branches: tuple[list[int], list[np.ndarray]] = ([], [])
     chunk: np.ndarray | None = None
     perturbation: dict | None = None
     while True:
         label = expert.act()  # every step, so the expert's phase follows the real state
+        if branch_length and env.steps % branch_every == 0:
+            branches[0].append(env.steps)
+            branches[1].append(expert_continuation(env, expert, label, branch_length))
         if policy is None:
             executed = expert.perturb(label)
         else:
@@ -145,6 +163,9 @@ def record_episode(
         "eye_in_hand_rgb": np.uint8,
     }
     arrays = {k: np.stack(v).astype(dtypes.get(k, np.float32)) for k, v in rows.items()}
+    if branch_length:
+        arrays["branch_steps"] = np.asarray(branches[0], np.int32)
+        arrays["branch_actions"] = np.stack(branches[1]).astype(np.float32)
     attrs = {
         "seed": seed,
         "suite": info["suite"],
@@ -199,7 +220,10 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     meta = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()}
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
-        keys = ("suite", "task", "noise", "grasp_offset", "image_size", "policy", "horizon", "max_steps", "dynamic")
+        keys = (
+            *("suite", "task", "noise", "grasp_offset", "image_size", "policy", "horizon", "max_steps", "dynamic"),
+            *("branch_length", "branch_every"),
+        )
         defaults = {f.name: f.default for f in fields(CollectConfig)}  # a key older files lack held its default
         changed = {k for k in keys if old.get(k, defaults[k]) != meta[k]}
         if changed:
@@ -216,7 +240,16 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     start = time.perf_counter()
     try:
         for i, seed in enumerate(todo, 1):
-            arrays, attrs = record_episode(env, seed, config.noise, policy, config.horizon, config.grasp_offset)
+            arrays, attrs = record_episode(
+                env,
+                seed,
+                config.noise,
+                policy,
+                config.horizon,
+                config.grasp_offset,
+                config.branch_length,
+                config.branch_every,
+            )
             _atomic_h5(episode_path(out, seed), lambda f, a=arrays, t=attrs: _write_group(f, a, t))
             rate = (time.perf_counter() - start) / i
             progress(

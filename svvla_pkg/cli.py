@@ -26,6 +26,8 @@ def _data_collect(args: argparse.Namespace) -> int:
             horizon=args.horizon,
             max_steps=args.max_steps,
             dynamic=args.dynamic,
+            branch_length=args.branch_length,
+            branch_every=args.branch_every,
         )
         collect(config, progress=lambda line: print(line, flush=True))
     except (ValueError, OSError) as exc:  # OSError: e.g. a --policy folder that holds no checkpoint
@@ -271,6 +273,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     collect.add_argument("--horizon", type=int, default=8, help="with --policy: actions executed per chunk")
     collect.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
+    collect.add_argument(
+        "--branch-length",
+        type=int,
+        default=0,
+        help="with --policy: also label every --branch-every-th state with this many actions of the expert run on "
+        "from it in a copy of the scene (a whole chunk the planner learns, not only its head)",
+    )
+    collect.add_argument("--branch-every", type=int, default=4, help="with --branch-length: which states to branch")
     collect.add_argument("--out", type=Path, required=True, help="folder; rerunning resumes it")
     collect.set_defaults(run=_data_collect)
 

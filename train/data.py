@@ -31,6 +31,8 @@ class Demo:
     success: bool = True  # whether the episode solved its task (policy-driven datasets keep failures)
     executed: np.ndarray | None = None  # (N, 7) what ran: the label plus noise, or the policy's own action
     perturbation: dict | None = None  # dynamic scenes: the event (kind, step, object, to) the recording saw
+    # policy-driven episodes recorded with branches: step -> (L, 7) the expert's own chunk from that state
+    branches: dict[int, np.ndarray] | None = None
 
     @property
     def ran(self) -> np.ndarray:
@@ -131,9 +133,18 @@ def _file_demos(f: h5py.File, file: Path) -> list[Demo]:
                 success=bool(g.attrs.get("success", True)),
                 executed=g["executed"][:].astype(np.float32) if "executed" in g else None,
                 perturbation=json.loads(g.attrs["perturbation"]) if "perturbation" in g.attrs else None,
+                branches=_branches(g),
             )
         )
     return demos
+
+
+def _branches(g: h5py.Group) -> dict[int, np.ndarray] | None:
+    """A recorded episode's whole-chunk labels by step (`svvla.sim.branch`), or None."""
+    if "branch_steps" not in g:
+        return None
+    actions = g["branch_actions"][:].astype(np.float32)
+    return {int(t): actions[i] for i, t in enumerate(g["branch_steps"][:])}
 
 
 def content_hash(paths: list[Path]) -> str:

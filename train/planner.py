@@ -12,6 +12,8 @@ instructed object's and target's offsets from the gripper (`svvla.train.privileg
 DAgger episodes (`svvla data collect --policy`) supervise only the first `head_steps` actions of a
 chunk: further along, the expert's labels belong to the states the policy went on to visit, not to
 the path the expert itself would have taken, so they do not form a chunk the expert would execute.
+Their branched states (`--branch-length`) are the exception: there the expert was run on from the
+state itself, and its continuation supervises the chunk as far as it reaches.
 """
 
 from __future__ import annotations
@@ -107,19 +109,21 @@ class Batches(SampleSet):
         proprio = torch.from_numpy(
             (np.stack([demo.proprio[t] for demo, (_, t) in zip(demos, rows, strict=True)]) - self.pmean) / self.pstd
         )
-        targets = np.stack(
-            [
-                normalize(chunk_targets(demo, t, self.cfg.chunk_size), self.low, self.high)
-                for demo, (_, t) in zip(demos, rows, strict=True)
-            ]
-        )
+        k = self.cfg.chunk_size
+        targets = np.stack([chunk_targets(demo, t, k) for demo, (_, t) in zip(demos, rows, strict=True)])
         offsets = (
             torch.from_numpy(np.stack([self.offsets[d][t] for d, t in rows])) if self.offsets is not None else None
         )
-        mask = torch.ones(len(rows), self.cfg.chunk_size)
-        for i, demo in enumerate(demos):
-            if demo.driver == "policy":
+        mask = torch.ones(len(rows), k)
+        for i, (demo, (_, t)) in enumerate(zip(demos, rows, strict=True)):
+            branch = demo.branches.get(int(t)) if demo.branches else None
+            if branch is not None:  # the expert's own continuation from this state, as far as it was run
+                n = min(len(branch), k)
+                targets[i, :n] = branch[:n]
+                mask[i, n:] = 0.0
+            elif demo.driver == "policy":
                 mask[i, self.label_steps :] = 0.0
+        targets = normalize(targets, self.low, self.high)
         ends = torch.tensor([len(demo.actions) - t for demo, (_, t) in zip(demos, rows, strict=True)])
         live = (torch.arange(self.cfg.chunk_size)[None, :] < ends[:, None]).float()
         return images, words, proprio.float(), torch.from_numpy(targets), offsets, mask, live
