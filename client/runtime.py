@@ -81,6 +81,9 @@ class EpisodeStats:
     aborted: str | None = None
     deviations: list[float] = field(default_factory=list)
     verify_steps: list[int] = field(default_factory=list)  # the step of each entry of `deviations`
+    replan_steps: list[int] = field(default_factory=list)  # the checks that asked for a plan (past gap and backoff)
+    score_name: str = "E_t"  # what `deviations` holds: E_t, or a replan gate's replan probability
+    score_threshold: float | None = None  # what a score is compared with: tau, or the gate's calibrated p
     chunk_steps: list[int] = field(default_factory=list)  # steps at which a new chunk began
     perturbations: list[dict[str, Any]] = field(default_factory=list)  # dynamic scenes: what the scene did
 
@@ -274,7 +277,7 @@ class EdgeRuntime:
         score = threshold = None
         if ep.stats.verify_steps and ep.stats.verify_steps[-1] == ep.t:
             score = ep.stats.deviations[-1]
-            threshold = self._gate_p if self._gate_p is not None else self.config.tau
+            threshold = self._score_threshold()
         obs = ep.obs
         return StepFrame(
             step=ep.t,
@@ -286,9 +289,17 @@ class EdgeRuntime:
             reference=reference,
             score=score,
             threshold=threshold,
-            score_name="E_t" if self._gate_p is None else "replan_probability",
+            score_name=self._score_name(),
             new_chunk=new_chunk,
         )
+
+    def _score_name(self) -> str:
+        """What a check's score is: the deviation E_t, or a replan gate's replan probability."""
+        return "E_t" if self._gate_p is None else "replan_probability"
+
+    def _score_threshold(self) -> float:
+        """What a check's score is compared with: tau, or the gate's calibrated threshold."""
+        return self._gate_p if self._gate_p is not None else self.config.tau
 
     def _check(self, ep: Episode) -> tuple[np.ndarray | None, str | None]:
         """This step's check: (the action to execute instead of the planned one, the reason to ask for a
@@ -320,6 +331,7 @@ class EdgeRuntime:
             self.emit("verifier_fallback", ep.t, index=ep.idx, deviation=score, tau=threshold)
             return self.to_action(ref), None
         ep.stats.replans += 1
+        ep.stats.replan_steps.append(ep.t)
         ep.gap = self.rule.gap_after_replan(state)
         self.emit("deviation_replan", ep.t, index=ep.idx, deviation=score, tau=threshold)
         if ep.pending is not None:  # asked from an older observation than this one
@@ -534,6 +546,8 @@ class EdgeRuntime:
             task=str(info.get("task", "")),
             instruction=str(obs.get("instruction", "")),
             suite=str(info.get("suite", "")),
+            score_name=self._score_name(),
+            score_threshold=self._score_threshold(),
         )
         if self.observer is not None:
             self.observer.begin(

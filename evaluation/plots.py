@@ -215,25 +215,41 @@ def frontier(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST
     return path
 
 
+def timeline_marks(row: dict[str, Any], tau: float | None = None) -> tuple[bool, float, list[tuple[int, float]]]:
+    """What one episode's timeline draws: (whether its scores are a replan gate's probabilities, the
+    threshold they are compared with, the (step, score) of each check that asked for a plan). Rows
+    recorded before the runtime kept its replan steps mark every score over the threshold instead."""
+    gate = row.get("score_name") == "replan_probability"
+    threshold = tau if tau is not None else row.get("score_threshold")
+    threshold = float(threshold if threshold is not None else method_named(row["method"]).tau)
+    scores = dict(zip(row.get("verify_steps", []), row.get("deviations", []), strict=True))
+    if "replan_steps" in row:
+        replans = [(s, scores[s]) for s in row["replan_steps"] if s in scores]
+    else:
+        replans = [(s, d) for s, d in scores.items() if d > threshold]
+    return gate, threshold, replans
+
+
 def timeline(row: dict[str, Any], path: Path, tau: float | None = None) -> Path:
-    """E_t of one episode against tau, chunk starts (grey), replans (red) and perturbations (orange)."""
-    tau = tau if tau is not None else method_named(row["method"]).tau
+    """A check's score over one episode against its threshold (`timeline_marks`), chunk starts (grey),
+    the checks that asked for a plan (red) and perturbations (orange)."""
+    gate, threshold, replans = timeline_marks(row, tau)
     fig, ax = plt.subplots(figsize=(8, 3.2))
     for i, step in enumerate(row.get("chunk_steps", [])):
         ax.axvline(step, color="0.7", lw=0.8, label="new chunk" if i == 0 else None)
     steps, devs = row.get("verify_steps", []), row.get("deviations", [])
-    ax.plot(steps, devs, ".-", lw=1, ms=3, label="$\\mathcal{E}_t$")
-    replans = [(s, d) for s, d in zip(steps, devs, strict=True) if d > tau]
+    ax.plot(steps, devs, ".-", lw=1, ms=3, label="$p_{replan}$" if gate else "$\\mathcal{E}_t$")
     if replans:
         ax.scatter(*zip(*replans, strict=True), color="tab:red", zorder=3, s=18, label="replan")
     for i, p in enumerate(row.get("perturbations", [])):
         if "skipped" not in p:
             ax.axvline(p["step"], color="tab:orange", lw=1.5, ls="--", label=p["kind"] if i == 0 else None)
-    ax.axhline(tau, color="k", ls=":", lw=1, label=f"τ = {tau}")
+    name = "calibrated p" if gate else "τ"
+    ax.axhline(threshold, color="k", ls=":", lw=1, label=f"{name} = {threshold:.3g}")
     ax.set_xlim(0, max(row["steps"], 1))
-    ax.set_ylim(0, 1.25 * max([tau, *devs]))
+    ax.set_ylim(0, 1.25 * max([threshold, *devs]))
     ax.set_xlabel("step")
-    ax.set_ylabel("deviation $\\mathcal{E}_t$")
+    ax.set_ylabel("replan probability" if gate else "deviation $\\mathcal{E}_t$")
     outcome = "success" if row["success"] else "failure"
     scene = scene_of(row)
     ax.set_title(f"{scene} · {row['method']} · {row['suite']} · seed {row['seed']} · {outcome} in {row['steps']} steps")

@@ -67,6 +67,24 @@ def test_the_runtime_replans_where_the_gate_passes_its_threshold_and_never_past_
     for step, idx, tag in gate.seen:
         assert tag == pytest.approx(0.001 * (planner.seen_steps.index(step - idx) * 100 + 100 + idx), abs=1e-6)
     assert stats.deviations[:4] == [0.1] * 4 and stats.deviations[4] == 0.9
+    # the episode says what its scores are and where it replanned; its timeline marks those checks
+    from svvla.evaluation.plots import timeline_marks
+
+    row = {**stats.to_json(), "method": "sv-gate"}
+    assert row["score_name"] == "replan_probability" and row["score_threshold"] == gate.threshold(0.2, 0.1)
+    assert row["replan_steps"] == [5, 12]
+    assert timeline_marks(row) == (True, gate.threshold(0.2, 0.1), [(5, 0.9), (12, 0.9)])
+
+
+def test_a_timeline_marks_the_checks_that_replanned_not_every_score_over_the_threshold() -> None:
+    from svvla.evaluation.plots import timeline_marks
+
+    row = {"method": "sv", "verify_steps": [1, 2, 3], "deviations": [0.1, 0.5, 0.6], "score_threshold": 0.2}
+    # step 2 went over tau in a chunk too young to replan (the verifier's action ran instead)
+    assert timeline_marks({**row, "score_name": "E_t", "replan_steps": [3]}) == (False, 0.2, [(3, 0.6)])
+    # a row recorded before replan steps were kept: every score over tau, as before
+    assert timeline_marks(row) == (False, 0.2, [(2, 0.5), (3, 0.6)])
+    assert timeline_marks({k: v for k, v in row.items() if k != "score_threshold"}, tau=0.55)[2] == [(3, 0.6)]
 
 
 def test_a_gated_chunk_younger_than_the_replan_gap_is_not_checked() -> None:
