@@ -312,6 +312,13 @@ def build_parser() -> argparse.ArgumentParser:
     planner.add_argument("--model-config", type=Path, default=None, help="JSON of OFTConfig fields")
     planner.add_argument("--augment-shift", type=int, default=4, help="random image shift in pixels (0: none)")
     planner.add_argument("--head-steps", type=int, default=8, help="first actions of a chunk that weigh more")
+    planner.add_argument(
+        "--dagger-rows",
+        choices=("all", "branched"),
+        default="all",
+        help="DAgger episodes: train on every state (a plain label supervises a chunk's head) or only on the "
+        "branched ones (`svvla data collect --branch-length`)",
+    )
     planner.add_argument("--head-weight", type=float, default=3.0, help="their loss weight relative to the rest")
     planner.add_argument(
         "--path-weight",

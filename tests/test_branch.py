@@ -88,3 +88,8 @@ def test_policy_episodes_record_branches_and_the_trainer_supervises_them_whole(t
     assert mask[0].sum() == 12 and mask[0, :12].all()  # branched: the whole branch
     assert mask[1].sum() == 4  # not branched: only the chunk's head, as for any DAgger state
     np.testing.assert_allclose(targets[0, :12, 1].numpy(), np.clip(arrays["branch_actions"][1, :, 1], -1, 1), atol=1e-6)
+    # --dagger-rows branched: a DAgger episode's unbranched states are left out, a demonstration's kept
+    expert = load_demos([tmp_path / "demo.hdf5"])[0]
+    expert.driver, expert.branches = "expert", None
+    only = Batches([demo, expert], tiny, norm, head_steps=4, dagger_rows="branched")
+    assert [tuple(r) for r in only.rows] == [(0, int(t)) for t in steps] + [(1, t) for t in range(20)]

@@ -59,6 +59,9 @@ class PlannerTrainConfig(LoopConfig):
     head_weight: float = Field(default=3.0, ge=1.0)
     aux_weight: float = Field(default=0.5, ge=0.0)  # auxiliary offset loss (needs model.aux_dim and states)
     path_weight: float = Field(default=0.0, ge=0.0)  # L1 of the position path the chunk's deltas add up to
+    # which states of DAgger episodes are trained on: all (a plain label supervises a chunk's head), or only
+    # the branched ones (`svvla data collect --branch-length`), whose whole chunk is the expert's own
+    dagger_rows: str = Field(default="all", pattern="^(all|branched)$")
     init: Path | None = None  # start from this exported planner (its architecture and normalisation)
     grow_depth: int = Field(default=0, ge=0)  # with init: this many more transformer layers (`load_grown`)
 
@@ -80,9 +83,16 @@ class Batches(SampleSet):
         shift: int = 0,
         offsets: list[np.ndarray] | None = None,
         head_steps: int = 8,
+        dagger_rows: str = "all",
     ) -> None:
         self.demos, self.cfg, self.shift, self.offsets = demos, cfg, shift, offsets
-        self.rows = np.array([(d, t) for d, demo in enumerate(demos) for t in range(len(demo.actions))])
+
+        def kept(demo: Demo, t: int) -> bool:
+            return dagger_rows == "all" or demo.driver != "policy" or bool(demo.branches and t in demo.branches)
+
+        self.rows = np.array(
+            [(d, t) for d, demo in enumerate(demos) for t in range(len(demo.actions)) if kept(demo, t)]
+        )
         self.low, self.high = np.asarray(norm.action_low, np.float32), np.asarray(norm.action_high, np.float32)
         self.pmean, self.pstd = np.asarray(norm.proprio_mean, np.float32), np.asarray(norm.proprio_std, np.float32)
         self.words = [tokenize(d.instruction, cfg.vocab_size, cfg.max_words) for d in demos]
@@ -244,11 +254,18 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
             )
         log("recovering object and target positions from the recorded states (auxiliary targets)")
     train_b = Batches(
-        train, cfg.model, norm, cfg.augment_shift, replayed_offsets(train) if aux else None, head_steps=cfg.head_steps
+        train,
+        cfg.model,
+        norm,
+        cfg.augment_shift,
+        replayed_offsets(train) if aux else None,
+        head_steps=cfg.head_steps,
+        dagger_rows=cfg.dagger_rows,
     )
     val_b: Batches | None = None
     if val:
-        val_b = Batches(val, cfg.model, norm, 0, replayed_offsets(val) if aux else None, head_steps=cfg.head_steps)
+        val_offsets = replayed_offsets(val) if aux else None
+        val_b = Batches(val, cfg.model, norm, 0, val_offsets, head_steps=cfg.head_steps, dagger_rows=cfg.dagger_rows)
     weights = chunk_weights(cfg.model.chunk_size, cfg.head_steps, cfg.head_weight)
     aux_weight = cfg.aux_weight if aux else 0.0
     torch.manual_seed(cfg.seed)
@@ -383,6 +400,7 @@ def main_args(args, argv: list[str]) -> int:
             head_steps=args.head_steps,
             head_weight=args.head_weight,
             path_weight=args.path_weight,
+            dagger_rows=args.dagger_rows,
             aux_weight=args.aux_weight,
             init=args.init,
             grow_depth=args.grow_depth,
