@@ -220,10 +220,8 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     meta = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(config).items()}
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
-        keys = (
-            *("suite", "task", "noise", "grasp_offset", "image_size", "policy", "horizon", "max_steps", "dynamic"),
-            *("branch_length", "branch_every"),
-        )
+        keys: tuple[str, ...] = ("suite", "task", "noise", "grasp_offset", "image_size", "policy", "horizon")
+        keys += ("max_steps", "dynamic", "branch_length", "branch_every")
         defaults = {f.name: f.default for f in fields(CollectConfig)}  # a key older files lack held its default
         changed = {k for k in keys if old.get(k, defaults[k]) != meta[k]}
         if changed:
