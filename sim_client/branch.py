@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import copy
 
-import mujoco
 import numpy as np
 from svvla.sim.env import TabletopEnv
 from svvla.sim.expert import ScriptedExpert
@@ -24,22 +23,14 @@ def expert_continuation(env: TabletopEnv, expert: ScriptedExpert, first: np.ndar
     exactly as they were."""
     if length < 1:
         raise ValueError("a branch needs at least one action")
-    saved = copy.copy(env.data)
-    saved_model_pos = env.model.body_pos.copy()  # static fixtures live in the model
-    kept = (env.steps, env._gripper_cmd, env.render_images, env.perturber, env.max_steps)
     clone = copy.copy(expert)
     actions = [np.asarray(first, np.float32)]
-    env.render_images, env.perturber, env.max_steps = False, None, 1 << 30
-    try:
+    with env.branched():
         while len(actions) < length:
             _, _, solved, _, _ = env.step(actions[-1])
             if solved:
                 break
             actions.append(clone.act())
-    finally:
-        mujoco.mj_copyData(env.data, env.model, saved)
-        env.model.body_pos[:] = saved_model_pos
-        env.steps, env._gripper_cmd, env.render_images, env.perturber, env.max_steps = kept
     out = np.stack(actions)
     if len(out) < length:
         out = np.concatenate([out, np.repeat(out[-1:], length - len(out), 0)])

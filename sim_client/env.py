@@ -7,6 +7,9 @@ frame), gripper -1 open / +1 close; 20 Hz control. Observation: agentview and wr
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -164,6 +167,22 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
         if event is not None:
             info["perturbation"] = event
         return self._observation(), float(success), success, truncated, info
+
+    @contextmanager
+    def branched(self) -> Iterator[None]:
+        """Steps taken inside run on from the current state without rendering, perturbations or the step
+        limit, and leave no trace: on exit the simulation, the moved fixtures (they live in the model), the
+        step count and the gripper command are exactly what they were (`svvla.sim.branch`)."""
+        saved = copy.copy(self.data)
+        fixtures = self.model.body_pos.copy()
+        kept = (self.steps, self._gripper_cmd, self.render_images, self.perturber, self.max_steps)
+        self.render_images, self.perturber, self.max_steps = False, None, 1 << 30
+        try:
+            yield
+        finally:
+            mujoco.mj_copyData(self.data, self.model, saved)
+            self.model.body_pos[:] = fixtures
+            self.steps, self._gripper_cmd, self.render_images, self.perturber, self.max_steps = kept
 
     def close(self) -> None:
         if getattr(self, "_renderer", None) is not None:  # (__init__ may have failed before it was set)
