@@ -143,7 +143,7 @@ def _checkpoints(args: argparse.Namespace) -> int:
             reports = {k: Path(v) for k, v in (item.split("=", 1) for item in args.report)}
             evaluations = {k: Path(v) for k, v in (item.split("=", 1) for item in args.eval)}
             ablations = {k: Path(v) for k, v in (item.split("=", 1) for item in args.ablation)}
-            manifest = pack(args.root, args.planner, args.verifier, reports, evaluations, ablations)
+            manifest = pack(args.root, args.planner, args.verifier, reports, evaluations, ablations, args.keep_results)
             size = manifest["total_bytes"] / 2**20
             print(f"packed into {args.root}: {size:.2f} MiB, results {sorted(manifest['results'])}")
         elif args.action == "add-gate":
@@ -503,6 +503,13 @@ def build_parser() -> argparse.ArgumentParser:
                 default=[],
                 metavar="VARIANT=DIR",
                 help="another verifier variant to ship (no-context=DIR, no-image=DIR, plan=DIR): svvla eval's default",
+            )
+            sub.add_argument(
+                "--keep-results",
+                action="append",
+                default=[],
+                metavar="NAME",
+                help="carry this record of the current manifest over unchanged (a model shipped again as it was)",
             )
         sub.set_defaults(run=_checkpoints)
 

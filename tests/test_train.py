@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -359,6 +360,25 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
         add_gate(root, tmp_path)
     pack(root, planner, verifier, {"base_k8": report}, {"main": evaluation})
     assert not (root / "verifier-gate").exists() and sorted(verify(root)["models"]) == ["planner", "verifier"]
+
+    # a new pack carries named records of the old one over verbatim (a model shipped again unchanged)
+    kept = pack(root, planner, verifier, {}, {"again": evaluation}, keep_results=["main"])
+    assert kept["results"]["main"] == manifest["results"]["main"] and sorted(kept["results"]) == ["again", "main"]
+    with pytest.raises(ValueError, match="no record"):
+        pack(root, planner, verifier, {}, keep_results=["base_k8"])
+    with pytest.raises(ValueError, match="both kept and recorded"):
+        pack(root, planner, verifier, {}, {"main": evaluation}, keep_results=["main"])
+
+    # a checker trained for another planner's F0 is refused by verify
+    other = tmp_path / "other-verifier"
+    shutil.copytree(verifier, other)
+    meta = json.loads((other / "verifier.json").read_text())
+    meta["training"]["planner_identity"]["weights"] = "0" * 64
+    (other / "verifier.json").write_text(json.dumps(meta))
+    pack(root, planner, other, {})
+    with pytest.raises(ValueError, match="trained for planner"):
+        verify(root)
+    pack(root, planner, verifier, {"base_k8": report}, {"main": evaluation})
 
     weights = root / "planner" / "model.safetensors"
     blob = bytearray(weights.read_bytes())

@@ -141,14 +141,18 @@ def pack(
     reports: dict[str, Path],
     evaluations: dict[str, Path] | None = None,
     ablations: dict[str, Path] | None = None,
+    keep_results: list[str] | None = None,
 ) -> dict[str, Any]:
     """Copy the models under `root` (an ablation verifier not given is removed there, so none is
-    left unlisted) and write the manifest; refuses more than `SIZE_LIMIT` bytes."""
+    left unlisted) and write the manifest; refuses more than `SIZE_LIMIT` bytes. `keep_results` names
+    records of the manifest there to carry over verbatim: evaluations of a model the new pack ships
+    unchanged (the autoregressive planner's, say), which would otherwise be lost with the old pack."""
     from svvla.client.verifier import VARIANTS, variant_flags
     from svvla.server.defaults import verifier_folder
     from svvla.sim.record import dataset_file
 
     ablations = ablations or {}
+    kept = _kept_results(root, keep_results or [], set(reports) | set(evaluations or {}))
     known = [v for v in VARIANTS if v != "full"]
     unknown = set(ablations) - set(known)
     if unknown:
@@ -186,7 +190,7 @@ def pack(
     if total > SIZE_LIMIT:
         limit = SIZE_LIMIT / 2**20
         raise ValueError(f"checkpoints are {total / 2**20:.1f} MiB together, over the {limit:.0f} MiB limit")
-    results = {}
+    results = dict(kept)
     for name, report in reports.items():
         data = json.loads(report.read_text())
         results[name] = {"summary": data["summary"], "config": data["config"]}
@@ -195,6 +199,21 @@ def pack(
     manifest = {"total_bytes": total, "models": entries, "results": results}
     (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
+
+
+def _kept_results(root: Path, names: list[str], new: set[str]) -> dict[str, Any]:
+    """The named records of the manifest under `root`, read before a pack replaces it."""
+    if not names:
+        return {}
+    clash = sorted(set(names) & new)
+    if clash:
+        raise ValueError(f"{clash} would be both kept and recorded anew")
+    path = root / MANIFEST
+    old = json.loads(path.read_text()).get("results", {}) if path.is_file() else {}
+    missing = sorted(set(names) - set(old))
+    if missing:
+        raise ValueError(f"no record {missing} in {path} to keep; it has {sorted(old)}")
+    return {name: old[name] for name in names}
 
 
 def record_results(root: Path, evaluations: dict[str, Path]) -> dict[str, Any]:
@@ -216,6 +235,7 @@ def record_results(root: Path, evaluations: dict[str, Path]) -> dict[str, Any]:
 def verify(root: Path) -> dict[str, Any]:
     """Check `root` against its manifest; raises ValueError naming the first mismatch."""
     from svvla.client.verifier import VARIANTS, TorchVerifier, variant_flags
+    from svvla.protocol.identity import PlannerIdentity
     from svvla.server.defaults import verifier_folder
     from svvla.server.oft import OFTPlanner
 
@@ -227,11 +247,15 @@ def verify(root: Path) -> dict[str, Any]:
                 raise ValueError(f"{folder / file} does not match its sha256 in the manifest")
         if _record(folder, _meta_file(name)) != entry["training"]:
             raise ValueError(f"{name}'s training record differs from the manifest's")
-    OFTPlanner.load(root / manifest["models"]["planner"]["path"])
+    planner = PlannerIdentity.of(OFTPlanner.load(root / manifest["models"]["planner"]["path"]).spec())
     variant_of = {verifier_folder(v): v for v in VARIANTS}
     for name, entry in manifest["models"].items():
         if name == "planner":
             continue
+        trained_for = entry["training"].get("planner_identity")  # a checker reads this planner's F0
+        if trained_for and not PlannerIdentity.from_json(trained_for).matches(planner):
+            found = PlannerIdentity.from_json(trained_for)
+            raise ValueError(f"{name} was trained for planner {found}; the shipped planner is {planner}")
         if name == GATE:
             from svvla.client.gate import TorchGate
 
