@@ -15,22 +15,20 @@ from typing import Any
 from svvla.evaluation.tables import DRAFT_PASS_FRACTION, PAPER_COST, planner_seconds, scene_title, wilson
 
 HEADLINE: tuple[tuple[str, str, str], ...] = (
-    ("heldout-correct", "base-k8", "BASE, replan every 8"),
+    ("heldout", "base-k8", "BASE, replan every 8"),
     ("heldout", "sv", "the paper's verifier"),
-    ("heldout-correct", "sv-gate-correct", "**replan gate + correction, default**"),
+    ("heldout", "sv-gate-correct", "**replan gate + correction, default**"),
     ("heldout", "sv-self", "bound: a fresh plan"),
     ("heldout-ar", "spec-decoding", "Spec-VLA: speculative decoding, chunks of 4"),
-    ("heldout-realtime-correct", "base-k8", "BASE, replan every 8"),
-    ("heldout-realtime-correct", "sv-gate-correct", "**replan gate + correction, default**"),
+    ("heldout-realtime", "base-k8", "BASE, replan every 8"),
+    ("heldout-realtime", "sv-gate-correct", "**replan gate + correction, default**"),
 )
-"""The README headline's rows: (manifest record, method, note), grouped by scene in this order. The shipped
-gate's rows and the base-k8 they are compared with come from the records made with it, in one run each;
-the paper's verifier and the bound from `heldout` (the same planner; its sv-gate rows are an earlier gate's).
-docs/results.md has every row of every record."""
+"""The README headline's rows: (manifest record, method, note), grouped by scene in this order. A scene's rows
+may come from several records (the speculative-decoding baseline from its own); docs/results.md has every row
+of every record."""
 RECORD_NOTES = {
-    "heldout": "Its sv-gate rows are the earlier replan gate (no correction head), shipped before `heldout-correct`.",
-    "heldout-realtime": "Its sv-gate rows are the earlier replan gate (no correction head).",
-    "frontier": "Its sv-gate rows are the earlier replan gate (no correction head).",
+    "heldout-ar": "Made with `ar-planner/`, whose encoder is planner 18's (the planner shipped before planner 21).",
+    "selection-ar": "Made with `ar-planner/`, whose encoder is planner 18's (the planner shipped before planner 21).",
 }
 BEGIN, END = "<!-- results:begin (svvla checkpoints results --markdown) -->", "<!-- results:end -->"
 

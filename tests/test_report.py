@@ -38,20 +38,14 @@ def test_docs_are_rewritten_between_the_markers_and_refused_without_them(tmp_pat
                 "commands": ["svvla eval ..."],
                 "results": {
                     "static": {
-                        "sv": {"goal": _suite(50, 0.8, 16.0)},
-                        "sv-gate": {"goal": _suite(50, 0.5, 9.0)},  # an earlier gate: not a headline row
+                        "base-k8": {"goal": _suite(50, 0.9, 8.0)},
+                        "sv-gate-correct": {"goal": _suite(50, 0.92, 4.0)},
+                        "sv-gate": {"goal": _suite(50, 0.5, 9.0)},  # not a headline row
                         "base-k3": {"goal": _suite(50, 0.96, 20.0)},
                     }
                 },
             },
-            "heldout-correct": {
-                "results": {
-                    "static": {
-                        "base-k8": {"goal": _suite(50, 0.9, 8.0)},
-                        "sv-gate-correct": {"goal": _suite(50, 0.92, 4.0)},
-                    }
-                }
-            },
+            "heldout-ar": {"results": {"static": {"spec-decoding": {"goal": _suite(50, 0.8, 16.0)}}}},
         }
     }
     (tmp_path / "docs").mkdir()
@@ -65,7 +59,7 @@ def test_docs_are_rewritten_between_the_markers_and_refused_without_them(tmp_pat
     assert "base-k3" not in readme and "| sv-gate " not in readme  # the headline keeps its rows
     assert (
         "2.00×" in readme and "0.50×" in readme
-    )  # base-k8's 8 calls against the gate's 4 and sv's 16 (another record)
+    )  # base-k8's 8 calls against the gate's 4 and spec-decoding's 16 (another record)
     assert readme.count("**Static scenes**") == 1
     results = (tmp_path / "docs" / "results.md").read_text()
     assert "base-k3" in results and "| sv-gate | 50% |" in results  # docs/results.md has every row of every record
