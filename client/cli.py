@@ -57,7 +57,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i")
-    p.add_argument("--tau", type=float, default=0.2, help="deviation threshold in (0, 1)")
+    p.add_argument(
+        "--tau",
+        type=float,
+        default=None,
+        help="deviation threshold in (0, 1) (default: 0.1 with a correcting replan gate, else the paper's 0.2)",
+    )
     p.add_argument("--chunk", type=int, default=64, help="actions of each plan that may be used")
     p.add_argument(
         "--policy",
@@ -412,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         edge_config = EdgeConfig(
             policy=args.policy,
-            tau=args.tau,
+            tau=EdgeConfig.tau if args.tau is None else args.tau,
             chunk=args.chunk,
             execute_horizon=args.execute_horizon,
             verify_every=args.verify_every,
@@ -498,9 +503,10 @@ def main(argv: list[str] | None = None) -> int:
 
                 edge_config = dataclasses.replace(edge_config, replan_backoff=GATE_BACKOFF)
             if args.policy == "sv" and not args.no_correct and getattr(verifier, "corrects", False):
-                from svvla.client.gate import GATE_CORRECT_MIN
+                from svvla.client.gate import GATE_CORRECT_MIN, GATE_CORRECT_TAU
 
-                edge_config = dataclasses.replace(edge_config, gate_correct=True, correct_min=GATE_CORRECT_MIN)
+                tau = GATE_CORRECT_TAU if args.tau is None else args.tau
+                edge_config = dataclasses.replace(edge_config, gate_correct=True, correct_min=GATE_CORRECT_MIN, tau=tau)
             edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
             env = make_environment(
                 args.suite,
@@ -547,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
             f"running {args.episodes} episode(s) of {args.suite!r}"
             + (f" task {args.task!r}" if args.task else "")
             + f", policy {args.policy}"
-            + (f", tau {args.tau}" if args.policy == "sv" else "")
+            + (f", tau {edge_config.tau:g}" if args.policy == "sv" else "")
             + (f", miss rate {args.miss_rate}" if args.policy == "sv" and getattr(verifier, "is_gate", False) else "")
             + (f", replan backoff {edge_config.replan_backoff}" if edge_config.replan_backoff else "")
             + (", corrected between replans" if edge_config.gate_correct else "")

@@ -35,6 +35,9 @@ LOOKAHEAD = 4
 MAX_INDEX = 64
 GATE_BACKOFF = 16
 """The replan backoff a gate runs with by default (`EdgeConfig.replan_backoff`): chosen on the selection seeds."""
+GATE_CORRECT_TAU = 0.1
+"""The deviation threshold a correcting gate replans at by default (`EdgeConfig.tau`; with a verifier, or a gate
+whose corrections are off, the paper's 0.2): chosen on the selection seeds with planner 21 against 0.15 to 0.3."""
 GATE_CORRECT_MIN = 0.08
 """A correcting gate's deadband by default (`EdgeConfig.correct_min`): a planned action its correction would
 move by E_t <= this is executed as planned. Chosen on the selection seeds against 0, 0.02, 0.05 and 0.12."""

@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from svvla.client.config import parse_settings
-from svvla.client.gate import GATE_BACKOFF, GATE_CORRECT_MIN
+from svvla.client.gate import GATE_BACKOFF, GATE_CORRECT_MIN, GATE_CORRECT_TAU
 from svvla.client.runtime import EdgeConfig
 
 SPEC_DECODING = (("decoding", "speculative"), ("gamma", "4"), ("relax", "0"))  # Spec-VLA, exact acceptance
@@ -82,7 +82,7 @@ METHODS: dict[str, Method] = {
         # with the replan gap doubling after quick replans up to 16 actions (svvla-edge's default with a gate)
         Method("sv-gate", "sv", tau=0.2, verifier="gate", replan_backoff=GATE_BACKOFF),
         # the same gate, and between its replans every action past a chunk's first moved to its correction head's
-        # estimate of a fresh plan's (svvla-edge's default with a correcting gate)
+        # estimate of a fresh plan's, at the paper's tau (svvla-edge's default is its tau 0.1 point: EDGE_DEFAULT)
         Method(
             "sv-gate-correct",
             "sv",
@@ -101,6 +101,10 @@ METHODS: dict[str, Method] = {
         Method("spec-decoding", "open-loop", planner="ar", decoding=SPEC_DECODING),
     )
 }
+
+
+EDGE_DEFAULT = f"sv-gate-correct-tau{GATE_CORRECT_TAU:g}"
+"""The method `svvla-edge` runs by default with the shipped (correcting) gate, by its grid name."""
 
 
 # Any other point of sv's grid by name, parts in this order: sv-tau0.3, sv-every8, sv-gap8, sv-k16,

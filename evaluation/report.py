@@ -12,16 +12,19 @@ import re
 from pathlib import Path
 from typing import Any
 
+from svvla.evaluation.methods import EDGE_DEFAULT
 from svvla.evaluation.tables import DRAFT_PASS_FRACTION, PAPER_COST, planner_seconds, scene_title, wilson
 
 HEADLINE: tuple[tuple[str, str, str], ...] = (
     ("heldout", "base-k8", "BASE, replan every 8"),
     ("heldout", "sv", "the paper's verifier"),
-    ("heldout", "sv-gate-correct", "**replan gate + correction, default**"),
+    ("heldout", "sv-gate-correct", "replan gate + correction at τ 0.2"),
+    ("heldout", EDGE_DEFAULT, "**replan gate + correction, default**"),
     ("heldout", "sv-self", "bound: a fresh plan"),
     ("heldout-ar", "spec-decoding", "Spec-VLA: speculative decoding, chunks of 4"),
     ("heldout-realtime", "base-k8", "BASE, replan every 8"),
-    ("heldout-realtime", "sv-gate-correct", "**replan gate + correction, default**"),
+    ("heldout-realtime", "sv-gate-correct", "replan gate + correction at τ 0.2"),
+    ("heldout-realtime", EDGE_DEFAULT, "**replan gate + correction, default**"),
 )
 """The README headline's rows: (manifest record, method, note), grouped by scene in this order. A scene's rows
 may come from several records (the speculative-decoding baseline from its own); docs/results.md has every row

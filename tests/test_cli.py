@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import math
@@ -54,13 +55,19 @@ def test_embedded_default_starts_a_local_planner_and_reports(tmp_path: Path) -> 
         assert str(default_planner_checkpoint()) in out and "UNTRAINED" not in out and "untrained" not in out
     data = json.loads(report.read_text())
     assert set(data) == {"config", "episodes", "summary"}
-    assert data["config"]["policy"] == "sv" and data["config"]["tau"] == 0.2
+    assert data["config"]["policy"] == "sv" and data["config"]["tau"] is None  # no --tau given
+    ran = data["config"]["edge"]
     if default_planner_checkpoint() is not None:  # what ran: the shipped correcting gate's defaults
-        from svvla.client.gate import GATE_BACKOFF, GATE_CORRECT_MIN
+        from svvla.client.gate import GATE_BACKOFF, GATE_CORRECT_MIN, GATE_CORRECT_TAU
 
-        ran = data["config"]["edge"]
         assert (ran["replan_backoff"], ran["gate_correct"]) == (GATE_BACKOFF, True)
-        assert ran["correct_min"] == GATE_CORRECT_MIN
+        assert (ran["correct_min"], ran["tau"]) == (GATE_CORRECT_MIN, GATE_CORRECT_TAU)
+        assert f"tau {GATE_CORRECT_TAU:g}," in out
+        from svvla.evaluation.methods import EDGE_DEFAULT, method_named
+
+        assert dataclasses.asdict(method_named(EDGE_DEFAULT).edge_config(ran["plan_timeout"])) == ran
+    else:  # an untrained verifier: the paper's tau
+        assert ran["tau"] == 0.2
     episodes = data["episodes"]
     assert [e["seed"] for e in episodes] == [7, 8]
     for e in episodes:

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+from svvla.evaluation.methods import EDGE_DEFAULT
 from svvla.evaluation.report import BEGIN, END, headline_markdown, pooled, results_markdown, write_docs
 from svvla.evaluation.tables import wilson
 
@@ -39,7 +40,7 @@ def test_docs_are_rewritten_between_the_markers_and_refused_without_them(tmp_pat
                 "results": {
                     "static": {
                         "base-k8": {"goal": _suite(50, 0.9, 8.0)},
-                        "sv-gate-correct": {"goal": _suite(50, 0.92, 4.0)},
+                        EDGE_DEFAULT: {"goal": _suite(50, 0.92, 4.0)},
                         "sv-gate": {"goal": _suite(50, 0.5, 9.0)},  # not a headline row
                         "base-k3": {"goal": _suite(50, 0.96, 20.0)},
                     }
@@ -53,7 +54,7 @@ def test_docs_are_rewritten_between_the_markers_and_refused_without_them(tmp_pat
     write_docs(tmp_path, manifest)
     readme = (tmp_path / "README.md").read_text()
     assert readme.startswith("intro\n") and readme.endswith("outro\n") and "old table" not in readme
-    assert "| sv-gate-correct (**replan gate + correction, default**) | 92% | 92.0%" in readme
+    assert f"| {EDGE_DEFAULT} (**replan gate + correction, default**) | 92% | 92.0%" in readme
     table = [line for line in readme.splitlines() if line.startswith("|")]
     assert len({line.count("|") for line in table}) == 1  # header, rule and rows have as many cells
     assert "base-k3" not in readme and "| sv-gate " not in readme  # the headline keeps its rows
