@@ -252,10 +252,10 @@ def verify(root: Path) -> dict[str, Any]:
     for name, entry in manifest["models"].items():
         if name == "planner":
             continue
-        trained_for = entry["training"].get("planner_identity")  # a checker reads this planner's F0
-        if trained_for and not PlannerIdentity.from_json(trained_for).matches(planner):
-            found = PlannerIdentity.from_json(trained_for)
-            raise ValueError(f"{name} was trained for planner {found}; the shipped planner is {planner}")
+        record = entry["training"].get("planner_identity")  # a checker reads this planner's F0
+        trained_for = PlannerIdentity.from_json(record) if record else None
+        if trained_for is not None and not trained_for.matches(planner):
+            raise ValueError(f"{name} was trained for planner {trained_for}; the shipped planner is {planner}")
         if name == GATE:
             from svvla.client.gate import TorchGate
 
