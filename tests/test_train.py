@@ -322,6 +322,9 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
     assert verify(root)["results"] == updated["results"]
     with pytest.raises(ValueError, match="holds no evaluation results"):
         record_results(root, {"empty": tmp_path})
+    for needs_manifest in (lambda: verify(tmp_path), lambda: record_results(tmp_path, {"main": evaluation})):
+        with pytest.raises(ValueError, match=r"no manifest\.json under"):  # a folder never packed
+            needs_manifest()
 
     # an ablation verifier ships beside them, under the name svvla eval looks for; a mislabelled one
     # is refused, and packing without it again leaves none behind unlisted

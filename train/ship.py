@@ -110,11 +110,26 @@ def _collections(data: list[str]) -> dict[str, Any]:
     return {str(f.parent): json.loads(f.read_text()) for f in files if f.is_file()}
 
 
+def _read_manifest(root: Path) -> dict[str, Any]:
+    """The manifest under `root`; a clear error when there is none."""
+    path = root / MANIFEST
+    if not path.is_file():
+        raise ValueError(f"no {MANIFEST} under {root} (svvla checkpoints pack writes it)")
+    return json.loads(path.read_text())
+
+
+def _write_manifest(root: Path, manifest: dict[str, Any]) -> None:
+    """Write the manifest under `root` atomically: a reader sees the old one or the new one, whole."""
+    path = root / MANIFEST
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
 def _add_model(root: Path, name: str, source: Path, settings: Any) -> dict[str, Any]:
     """Copy `source` to `root/name` and list it in the manifest with its training record and
     `settings(training)` (how its data was recorded), atomically; the other models untouched."""
-    path = root / MANIFEST
-    manifest = json.loads(path.read_text())
+    manifest = _read_manifest(root)
     target = root / name
     if target.resolve() != source.resolve():
         shutil.rmtree(target, ignore_errors=True)
@@ -128,9 +143,7 @@ def _add_model(root: Path, name: str, source: Path, settings: Any) -> dict[str, 
     manifest["total_bytes"] = sum(f["bytes"] for e in manifest["models"].values() for f in e["files"].values())
     if manifest["total_bytes"] > SIZE_LIMIT:
         raise ValueError(f"checkpoints would be {manifest['total_bytes'] / 2**20:.1f} MiB, over the limit")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
-    os.replace(tmp, path)
+    _write_manifest(root, manifest)
     return manifest
 
 
@@ -197,7 +210,7 @@ def pack(
     for name, folder in (evaluations or {}).items():
         results[name] = evaluation_record(folder)
     manifest = {"total_bytes": total, "models": entries, "results": results}
-    (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    _write_manifest(root, manifest)
     return manifest
 
 
@@ -208,11 +221,10 @@ def _kept_results(root: Path, names: list[str], new: set[str]) -> dict[str, Any]
     clash = sorted(set(names) & new)
     if clash:
         raise ValueError(f"{clash} would be both kept and recorded anew")
-    path = root / MANIFEST
-    old = json.loads(path.read_text()).get("results", {}) if path.is_file() else {}
+    old = _read_manifest(root).get("results", {}) if (root / MANIFEST).is_file() else {}
     missing = sorted(set(names) - set(old))
     if missing:
-        raise ValueError(f"no record {missing} in {path} to keep; it has {sorted(old)}")
+        raise ValueError(f"no record {missing} in {root / MANIFEST} to keep; it has {sorted(old)}")
     return {name: old[name] for name in names}
 
 
@@ -222,13 +234,10 @@ def record_results(root: Path, evaluations: dict[str, Path]) -> dict[str, Any]:
     training data `pack` reads sizes and settings from may be gone."""
     if not evaluations:
         raise ValueError("name at least one evaluation (--eval NAME=DIR)")
-    path = root / MANIFEST
-    manifest = json.loads(path.read_text())
+    manifest = _read_manifest(root)
     records = {name: evaluation_record(folder) for name, folder in evaluations.items()}  # all read first
     manifest.setdefault("results", {}).update(records)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
-    os.replace(tmp, path)
+    _write_manifest(root, manifest)
     return manifest
 
 
@@ -239,7 +248,7 @@ def verify(root: Path) -> dict[str, Any]:
     from svvla.server.defaults import verifier_folder
     from svvla.server.oft import OFTPlanner
 
-    manifest = json.loads((root / MANIFEST).read_text())
+    manifest = _read_manifest(root)
     for name, entry in manifest["models"].items():
         folder = root / entry["path"]
         for file, info in entry["files"].items():
