@@ -26,6 +26,11 @@ class EdgeConfig:
     # sv with replan_backoff: a replan also counts as quick (the gap doubles) when the chunk it drops executed at
     # most this many actions, however small the gap was (0: only a replan made as soon as the gap allowed)
     backoff_quick_age: int = 0
+    # sv: a budget of deviation replans, a token bucket: at most this many in a burst (0: no budget), one more
+    # earned every `budget_refill` steps; a replan it denies is deferred (the chunk runs on, corrected by a
+    # correcting gate) and the next check may ask again. A used-up chunk is replanned whatever the budget.
+    replan_budget: int = 0
+    budget_refill: int = 24
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
     gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
     relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
@@ -55,6 +60,10 @@ class EdgeConfig:
             raise ValueError("replan_backoff must lie in [0, chunk]")
         if not 0 <= self.backoff_quick_age <= self.chunk:
             raise ValueError("backoff_quick_age must lie in [0, chunk]")
+        if self.replan_budget < 0 or self.budget_refill < 1:
+            raise ValueError("replan_budget must be >= 0 and budget_refill >= 1")
+        if self.replan_budget and self.policy != "sv":
+            raise ValueError("replan_budget limits deviation replans: it needs policy 'sv'")
         if self.relative_check and self.policy != "sv":
             raise ValueError("relative_check is a way of checking: it needs policy 'sv'")
         if not 0.0 <= self.gate_miss < 1.0:

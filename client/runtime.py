@@ -6,7 +6,8 @@ E_t against tau) or with a replan gate (P(a fresh plan differs) against its cali
 and either execute it or drop the rest of the chunk, ask for a new plan from the current observation
 and execute its first action. The per-step decisions are `StepRule`'s (`client/step_rule.py`):
 `verify_every`, `min_replan_gap` (a rejected step of a young chunk executes a'_t), `replan_backoff`,
-the execution horizon, and the paper's no-replanning ablation (`verifier-action`).
+`replan_budget` (a token bucket of deviation replans: a stuck episode asks at a bounded rate), the
+execution horizon, and the paper's no-replanning ablation (`verifier-action`).
 
 Pacing is a parameter of the same loop. Paused (the default, as in the paper): a request blocks, the
 environment waits, the chunk starts at its index 0. Wall clock (`realtime`, `RealtimeRuntime`): the
@@ -71,6 +72,7 @@ class EpisodeStats:
     hold_steps: int = 0
     slow_steps: int = 0  # real time with a stretch: steps that ran part of an action while the next chunk computed
     faults: int = 0
+    deferred: int = 0  # deviation replans the replan budget denied (the chunk ran on)
     planner_ms: float = 0.0
     target_passes: int = 0  # decoder passes the planner reported (an autoregressive planner's; 0: none reported)
     draft_passes: int = 0  # draft-model passes it reported (speculative decoding)
@@ -139,6 +141,8 @@ class Episode:
     faults_in_row: int = 0
     pending: _Request | None = None
     latency_s: float | None = None  # EMA of request-to-arrival seconds (wall clock)
+    credit: int = 0  # the replan budget's credit in steps at step `credit_t` (`EdgeConfig.replan_budget`)
+    credit_t: int = 0
 
     def state(self) -> ChunkState:
         return ChunkState(held=self.chunk is not None, idx=self.idx, first=self.first, gap=self.gap)
@@ -330,6 +334,13 @@ class EdgeRuntime:
             ep.stats.fallbacks += 1
             self.emit("verifier_fallback", ep.t, index=ep.idx, deviation=score, tau=threshold)
             return self.to_action(ref), None
+        if self.config.replan_budget:
+            ep.credit, ep.credit_t = self.rule.budget_credit(ep.credit, ep.t - ep.credit_t), ep.t
+            if not self.rule.budget_allows(ep.credit):  # over budget: run on with the chunk, ask again later
+                ep.stats.deferred += 1
+                self.emit("replan_deferred", ep.t, index=ep.idx, deviation=score, credit=ep.credit)
+                return self._corrected(ep, corrected), None
+            ep.credit -= self.config.budget_refill
         ep.stats.replans += 1
         ep.stats.replan_steps.append(ep.t)
         ep.gap = self.rule.gap_after_replan(state)
@@ -560,7 +571,8 @@ class EdgeRuntime:
                     "tau": self.config.tau,
                 }
             )
-        return Episode(obs=obs, stats=stats)
+        budget = self.config.replan_budget * self.config.budget_refill
+        return Episode(obs=obs, stats=stats, credit=budget)
 
     def finish_episode(self, stats: EpisodeStats, t: int, start: float) -> EpisodeStats:
         stats.steps = t

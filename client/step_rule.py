@@ -3,7 +3,7 @@
 `StepRule` knows nothing of planners, verifiers, clocks or environments: given where the episode
 stands (`ChunkState`) it says whether the chunk is used up, whether this step's action is checked,
 how a check's score is judged (accept, correct with the verifier's a'_t, replan), and how the
-replan backoff moves. `EdgeRuntime` runs the same rule under any pacing (paused or wall clock).
+replan backoff and the replan budget move. `EdgeRuntime` runs the same rule under any pacing (paused or wall clock).
 """
 
 from __future__ import annotations
@@ -96,3 +96,13 @@ class StepRule:
         youngest = self.youngest_checked(s)
         quick = s.age <= max(youngest, cfg.backoff_quick_age)
         return min(2 * max(youngest, 1), cfg.replan_backoff) if quick else 1
+
+    def budget_credit(self, credit: int, elapsed: int) -> int:
+        """The replan budget's credit `elapsed` steps after it held `credit`, counted in steps (exact): one
+        step earned per step, a replan costs `budget_refill`, never more than `replan_budget` replans held."""
+        cfg = self.config
+        return min(cfg.replan_budget * cfg.budget_refill, credit + elapsed)
+
+    def budget_allows(self, credit: int) -> bool:
+        """Whether a deviation replan may go out now (always, without a budget)."""
+        return not self.config.replan_budget or credit >= self.config.budget_refill

@@ -199,18 +199,28 @@ def main(argv: list[str]) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("what", choices=sorted(ANALYSES), help="the question (above)")
-    parser.add_argument("results", type=Path, help="an evaluation's results.jsonl, or its folder")
+    parser.add_argument(
+        "results", type=Path, nargs="+", help="evaluations' results.jsonl files or their folders (their rows together)"
+    )
     parser.add_argument("--scene", default=None, help="static, dynamic, … (default: every scene; replans: static)")
     args = parser.parse_args(argv)
-    path = args.results / "results.jsonl" if args.results.is_dir() else args.results
-    try:
-        rows = load_results(path)
-        table = ANALYSES[args.what](rows, args.scene) if rows else None
-    except (ValueError, KeyError, TypeError) as exc:  # a line that is not JSON, a row without a field
-        parser.exit(2, f"svvla eval analyze: {path} is not a results file svvla eval wrote ({exc!r})\n")
+    rows: list[dict] = []
+    for given in args.results:
+        path = given / "results.jsonl" if given.is_dir() else given
+        if not path.is_file():
+            parser.exit(2, f"svvla eval analyze: no results file {path}\n")
+        try:
+            rows += load_results(path)
+        except (ValueError, KeyError, TypeError) as exc:  # a line that is not JSON
+            parser.exit(2, f"svvla eval analyze: {path} is not a results file svvla eval wrote ({exc!r})\n")
+    named = " ".join(str(p) for p in args.results)
     if not rows:
-        parser.exit(2, f"svvla eval analyze: no results in {path}\n")
+        parser.exit(2, f"svvla eval analyze: no results in {named}\n")
+    try:
+        table = ANALYSES[args.what](rows, args.scene)
+    except (ValueError, KeyError, TypeError) as exc:  # a row without a field
+        parser.exit(2, f"svvla eval analyze: {named} holds rows svvla eval did not write ({exc!r})\n")
     if not table:
-        parser.exit(2, f"svvla eval analyze: {path} has no episodes {args.what!r} applies to\n")
+        parser.exit(2, f"svvla eval analyze: {named} has no episodes {args.what!r} applies to\n")
     print(markdown(table), end="")
     return 0

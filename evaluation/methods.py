@@ -32,6 +32,8 @@ class Method:
     align_position: bool = False  # real time: a late chunk starts where its planned path is nearest the robot
     gate_miss: float = 0.1  # verifier "gate": the miss rate of its calibrated replan threshold
     replan_backoff: int = 0  # sv: double the replan gap after each quick replan, up to this many actions
+    replan_budget: int = 0  # sv: a token bucket of deviation replans, this many in a burst (0: none) ...
+    budget_refill: int = 24  # ... one more earned every this many steps
     gate_correct: bool = False  # verifier "gate": execute its correction head's action between replans
     correct_min: float = 0.0  # gate_correct: a correction moving a_t by E_t <= this keeps a_t
     verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
@@ -55,6 +57,8 @@ class Method:
             relative_check=self.relative_check,
             gate_miss=self.gate_miss,
             replan_backoff=self.replan_backoff,
+            replan_budget=self.replan_budget,
+            budget_refill=self.budget_refill,
             gate_correct=self.gate_correct,
             correct_min=self.correct_min,
             plan_timeout=plan_timeout,
@@ -114,11 +118,13 @@ EDGE_DEFAULT = f"sv-gate-correct-tau{GATE_CORRECT_TAU:g}"
 # sv-rel-... E_t relative to the verifier's disagreement with the chunk's first action; sv-gate-tau0.2-miss0.2 the
 # replan gate at that tau with its threshold calibrated for that miss rate (-miss: the gate only); sv-gate-correct-...
 # the same executing the gate's corrections between replans (a gate with a correction head); -backoff8 doubles
-# the replan gap after each quick replan, up to 8 actions (replans that keep coming back cost no more than base-k8).
+# the replan gap after each quick replan, up to 8 actions (replans that keep coming back cost no more than base-k8);
+# -budget6r24 a replan budget: at most 6 deviation replans in a burst, one more earned every 24 steps.
 _SV_GRID = re.compile(
     r"sv(?P<variant>-plan|-no-image|-no-context|-self|-gate-correct|-gate)?(?P<grip>-gripcheck)?(?P<rel>-rel)?"
     r"(?:-tau(?P<tau>0?\.\d+))?(?:-miss(?P<miss>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?"
-    r"(?:-gap(?P<gap>\d+))?(?:-backoff(?P<backoff>[1-9]\d*))?(?:-k(?P<k>[1-9]\d*))?"
+    r"(?:-gap(?P<gap>\d+))?(?:-backoff(?P<backoff>[1-9]\d*))?(?:-budget(?P<budget>[1-9]\d*)r(?P<refill>[1-9]\d*))?"
+    r"(?:-k(?P<k>[1-9]\d*))?"
 )
 
 
@@ -194,7 +200,7 @@ def method_named(name: str) -> Method:
             f"unknown method {name!r}; known: {known}, base-k<N>, or "
             "sv[-plan|-no-image|-no-context|-self|-gate|-gate-correct][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>"
             "-gap<G>"
-            "-backoff<B>-k<K> (any of the parts), "
+            "-backoff<B>-budget<C>r<R>-k<K> (any of the parts), "
             "any of them with -vgrip and then +prefetch, +moving or +creep<N>, and then +align; "
             "spec-decoding[-gamma<G>][-relax<R>]"
         )
@@ -221,6 +227,8 @@ def method_named(name: str) -> Method:
         relative_check=bool(grid["rel"]),
         gate_miss=miss,
         replan_backoff=int(grid["backoff"]) if grid["backoff"] else base.replan_backoff,
+        replan_budget=int(grid["budget"]) if grid["budget"] else base.replan_budget,
+        budget_refill=int(grid["refill"]) if grid["refill"] else base.budget_refill,
     )
 
 

@@ -213,7 +213,9 @@ def _row(method: str, success: bool, calls: int, steps: int, scene: str = "stati
             "steps": steps, "chunk_steps": [], "verify_steps": [], "deviations": [], **extra}  # fmt: skip
 
 
-def test_eval_analyze_answers_its_three_questions_from_results_rows(tmp_path: Path) -> None:
+def test_eval_analyze_answers_its_three_questions_from_results_rows(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from svvla.cli import main as svvla_main
     from svvla.evaluation.analyze import calls_by_outcome, perturbation_outcomes, replan_index
 
@@ -245,6 +247,13 @@ def test_eval_analyze_answers_its_three_questions_from_results_rows(tmp_path: Pa
     results = tmp_path / "results.jsonl"
     results.write_text("".join(json.dumps(r) + "\n" for r in [*base, *dynamic, sv]))
     assert svvla_main(["eval", "analyze", "calls", str(tmp_path)]) == 0
+    other = tmp_path / "other"  # several files: their rows together, as one table
+    other.mkdir()
+    (other / "results.jsonl").write_text(json.dumps(_row("base-k8", False, 10, 300)) + "\n")
+    capsys.readouterr()
+    assert svvla_main(["eval", "analyze", "calls", str(tmp_path), str(other / "results.jsonl")]) == 0
+    (line,) = [row for row in capsys.readouterr().out.splitlines() if "base-k8" in row and "static" in row]
+    assert "| 4 |" in line and "0.500" in line  # 4 static base-k8 episodes, 2 of them successes
     with pytest.raises(SystemExit) as exit_info:
         svvla_main(["eval", "analyze", "calls", str(tmp_path / "missing.jsonl")])
     assert exit_info.value.code == 2

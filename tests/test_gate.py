@@ -158,6 +158,11 @@ def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> 
     assert (c.verifier, c.tau, c.gate_miss, c.replan_backoff) == ("gate", 0.25, 0.2, m.replan_backoff)
     assert c.edge_config(5.0).gate_correct and not m.edge_config(5.0).gate_correct
     assert method_named("sv-gate-correct-gap4").edge_config(5.0).min_replan_gap == 4
+    budget = method_named("sv-gate-correct-tau0.1-miss0.3-budget6r24").edge_config(5.0)
+    assert (budget.tau, budget.gate_miss, budget.replan_budget, budget.budget_refill) == (0.1, 0.3, 6, 24)
+    assert method_named("sv-gate-correct").edge_config(5.0).replan_budget == 0  # no budget unless named
+    with pytest.raises(ValueError, match="unknown method"):
+        method_named("base-k8-budget6r24")  # the budget limits deviation replans: sv only
 
 
 def test_a_saved_gate_loads_with_its_calibration_and_scores_alike(tmp_path: Path) -> None:

@@ -156,6 +156,28 @@ def test_sv_accepts_then_replans_and_executes_the_new_chunk_first_action() -> No
     assert stats.planner_ms == pytest.approx(3 * 2.5) and stats.transport_ms == pytest.approx(3 * 0.5)
 
 
+def test_the_replan_budget_defers_deviation_replans_but_never_the_end_of_a_chunk() -> None:
+    # every check deviates: without a budget, a replan at every step after the first
+    unlimited = ScriptedPlanner()
+    EdgeRuntime(
+        StepEnv(length=30), unlimited, ScriptedVerifier(set(range(30))), EdgeConfig(policy="sv", tau=0.3)
+    ).run_episode(0)
+    assert unlimited.seen_steps == list(range(30))
+    # a burst of 2, one more replan earned every 10 steps, chunks of 8: replans at 1 and 2 spend the burst
+    # (the credit is 20 - 10 + 1 - 10 = 1 step at step 2); chunk 3 runs on to its end (a plan at 10, the
+    # budget untouched), the credit reaches 10 at step 11; chunk 5 ends at 19, the credit is 10 again at 21
+    env, planner = StepEnv(length=30), ScriptedPlanner()
+    config = EdgeConfig(policy="sv", tau=0.3, chunk=8, replan_budget=2, budget_refill=10)
+    rt = EdgeRuntime(env, planner, ScriptedVerifier(set(range(30))), config)
+    stats = rt.run_episode(0)
+    assert planner.seen_steps == [0, 1, 2, 10, 11, 19, 21, 29]
+    assert stats.replans == 4 and stats.planner_calls == 8
+    assert tags(env)[2:11] == [(3, i) for i in range(8)] + [(4, 0)]  # the deferred chunk ran on, in order
+    deferred = [e["step"] for e in rt.events if e["kind"] == "replan_deferred"]
+    assert deferred == [*range(3, 10), *range(12, 19), 20, *range(22, 29)] and stats.deferred == len(deferred)
+    assert all(idx < 8 for _, idx in tags(env))  # never an action past the end of the chunk held
+
+
 def test_sv_replans_when_the_chunk_runs_out_without_asking_the_verifier() -> None:
     env = StepEnv(length=10)
     planner = ScriptedPlanner()

@@ -91,3 +91,14 @@ def test_a_gates_min_replan_gap_is_where_the_backoff_starts_doubling() -> None:
     verifier = StepRule(EdgeConfig(policy="sv", replan_backoff=16, min_replan_gap=4))
     assert verifier.use(ChunkState(True, idx=2, gap=1)) == "check"
     assert verifier.gap_after_replan(ChunkState(True, idx=4, gap=1)) == 1
+
+
+def test_the_replan_budget_earns_one_replan_per_refill_up_to_its_burst() -> None:
+    rule = StepRule(EdgeConfig(policy="sv", replan_budget=2, budget_refill=10))
+    assert rule.budget_credit(0, 5) == 5 and rule.budget_credit(15, 10) == 20  # capped at 2 replans' worth
+    assert not rule.budget_allows(9) and rule.budget_allows(10)
+    assert StepRule(EdgeConfig(policy="sv")).budget_allows(0)  # no budget: always
+    with pytest.raises(ValueError, match="budget_refill"):
+        EdgeConfig(policy="sv", replan_budget=2, budget_refill=0)
+    with pytest.raises(ValueError, match="needs policy 'sv'"):
+        EdgeConfig(policy="open-loop", replan_budget=2)
