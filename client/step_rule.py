@@ -3,7 +3,8 @@
 `StepRule` knows nothing of planners, verifiers, clocks or environments: given where the episode
 stands (`ChunkState`) it says whether the chunk is used up, whether this step's action is checked,
 how a check's score is judged (accept, correct with the verifier's a'_t, replan), and how the
-replan backoff and the replan budget move. `EdgeRuntime` runs the same rule under any pacing (paused or wall clock).
+replan backoff and the replan budget move. `EdgeRuntime` runs the same rule under any pacing (paused
+or wall clock).
 """
 
 from __future__ import annotations
