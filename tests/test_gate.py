@@ -161,6 +161,11 @@ def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> 
     budget = method_named("sv-gate-correct-tau0.1-miss0.3-budget6r24").edge_config(5.0)
     assert (budget.tau, budget.gate_miss, budget.replan_budget, budget.budget_refill) == (0.1, 0.3, 6, 24)
     assert method_named("sv-gate-correct").edge_config(5.0).replan_budget == 0  # no budget unless named
+    quick = method_named("sv-gate-correct-tau0.1-miss0.3-quick2")
+    assert quick.edge_config(5.0) == method_named("sv-gate-correct-tau0.1-miss0.3[backoff_quick_age=2]").edge_config(
+        5.0
+    )
+    assert quick.edge_config(5.0).backoff_quick_age == 2 and method_named("sv-gate").backoff_quick_age == 0
     with pytest.raises(ValueError, match="unknown method"):
         method_named("base-k8-budget6r24")  # the budget limits deviation replans: sv only
 
