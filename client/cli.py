@@ -382,6 +382,7 @@ def _episode_line(i: int, s: EpisodeStats) -> str:
     return (
         f"episode {i:3d} seed {s.seed:5d}  {'SUCCESS' if s.success else 'fail   '}  steps {s.steps:4d}  "
         f"planner {s.planner_calls:3d}  verifier {s.verifier_calls:4d}  replans {s.replans:3d}  "
+        + (f"deferred {s.deferred:3d}  " if s.deferred else "")
         + (f"verifier actions {s.fallbacks:3d}  " if s.fallbacks else "")
         + f"holds {s.hold_steps:3d}  planner {s.planner_ms:8.1f} ms  transport {s.transport_ms:6.1f} ms  "
         f"verifier {s.verifier_ms:7.1f} ms  ({s.wall_s:.1f} s)"
@@ -397,7 +398,9 @@ def _print_summary(
     print(f"success : {summary['success_rate'] * 100:.1f}% of {summary['episodes']} episodes")
     print(
         f"per episode: planner calls {summary['mean_planner_calls']}, verifier calls "
-        f"{summary['mean_verifier_calls']}, replans {summary['mean_replans']}, verifier actions "
+        f"{summary['mean_verifier_calls']}, replans {summary['mean_replans']}"
+        + (f" (deferred by the budget {summary['mean_deferred']})" if summary.get("mean_deferred") else "")
+        + ", verifier actions "
         f"{summary['mean_fallbacks']}, hold steps "
         f"{summary['mean_hold_steps']}, steps {summary['mean_steps']}"
     )
@@ -556,6 +559,11 @@ def main(argv: list[str] | None = None) -> int:
             + (f", tau {edge_config.tau:g}" if args.policy == "sv" else "")
             + (f", miss rate {args.miss_rate}" if args.policy == "sv" and getattr(verifier, "is_gate", False) else "")
             + (f", replan backoff {edge_config.replan_backoff}" if edge_config.replan_backoff else "")
+            + (
+                f", replan budget {edge_config.replan_budget} (one more every {edge_config.budget_refill} steps)"
+                if edge_config.replan_budget
+                else ""
+            )
             + (", corrected between replans" if edge_config.gate_correct else "")
             + (f", horizon {edge_config.horizon}" if args.policy != "sv" or args.execute_horizon else "")
             + f", chunk {args.chunk}"

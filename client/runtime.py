@@ -612,6 +612,7 @@ def episode_means(episodes: list[EpisodeStats]) -> dict[str, Any]:
                 "planner_calls",
                 "verifier_calls",
                 "replans",
+                "deferred",
                 "fallbacks",
                 "corrections",
                 "hold_steps",
