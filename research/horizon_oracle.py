@@ -24,7 +24,7 @@ _BASE = re.compile(r"base-k\d+")
 
 
 def horizon_oracle(rows: list[dict]) -> dict[str, dict[str, float]]:
-    """Per scene: episodes, the oracle's success and mean calls, over the seeds every base-k row shares."""
+    """Per scene: episodes, the oracle's success and mean calls, over the seeds the base-k rows ran."""
     by_seed: dict[tuple[str, str, int], list[dict]] = defaultdict(list)
     for r in rows:
         if _BASE.fullmatch(r["method"]):
