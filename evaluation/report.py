@@ -32,6 +32,10 @@ of every record."""
 RECORD_NOTES = {
     "heldout-ar": "Made with `ar-planner/`, whose encoder is planner 18's (the planner shipped before planner 21).",
     "selection-ar": "Made with `ar-planner/`, whose encoder is planner 18's (the planner shipped before planner 21).",
+    "selection-schedule": "Schedule levers on the seeds of `selection` (20600–20619 per suite), where base-k8 and "
+    'the default are; docs/replan-gate.md, "Where the calls go".',
+    "confirmation": "Fresh seeds 20700–20729 per suite, where a point that passed the selection rule had to hold "
+    "again beside base-k8 and the default; none did.",
 }
 BEGIN, END = "<!-- results:begin (svvla checkpoints results --markdown) -->", "<!-- results:end -->"
 
