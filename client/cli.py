@@ -557,7 +557,11 @@ def main(argv: list[str] | None = None) -> int:
             + (f" task {args.task!r}" if args.task else "")
             + f", policy {args.policy}"
             + (f", tau {edge_config.tau:g}" if args.policy == "sv" else "")
-            + (f", miss rate {args.miss_rate}" if args.policy == "sv" and getattr(verifier, "is_gate", False) else "")
+            + (
+                f", miss rate {edge_config.gate_miss:g}"
+                if args.policy == "sv" and getattr(verifier, "is_gate", False)
+                else ""
+            )
             + (f", replan backoff {edge_config.replan_backoff}" if edge_config.replan_backoff else "")
             + (
                 f", replan budget {edge_config.replan_budget} (one more every {edge_config.budget_refill} steps)"

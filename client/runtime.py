@@ -571,8 +571,7 @@ class EdgeRuntime:
                     "tau": self.config.tau,
                 }
             )
-        budget = self.config.replan_budget * self.config.budget_refill
-        return Episode(obs=obs, stats=stats, credit=budget)
+        return Episode(obs=obs, stats=stats, credit=self.rule.budget_full)
 
     def finish_episode(self, stats: EpisodeStats, t: int, start: float) -> EpisodeStats:
         stats.steps = t

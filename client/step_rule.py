@@ -98,11 +98,15 @@ class StepRule:
         quick = s.age <= max(youngest, cfg.backoff_quick_age)
         return min(2 * max(youngest, 1), cfg.replan_backoff) if quick else 1
 
+    @property
+    def budget_full(self) -> int:
+        """The replan budget's credit when full (an episode starts with it), in steps: `replan_budget` replans."""
+        return self.config.replan_budget * self.config.budget_refill
+
     def budget_credit(self, credit: int, elapsed: int) -> int:
         """The replan budget's credit `elapsed` steps after it held `credit`, counted in steps (exact): one
-        step earned per step, a replan costs `budget_refill`, never more than `replan_budget` replans held."""
-        cfg = self.config
-        return min(cfg.replan_budget * cfg.budget_refill, credit + elapsed)
+        step earned per step, a replan costs `budget_refill`, never more than `budget_full`."""
+        return min(self.budget_full, credit + elapsed)
 
     def budget_allows(self, credit: int) -> bool:
         """Whether a deviation replan may go out now (always, without a budget)."""

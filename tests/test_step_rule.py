@@ -96,6 +96,7 @@ def test_a_gates_min_replan_gap_is_where_the_backoff_starts_doubling() -> None:
 def test_the_replan_budget_earns_one_replan_per_refill_up_to_its_burst() -> None:
     rule = StepRule(EdgeConfig(policy="sv", replan_budget=2, budget_refill=10))
     assert rule.budget_credit(0, 5) == 5 and rule.budget_credit(15, 10) == 20  # capped at 2 replans' worth
+    assert rule.budget_full == 20  # an episode starts with 2 replans' credit
     assert not rule.budget_allows(9) and rule.budget_allows(10)
     assert StepRule(EdgeConfig(policy="sv")).budget_allows(0)  # no budget: always
     with pytest.raises(ValueError, match="budget_refill"):
