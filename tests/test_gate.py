@@ -395,3 +395,39 @@ def test_a_gate_learns_from_one_planners_rollouts(tmp_path: Path) -> None:
     assert rollouts_planner([tmp_path / "a", tmp_path / "old"]) is None  # a folder from before the record
     with pytest.raises(ValueError, match="different planners"):
         rollouts_planner([tmp_path / "a", tmp_path / "c"])
+
+
+def test_a_gate_widened_to_larger_frames_computes_what_it_did_on_the_frames_averaged_down() -> None:
+    import torch
+    from svvla.train.gate import widened_patches
+
+    torch.manual_seed(0)
+    small = GateModel(TINY_GATE).eval()
+    big_cfg = TINY_GATE.model_copy(update={"image_size": TINY_GATE.image_size * 2, "patch": TINY_GATE.patch * 2})
+    big = GateModel(big_cfg).eval()
+    big.load_state_dict(widened_patches(small.state_dict(), TINY_GATE, big_cfg))
+    size = big_cfg.image_size
+    images = {cam: torch.rand(3, 3, size, size) for cam in TINY_GATE.cameras}  # small averages these down itself
+    context = torch.randn(3, TINY_GATE.context_dim)
+    args = (torch.randn(3, 8), context, torch.rand(3, 28) * 2 - 1, torch.tensor([0, 5, 9]))
+    with torch.no_grad():
+        a, b = small(images, *args), big(images, *args)
+    assert torch.allclose(a[0], b[0], atol=1e-4) and torch.allclose(a[1], b[1], atol=1e-4)
+    detail = {cam: img.clone() for cam, img in images.items()}
+    for img in detail.values():  # a change within each 2x2 block: invisible averaged down, seen by the wider patches
+        img[..., 0::2, :] += 0.2
+        img[..., 1::2, :] -= 0.2
+    with torch.no_grad():
+        assert torch.allclose(small(detail, *args)[0], a[0], atol=1e-4)
+        big.encoders[TINY_GATE.cameras[0]].patch.weight.data[:, :, 0::2, :] *= 2  # once fine-tuned, the detail counts
+        assert not torch.allclose(big(detail, *args)[0], a[0], atol=1e-3)
+
+
+def test_widening_refuses_any_other_difference_in_architecture() -> None:
+    from svvla.train.gate import widened_patches
+
+    state = GateModel(TINY_GATE).state_dict()
+    changes = ({"dim": TINY_GATE.dim * 2}, {"image_size": TINY_GATE.image_size * 2}, {"correct": not TINY_GATE.correct})
+    for change in changes:
+        with pytest.raises(ValueError, match="another gate architecture"):
+            widened_patches(state, TINY_GATE, TINY_GATE.model_copy(update=change))

@@ -28,6 +28,8 @@ from svvla.train.rollouts import rollouts_planner
 
 MISS_RATES = (0.05, 0.1, 0.2, 0.3, 0.4)
 CAMERAS = ("agentview", "wrist")
+PATCH_GRID = 8
+"""Patches per image side of a gate made by default: its patch is the frames' size / 8 (64 px: 8, 128 px: 16)."""
 
 
 class GateTrainConfig(LoopConfig):
@@ -45,7 +47,32 @@ class GateTrainConfig(LoopConfig):
     # what a replan is needed for: the stale a_t's deviation from the fresh plan, or (with a correction
     # head) the deviation left after correcting, so the gate replans only what the correction cannot fix
     label: Literal["stale", "corrected"] = "stale"
-    init: Path | None = None  # start from this exported gate (same architecture; it is fine-tuned)
+    # start from this exported gate (fine-tune): the same architecture, or one that differs only in image
+    # size and patch with the same patch grid (its patch embedding is widened, `widened_patches`)
+    init: Path | None = None
+
+
+def widened_patches(state: dict[str, torch.Tensor], src: GateConfig, dst: GateConfig) -> dict[str, torch.Tensor]:
+    """`src`'s weights for a gate of `dst`'s image size whose patches are `f` times wider on the same grid.
+
+    Each patch kernel is spread over f x f pixels at 1/f^2 of its weight, so the new gate computes
+    exactly what the old one did on frames averaged down to its size, and fine-tuning starts from there
+    with the finer detail within reach. Any other difference is refused.
+    """
+    if src == dst:
+        return state
+    factor = dst.patch // src.patch
+    same_rest = src.model_copy(update={"image_size": dst.image_size, "patch": dst.patch}) == dst
+    if not same_rest or src.image_size // src.patch != dst.image_size // dst.patch or src.patch * factor != dst.patch:
+        raise ValueError(
+            "--init has another gate architecture than this run's (only the image size may differ, "
+            f"on the same patch grid): {src} against {dst}"
+        )
+    out = dict(state)
+    for cam in src.cameras:
+        key = f"encoders.{cam}.patch.weight"
+        out[key] = state[key].repeat_interleave(factor, dim=2).repeat_interleave(factor, dim=3) / factor**2
+    return out
 
 
 def load_rollouts(paths: list[Path]) -> dict[str, np.ndarray]:
@@ -208,16 +235,27 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
     size = data["image_wrist"].shape[1]
     if cfg.correct and not ("fresh" in data and "fresh" in cal):
         raise ValueError("--correct needs rollouts that record the fresh plans' a_0 (svvla data rollouts writes them)")
-    gcfg = cfg.gate or GateConfig(image_size=size, patch=8, context_dim=data["context"].shape[1], correct=cfg.correct)
+    init = TorchGate.load(cfg.init) if cfg.init is not None else None
+    if cfg.gate is not None:
+        gcfg = cfg.gate
+    elif init is not None:  # the init's architecture at the rollouts' frame size, on its patch grid
+        grid = init.cfg.image_size // init.cfg.patch
+        if size % grid:
+            raise ValueError(f"the rollouts' {size} px frames do not split into --init's {grid} x {grid} patches")
+        gcfg = init.cfg.model_copy(update={"image_size": size, "patch": size // grid})
+    else:
+        if size % PATCH_GRID:
+            raise ValueError(f"the rollouts' frames are {size} px, not a multiple of {PATCH_GRID}")
+        gcfg = GateConfig(
+            image_size=size, patch=size // PATCH_GRID, context_dim=data["context"].shape[1], correct=cfg.correct
+        )
     if gcfg.correct != cfg.correct:
         raise ValueError("the gate config's `correct` and --correct disagree")
     if gcfg.image_size != size:
         raise ValueError(f"the rollouts' frames are {size} px, the gate's image_size is {gcfg.image_size}")
     if cfg.label == "corrected" and not cfg.correct:
         raise ValueError("--label corrected needs --correct (the deviation left after the correction head)")
-    init = TorchGate.load(cfg.init) if cfg.init is not None else None
-    if init is not None and init.cfg != gcfg:
-        raise ValueError(f"--init {cfg.init} has another gate architecture than this run's")
+    init_state = widened_patches(init.model.state_dict(), init.cfg, gcfg) if init is not None else None
     episodes = np.unique(data["episode"])
     rng = np.random.default_rng(cfg.seed)
     val_eps = set(rng.choice(episodes, size=round(len(episodes) * cfg.val_fraction), replace=False).tolist())
@@ -227,9 +265,10 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
     cal_s = GateSamples(cal, np.arange(len(cal["index"])))
     torch.manual_seed(cfg.seed)
     model = GateModel(gcfg)
-    if init is not None:
-        model.load_state_dict(init.model.state_dict())
-        log(f"weights initialised from {cfg.init}")
+    if init_state is not None:
+        model.load_state_dict(init_state)
+        widened = "" if init.cfg == gcfg else f" (patches widened {init.cfg.patch} -> {gcfg.patch} px)"
+        log(f"weights initialised from {cfg.init}{widened}")
     log(
         f"gate {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; {len(train_s.rows)} train, "
         f"{len(val_s.rows) if val_s else 0} validation and {len(cal_s.rows)} calibration samples; "
@@ -301,4 +340,4 @@ def main_args(args, argv: list[str]) -> int:
     return 0
 
 
-__all__ = ["TAUS", "GateTrainConfig", "main_args", "train_gate"]
+__all__ = ["TAUS", "GateTrainConfig", "main_args", "train_gate", "widened_patches"]
