@@ -321,6 +321,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     planner.add_argument("--head-weight", type=float, default=3.0, help="their loss weight relative to the rest")
     planner.add_argument(
+        "--own-data",
+        type=Path,
+        nargs="+",
+        default=[],
+        help="the planner's own closed-loop episodes (svvla data collect --policy P --horizon 1): each successful "
+        "one supervises whole chunks with the actions it executed, so chunks learn what later fresh plans do",
+    )
+    planner.add_argument(
         "--path-weight",
         type=float,
         default=0.0,

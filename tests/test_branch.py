@@ -1,8 +1,10 @@
 """Whole-chunk expert labels for policy-visited states: the branch is the expert's own future, the
-scene is left untouched, and the planner's trainer supervises the chunk as far as the branch reaches."""
+scene is left untouched, and the planner's trainer supervises the chunk as far as the branch reaches; the
+planner's own closed-loop episodes as whole-chunk targets."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import h5py
@@ -93,3 +95,49 @@ def test_policy_episodes_record_branches_and_the_trainer_supervises_them_whole(t
     expert.driver, expert.branches = "expert", None
     only = Batches([demo, expert], tiny, norm, head_steps=4, dagger_rows="branched")
     assert [tuple(r) for r in only.rows] == [(0, int(t)) for t in steps] + [(1, t) for t in range(20)]
+
+
+def test_own_closed_loop_episodes_supervise_whole_chunks_with_what_ran_and_stop_at_a_perturbation(
+    tmp_path: Path,
+) -> None:
+    from svvla.server.oft import OFTConfig, OFTPlanner
+    from svvla.sim.record import COLLECTION_FILE, _write_group
+    from svvla.train.data import load_demos
+    from svvla.train.planner import OWN, Batches, own_demos
+
+    rng = np.random.default_rng(0)
+
+    def fresh_plan(obs: dict) -> np.ndarray:  # a new plan every step, each a little different
+        chunk = np.zeros((64, 7), np.float32)
+        chunk[:, :3] = rng.uniform(-0.5, 0.5, 3)
+        chunk[:, 6] = -1.0
+        return chunk
+
+    env = TabletopEnv("goal", image_size=32, max_steps=20)
+    arrays, _ = record_episode(env, 3, 0.0, fresh_plan, horizon=1)
+    env.close()
+    attrs = {"seed": 3, "suite": "goal", "task": "t", "instruction": "x", "num_samples": 20, "driver": "policy"}
+    with h5py.File(tmp_path / "demo.hdf5", "w") as f:
+        data = f.create_group("data")
+        _write_group(data.create_group("demo_0"), arrays, {**attrs, "success": True})
+        _write_group(data.create_group("demo_1"), arrays, {**attrs, "success": False})
+        moved = {**attrs, "success": True, "perturbation": json.dumps({"kind": "displace", "step": 10})}
+        _write_group(data.create_group("demo_2"), arrays, moved)
+    meta = {"policy": "p", "horizon": 8}
+    (tmp_path / COLLECTION_FILE).write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="closed-loop"):  # chunks executed 8 at a time are not its own next plans
+        own_demos([tmp_path])
+    (tmp_path / COLLECTION_FILE).write_text(json.dumps({**meta, "horizon": 1}))
+    demos = own_demos([tmp_path])
+    assert len(demos) == 2 and all(d.driver == OWN and d.success for d in demos)  # the failure is left out
+    np.testing.assert_array_equal(demos[0].actions, arrays["executed"])  # what ran, not the expert's labels
+    assert np.abs(load_demos([tmp_path])[0].actions - arrays["executed"]).max() > 0.05
+
+    tiny = OFTConfig(image_size=32, grid=2, stem_channels=(8,), width=32, depth=2, heads=2)
+    norm = OFTPlanner.fresh(tiny).norm
+    *_, targets, _, mask, live = Batches(demos, tiny, norm, head_steps=4).make(np.array([[0, 2], [1, 2], [1, 12]]))
+    assert mask[0].all()  # the whole chunk, not only its head as for a DAgger state
+    np.testing.assert_allclose(targets[0, :5, :3].numpy(), np.clip(arrays["executed"][2:7, :3], -1, 1), atol=1e-6)
+    assert mask[1, :8].all() and not mask[1, 8:].any()  # before the scene changed at step 10: up to it
+    assert mask[2].all()  # after it: what it did in the changed scene
+    assert live[0, :18].all() and not live[0, 18:].any()

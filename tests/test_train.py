@@ -539,6 +539,8 @@ def test_train_planner_command_line_passes_every_recipe_flag(data: Path, tmp_pat
     assert s["path_weight"] == 0.1
     assert s["steps"] == 2 and s["threads"] == 1
     assert record["invocations"][0]["command"] == record["command"]
+    # --own-data reaches the trainer: an expert collection is not the planner's own closed loop
+    assert main([*argv[:5], str(tmp_path / "own"), *argv[6:], "--own-data", str(data)]) == 2
 
 
 @pytest.mark.parametrize("flag", ["--fp32", "--bf16", None])

@@ -9,6 +9,11 @@ first `head_steps` actions of a chunk (what BASE-k8 executes, and what every met
 first) weigh `head_weight` times more in the loss, and an auxiliary L1 term regresses the
 instructed object's and target's offsets from the gripper (`svvla.train.privileged`).
 
+The planner's own closed-loop episodes (`own_data`: `svvla data collect --policy P --horizon 1`, a fresh
+plan every step) supervise whole chunks with the actions they executed: a chunk learns what the planner
+itself goes on to do from that state, which is what a fresh plan later compares it with (chunk life). Only
+successful episodes count; in a dynamic scene a state before the perturbation is supervised only up to it.
+
 DAgger episodes (`svvla data collect --policy`) supervise only the first `head_steps` actions of a
 chunk: further along, the expert's labels belong to the states the policy went on to visit, not to
 the path the expert itself would have taken, so they do not form a chunk the expert would execute.
@@ -21,6 +26,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +34,7 @@ import numpy as np
 import torch
 from pydantic import Field
 from svvla.server.oft import Normalization, OFTConfig, OFTModel, OFTPlanner, tokenize
+from svvla.sim.record import COLLECTION_FILE
 from svvla.train.chunk_life import chunk_life
 from svvla.train.data import (
     Demo,
@@ -51,6 +58,7 @@ class PlannerTrainConfig(LoopConfig):
 
     data: list[Path]
     out: Path
+    own_data: list[Path] = Field(default_factory=list)  # the planner's own closed-loop episodes (`own_demos`)
     model: OFTConfig = Field(default_factory=OFTConfig)
     val_fraction: float = Field(default=0.1, ge=0, lt=1)
     threads: int | None = None
@@ -133,6 +141,8 @@ class Batches(SampleSet):
                 mask[i, n:] = 0.0
             elif demo.driver == "policy":
                 mask[i, self.label_steps :] = 0.0
+            elif demo.driver == OWN and demo.perturbation and t < int(demo.perturbation["step"]):
+                mask[i, int(demo.perturbation["step"]) - t :] = 0.0  # what it did after an unforeseeable event
         targets = normalize(targets, self.low, self.high)
         ends = torch.tensor([len(demo.actions) - t for demo, (_, t) in zip(demos, rows, strict=True)])
         live = (torch.arange(self.cfg.chunk_size)[None, :] < ends[:, None]).float()
@@ -146,6 +156,27 @@ def random_shift(images: torch.Tensor, shift: int, rng: np.random.Generator) -> 
     padded = torch.nn.functional.pad(images, (shift,) * 4, mode="replicate")
     dx, dy = rng.integers(0, 2 * shift + 1, (2, b))
     return torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b)])
+
+
+OWN = "own"
+"""`Demo.driver` of the planner's own closed-loop episodes (`own_demos`): whole chunks of what it executed."""
+
+
+def own_demos(paths: list[Path]) -> list[Demo]:
+    """The successful episodes of these `svvla data collect --policy P --horizon 1` folders, their labels
+    replaced by the actions that ran (each the planner's fresh plan's first action at that state)."""
+    demos: list[Demo] = []
+    for path in paths:
+        meta_file = Path(path) / COLLECTION_FILE
+        meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
+        if meta.get("policy") is None or meta.get("horizon") != 1:
+            raise ValueError(
+                f"--own-data {path}: not a closed-loop policy collection (svvla data collect --policy P --horizon 1)"
+            )
+        demos += [replace(d, actions=d.ran, driver=OWN) for d in load_demos([path]) if d.success]
+    if paths and not demos:
+        raise ValueError(f"--own-data {', '.join(map(str, paths))}: no successful episode")
+    return demos
 
 
 def chunk_weights(k: int, head_steps: int, head_weight: float) -> torch.Tensor:
@@ -228,7 +259,7 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     cfg.out.mkdir(parents=True, exist_ok=True)
-    demos = load_demos(cfg.data)
+    demos = load_demos(cfg.data) + own_demos(cfg.own_data)
     train, val = split_by_demo(demos, cfg.val_fraction, cfg.seed)
     init = OFTPlanner.load(cfg.init) if cfg.init is not None else None
     if cfg.grow_depth and init is None:
@@ -281,7 +312,8 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
     n_params = sum(p.numel() for p in model.parameters())
     log(
         f"planner {n_params / 1e6:.2f} M parameters; {len(train)} train / {len(val)} val demonstrations "
-        f"({sum(d.driver == 'policy' for d in demos)} of them DAgger episodes), "
+        f"({sum(d.driver == 'policy' for d in demos)} of them DAgger episodes, "
+        f"{sum(d.driver == OWN for d in demos)} its own closed loop), "
         f"{len(train_b.rows)} train windows; {cfg.steps} steps of batch {cfg.batch_size}"
     )
     target = cfg.out / "planner"
@@ -294,6 +326,7 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
             step,
             history,
             data=[str(p) for p in cfg.data],
+            own_data=[str(p) for p in cfg.own_data],
             data_sha256=data_sha256,
             demonstrations=len(demos),
             train_demonstrations=len(train),
@@ -306,7 +339,7 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         extra = {"training": record}
         export_atomic(target, lambda folder: OFTPlanner(model, norm, trained=True).save(folder, extra=extra))
 
-    data_sha256 = content_hash(cfg.data)
+    data_sha256 = content_hash([*cfg.data, *cfg.own_data])
     history = run_loop(
         model,
         cfg.out,
@@ -401,6 +434,7 @@ def main_args(args, argv: list[str]) -> int:
             head_weight=args.head_weight,
             path_weight=args.path_weight,
             dagger_rows=args.dagger_rows,
+            own_data=args.own_data,
             aux_weight=args.aux_weight,
             init=args.init,
             grow_depth=args.grow_depth,
