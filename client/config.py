@@ -26,6 +26,9 @@ class EdgeConfig:
     # sv with replan_backoff: a replan also counts as quick (the gap doubles) when the chunk it drops executed at
     # most this many actions, however small the gap was (0: only a replan made as soon as the gap allowed)
     backoff_quick_age: int = 0
+    # sv with replan_backoff: a chunk that outlives the gap halves it instead of resetting it to 1, so one calm
+    # chunk does not send the edge back up the whole ladder of quick replans (1, 2, 4, ...)
+    backoff_halve: bool = False
     # sv: a budget of deviation replans, a token bucket: at most this many in a burst (0: no budget), one more
     # earned every `budget_refill` steps; a replan it denies is deferred (the chunk runs on, corrected by a
     # correcting gate) and the next check may ask again. A used-up chunk is replanned whatever the budget.
@@ -60,6 +63,8 @@ class EdgeConfig:
             raise ValueError("replan_backoff must lie in [0, chunk]")
         if not 0 <= self.backoff_quick_age <= self.chunk:
             raise ValueError("backoff_quick_age must lie in [0, chunk]")
+        if self.backoff_halve and not self.replan_backoff:
+            raise ValueError("backoff_halve changes the replan backoff: it needs replan_backoff")
         if self.replan_budget < 0 or self.budget_refill < 1:
             raise ValueError("replan_budget must be >= 0 and budget_refill >= 1")
         if self.replan_budget and self.policy != "sv":

@@ -88,15 +88,17 @@ class StepRule:
     def gap_after_replan(self, s: ChunkState) -> int:
         """The replan backoff's next gap: doubled (up to `replan_backoff`) after a quick replan (one made as
         soon as checks allowed, or of a chunk no older than `backoff_quick_age`), back to 1 after a chunk
-        that outlived both. Without the age rule a checker that never fires on the first few actions of a
-        chunk (a replan gate) replans every few steps forever at gap 1. A gate's `min_replan_gap` is where
-        the doubling starts (the checks begin there, so a replan there is quick)."""
+        that outlived both (halved with `backoff_halve`). Without the age rule a checker that never fires on
+        the first few actions of a chunk (a replan gate) replans every few steps forever at gap 1. A gate's
+        `min_replan_gap` is where the doubling starts (the checks begin there, so a replan there is quick)."""
         cfg = self.config
         if not cfg.replan_backoff:
             return 1
         youngest = self.youngest_checked(s)
         quick = s.age <= max(youngest, cfg.backoff_quick_age)
-        return min(2 * max(youngest, 1), cfg.replan_backoff) if quick else 1
+        if quick:
+            return min(2 * max(youngest, 1), cfg.replan_backoff)
+        return max(s.gap // 2, 1) if cfg.backoff_halve else 1
 
     @property
     def budget_full(self) -> int:

@@ -372,6 +372,21 @@ def test_backoff_doubles_the_gap_after_quick_replans_and_resets_when_a_chunk_out
     assert method_named("sv-gate-miss0.2-backoff8").edge_config(5.0).replan_backoff == 8
 
 
+def test_with_halving_a_calm_chunk_does_not_send_the_backoff_back_to_one() -> None:
+    # as above, and the gate wants replans again from step 40 to 44
+    high = set(range(21)) | set(range(40, 45))
+    seen = {}
+    for halve in (False, True):
+        planner = ScriptedPlanner()
+        config = EdgeConfig(policy="sv", tau=0.2, replan_backoff=8, backoff_halve=halve)
+        EdgeRuntime(StepEnv(length=50), planner, ScriptedGate(high_at=high), config).run_episode(seed=0)
+        seen[halve] = planner.seen_steps
+    # the replan at 40 drops a chunk that outlived gap 8: reset, the new chunk is checked at 41, then 43 (gap 2)
+    assert seen[False] == [0, 1, 3, 7, 15, 40, 41, 43]
+    # halved: gap 4, so the next check (and replan) is at 44, which doubles it to 8 again
+    assert seen[True] == [0, 1, 3, 7, 15, 40, 44]
+
+
 def test_rollouts_refuse_seeds_outside_the_training_ranges_and_a_correction_without_a_gate(tmp_path: Path) -> None:
     from svvla.train.rollouts import RolloutConfig
 

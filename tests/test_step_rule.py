@@ -59,6 +59,16 @@ def test_the_backoff_doubles_after_quick_replans_and_resets_after_a_long_chunk()
     assert StepRule(EdgeConfig(policy="sv")).gap_after_replan(ChunkState(True, idx=1)) == 1  # off
 
 
+def test_with_halving_a_long_chunk_halves_the_gap_instead_of_resetting_it() -> None:
+    rule = StepRule(EdgeConfig(policy="sv", replan_backoff=16, backoff_halve=True))
+    assert rule.gap_after_replan(ChunkState(True, idx=30, gap=16)) == 8
+    assert rule.gap_after_replan(ChunkState(True, idx=30, gap=8)) == 4
+    assert rule.gap_after_replan(ChunkState(True, idx=30, gap=1)) == 1  # never below one
+    assert rule.gap_after_replan(ChunkState(True, idx=8, gap=8)) == 16  # a quick replan still doubles it
+    with pytest.raises(ValueError, match="backoff_halve"):
+        EdgeConfig(policy="sv", backoff_halve=True)  # nothing to halve without a backoff
+
+
 def test_a_replan_of_a_chunk_no_older_than_the_quick_age_doubles_the_gap_too() -> None:
     """A gate that never fires on a chunk's first few actions replans at age 4 with gap 1: without the age
     rule that is 'not quick' and the gap stays 1 for good; with it the gap grows."""
