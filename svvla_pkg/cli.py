@@ -412,6 +412,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="a replan is needed where the planned a_t (stale) or, with --correct, the corrected a_t deviates "
         "from the fresh plan by more than tau",
     )
+    gate.add_argument(
+        "--label-window",
+        type=int,
+        default=1,
+        help="a replan is needed where E*_t averaged over this many consecutive states of the chunk exceeds tau",
+    )
     gate.add_argument("--init", type=Path, default=None, help="start from this exported gate (fine-tune)")
     gate.set_defaults(run=_train_gate)
 

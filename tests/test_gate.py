@@ -285,6 +285,20 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
         else:
             assert p == 1.0
 
+    # with a label window the thresholds are calibrated on the windowed E*_t of the calibration states
+    from svvla.train.gate import windowed_deviation
+
+    windowed = TorchGate.load(
+        train_gate(tcfg.model_copy(update={"label_window": 3, "out": tmp_path / "run3"}), log=lambda _: None)
+    )
+    probs3, _, _ = scores(windowed.model, GateSamples(cal, np.arange(len(cal["index"]))))
+    smooth = windowed_deviation(cal, 3)
+    assert not np.allclose(smooth, dev)
+    for i, tau in enumerate(gcfg.taus):
+        needed = smooth > tau
+        if needed.any():
+            assert np.sum(probs3[needed, i] <= windowed.threshold(tau, 0.1)) / (needed.sum() + 1) <= 0.1
+
 
 def test_corrected_labels_come_from_what_the_correction_leaves_and_do_not_train_it() -> None:
     import torch
@@ -302,6 +316,21 @@ def test_corrected_labels_come_from_what_the_correction_leaves_and_do_not_train_
     assert stale.tolist() == [[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]] and target is dev
     with pytest.raises(ValueError, match="correction head"):
         targets("corrected", dev, None, None, taus)
+
+
+def test_a_windowed_label_averages_only_the_states_where_the_same_chunk_ran_on() -> None:
+    from svvla.train.gate import windowed_deviation
+
+    data = {  # one chunk over steps 5-7, a replan, a new chunk at step 9, another episode
+        "deviation": np.array([0.1, 0.3, 0.2, 0.9, 0.5]),
+        "episode": np.array([1, 1, 1, 1, 2]),
+        "step": np.array([5, 6, 7, 9, 0]),
+        "index": np.array([1, 2, 3, 1, 1]),
+    }
+    assert windowed_deviation(data, 3).tolist() == pytest.approx([0.2, 0.25, 0.2, 0.9, 0.5])
+    assert windowed_deviation(data, 1).tolist() == pytest.approx(data["deviation"].tolist())
+    jump = {**data, "index": np.array([1, 2, 1, 1, 1])}  # step 7 is a new chunk's: not the same chunk's future
+    assert windowed_deviation(jump, 3).tolist() == pytest.approx([0.2, 0.3, 0.2, 0.9, 0.5])
 
 
 def _rows(method: str, successes: int, calls: float, n: int = 10) -> list[dict[str, Any]]:

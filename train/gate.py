@@ -47,6 +47,9 @@ class GateTrainConfig(LoopConfig):
     # what a replan is needed for: the stale a_t's deviation from the fresh plan, or (with a correction
     # head) the deviation left after correcting, so the gate replans only what the correction cannot fix
     label: Literal["stale", "corrected"] = "stale"
+    # E*_t averaged over this many consecutive states of the same chunk (as many as the rollout ran it for): a
+    # replan is needed where the chunk and the fresh plans part for a while, not where one fresh plan jitters
+    label_window: int = Field(default=1, ge=1)
     # start from this exported gate (fine-tune): the same architecture, or one that differs only in image
     # size and patch with the same patch grid (its patch embedding is widened, `widened_patches`)
     init: Path | None = None
@@ -89,6 +92,25 @@ def load_rollouts(paths: list[Path]) -> dict[str, np.ndarray]:
             parts.append(part)
     keys = set.intersection(*(set(p) for p in parts))
     return {k: np.concatenate([p[k] for p in parts]) for k in sorted(keys)}
+
+
+def windowed_deviation(data: dict[str, np.ndarray], window: int) -> np.ndarray:
+    """Each state's E*_t averaged with the next `window - 1` states' where the rollout went on executing the
+    same chunk (same episode, the next step, the next index); a state without them keeps fewer terms."""
+    dev = np.asarray(data["deviation"], np.float64)
+    total, count = dev.copy(), np.ones_like(dev)
+    alive = np.ones(len(dev), bool)
+    for j in range(1, window):
+        follows = np.zeros(len(dev), bool)
+        follows[:-j] = (
+            (data["episode"][j:] == data["episode"][:-j])
+            & (data["step"][j:] == data["step"][:-j] + j)
+            & (data["index"][j:] == data["index"][:-j] + j)
+        )
+        alive &= follows
+        total[:-j] += np.where(alive[:-j], dev[j:], 0.0)
+        count += alive
+    return total / count
 
 
 class GateSamples(SampleSet):
@@ -232,6 +254,9 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
     cfg.out.mkdir(parents=True, exist_ok=True)
     data = load_rollouts(cfg.data)
     cal = load_rollouts(cfg.calibration)
+    if cfg.label_window > 1:  # the labels the heads learn and the thresholds are calibrated on
+        data["deviation"] = windowed_deviation(data, cfg.label_window)
+        cal["deviation"] = windowed_deviation(cal, cfg.label_window)
     size = data["image_wrist"].shape[1]
     if cfg.correct and not ("fresh" in data and "fresh" in cal):
         raise ValueError("--correct needs rollouts that record the fresh plans' a_0 (svvla data rollouts writes them)")
@@ -331,7 +356,12 @@ def main_args(args, argv: list[str]) -> int:
     """Entry from `svvla train gate`."""
     try:
         cfg = GateTrainConfig(
-            calibration=args.calibration, correct=args.correct, label=args.label, init=args.init, **run_args(args)
+            calibration=args.calibration,
+            correct=args.correct,
+            label=args.label,
+            label_window=args.label_window,
+            init=args.init,
+            **run_args(args),
         )
         train_gate(cfg, command=" ".join(["svvla", *argv]), log=lambda s: print(s, flush=True))
     except (ValueError, OSError) as exc:
@@ -340,4 +370,4 @@ def main_args(args, argv: list[str]) -> int:
     return 0
 
 
-__all__ = ["TAUS", "GateTrainConfig", "main_args", "train_gate", "widened_patches"]
+__all__ = ["TAUS", "GateTrainConfig", "main_args", "train_gate", "widened_patches", "windowed_deviation"]
