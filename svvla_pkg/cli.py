@@ -335,6 +335,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="weight of the L1 between the position path the chunk's deltas add up to and the demonstration's "
         "(the drift an open-loop chunk accumulates)",
     )
+    planner.add_argument(
+        "--consistency-weight",
+        type=float,
+        default=0.0,
+        help="weight of the L1 between a chunk's actions 1.. and the next state's chunk's 0.. (the planner's "
+        "one-step jitter, which a replan trigger reads as a deviation)",
+    )
     planner.add_argument("--init", type=Path, default=None, help="start from this planner checkpoint's weights")
     planner.add_argument(
         "--grow-depth",

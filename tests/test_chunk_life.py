@@ -38,6 +38,8 @@ def test_life_is_the_first_disagreement_with_a_fresh_plan() -> None:
 
 def test_a_small_difference_is_no_disagreement_and_states_are_required() -> None:
     chunks = {s: np.full((K, A), 0.01 * s) for s in range(10)}  # fresh plans drift 0.01 per state
-    assert chunk_life(plan_from(chunks), [list(range(10))], LOW, HIGH, tau=0.2)["chunk_life_censored"] == 1.0
+    stats = chunk_life(plan_from(chunks), [list(range(10))], LOW, HIGH, tau=0.2)
+    assert stats["chunk_life_censored"] == 1.0
+    assert stats["one_step_deviation"] == pytest.approx(0.01 * A / (2 * A))  # 0.01 in every dimension, E's units
     with pytest.raises(ValueError):
         chunk_life(plan_from(chunks), [], LOW, HIGH)

@@ -506,6 +506,38 @@ def test_chunk_head_weighs_more_and_the_auxiliary_loss_is_optional(data: Path, t
     assert "history" not in record["init_training"]
 
 
+def test_the_consistency_term_compares_a_chunk_with_the_next_states_chunk_shifted_by_one(data: Path) -> None:
+    import torch
+    from svvla.train.planner import Batches, chunk_weights, planner_loss
+
+    demos = load_demos([data])
+    torch.manual_seed(0)
+    planner = OFTPlanner.fresh(TINY)
+    batches = Batches(demos, TINY, planner.norm, shift=0)
+    n = len(demos[0].actions)
+    now, following = batches.with_next(np.array([[0, 3], [0, n - 1]]))  # a state, and the last (no next state)
+    frames = demos[0].images["agentview"]
+    assert torch.equal(following[0]["agentview"][0], _frame(frames[4]))
+    assert torch.equal(following[0]["agentview"][1], _frame(frames[n - 1]))
+    model = planner.model.eval()
+    w = chunk_weights(TINY.chunk_size, 8, 3.0)
+    with torch.no_grad():
+        plain, _ = planner_loss(model, now, w, 0.0)
+        both, terms = planner_loss(model, now, w, 0.0, following=following, consistency_weight=2.0)
+        a = model(*now[:3], with_aux=False)[0].float()
+        b = model(*following[:3], with_aux=False)[0].float()
+    # only the first row counts, over the actions 1 .. of its chunk that lie before the demonstration's end
+    expected = (a[0, 1:] - b[0, :-1]).abs().mean(-1)[: min(n - 3, TINY.chunk_size) - 1].mean()
+    assert terms["consistency_l1"].item() == pytest.approx(expected.item(), rel=1e-5) and expected > 0
+    assert both.item() == pytest.approx(plain.item() + 2.0 * expected.item(), rel=1e-5)
+
+
+def _frame(image: np.ndarray):
+    import torch
+
+    return torch.from_numpy(np.asarray(image)).permute(2, 0, 1).float().div_(255.0)
+
+
 def test_path_error_is_the_drift_the_position_deltas_add_up_to_and_ignores_the_rest() -> None:
     from svvla.train.planner import path_error
 

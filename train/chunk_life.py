@@ -4,8 +4,9 @@ For every state t0 of every held-out demonstration the planner's chunk is compar
 action, with the first action of a fresh plan at the demonstration's state t0 + t; the chunk's life
 is the first t >= 1 where they differ by more than tau (the deviation rule's E units, `sv-self`'s
 criterion), or the actions left before the demonstration ends when they never do (censored: the life
-is at least that). Demonstration states are the expert's, not the planner's own, so this ranks
-recipes rather than predicting an episode's replans. One planner pass per state.
+is at least that); also the mean deviation at t = 1 (the planner's one-step jitter). Demonstration states
+are the expert's, not the planner's own, so this ranks recipes rather than predicting an episode's
+replans. One planner pass per state.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def chunk_life(
         raise ValueError("chunk life needs at least one state")
     chunks = np.concatenate([plan(flat[i : i + batch]) for i in range(0, len(flat), batch)])
     norm = normalize(chunks.astype(np.float64), low, high)  # (S, K, A)
-    lives, censored = [], []
+    lives, censored, first = [], [], []
     start = 0
     for episode in episodes:
         n = len(episode)
@@ -46,12 +47,16 @@ def chunk_life(
             stale = norm[start + t0, 1:span]  # actions t = 1 .. span-1 of the chunk planned at t0
             fresh = norm[start + t0 + 1 : start + t0 + span, 0]  # fresh first actions at t0 + t
             dev = np.abs(stale - fresh).sum(-1) / (2 * norm.shape[2])
+            first.append(dev[0])
             over = np.flatnonzero(dev > tau)
             lives.append(int(over[0]) + 1 if len(over) else span)
             censored.append(len(over) == 0)
         start += n
     life, cens = np.asarray(lives), np.asarray(censored)
     out = {"chunk_life_mean": float(life.mean()), "chunk_life_censored": float(cens.mean()), "tau": tau}
+    # how far the next state's fresh plan already is from a chunk's second action: the planner's one-step
+    # jitter, which every later comparison carries too
+    out["one_step_deviation"] = float(np.mean(first))
     for h in HORIZONS:
         eligible = ~cens | (life >= h)  # a censored window says nothing past its demonstration's end
         out[f"alive_at_{h}"] = float((life[eligible] >= h).mean()) if eligible.any() else float("nan")

@@ -67,6 +67,9 @@ class PlannerTrainConfig(LoopConfig):
     head_weight: float = Field(default=3.0, ge=1.0)
     aux_weight: float = Field(default=0.5, ge=0.0)  # auxiliary offset loss (needs model.aux_dim and states)
     path_weight: float = Field(default=0.0, ge=0.0)  # L1 of the position path the chunk's deltas add up to
+    # L1 between a chunk's actions 1.. and the chunk planned at the next state's actions 0.. (both trained): a
+    # planner whose next plan agrees with its chunk has chunks a trigger keeps for longer
+    consistency_weight: float = Field(default=0.0, ge=0.0)
     # which states of DAgger episodes are trained on: all (a plain label supervises a chunk's head), or only
     # the branched ones (`svvla data collect --branch-length`), whose whole chunk is the expert's own
     dagger_rows: str = Field(default="all", pattern="^(all|branched)$")
@@ -109,6 +112,16 @@ class Batches(SampleSet):
     def sample(self, rng: np.random.Generator, batch_size: int):
         """A random batch; training images are shifted with the same generator (so a resume is exact)."""
         return self.make(self.rows[rng.integers(0, len(self.rows), batch_size)], rng)
+
+    def sample_with_next(self, rng: np.random.Generator, batch_size: int) -> tuple[PlannerBatch, PlannerBatch]:
+        """A random batch and the batch of each row's next state in its demonstration (the last state's own
+        where there is none: the live mask of the first batch leaves it out)."""
+        return self.with_next(self.rows[rng.integers(0, len(self.rows), batch_size)], rng)
+
+    def with_next(self, rows: np.ndarray, rng: np.random.Generator | None = None) -> tuple[PlannerBatch, PlannerBatch]:
+        """The batch of `rows` and the batch of each row's next state (`sample_with_next`)."""
+        following = np.array([(d, min(t + 1, len(self.demos[d].actions) - 1)) for d, t in rows])
+        return self.make(rows, rng), self.make(following, rng)
 
     def make(self, rows: np.ndarray, rng: np.random.Generator | None = None) -> PlannerBatch:
         """(images, words, proprio, normalised chunk targets, auxiliary offsets or None, the (B, K)
@@ -207,10 +220,13 @@ def planner_loss(
     aux_weight: float,
     head_steps: int = 8,
     path_weight: float = 0.0,
+    following: PlannerBatch | None = None,
+    consistency_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Weighted chunk L1 (+ `aux_weight` x offset L1, + `path_weight` x integrated-path L1); also the
-    plain terms (the whole chunk's L1, its first `head_steps` actions' L1, the path's, the offsets'),
-    for logging."""
+    """Weighted chunk L1 (+ `aux_weight` x offset L1, + `path_weight` x integrated-path L1, + with the
+    batch of the next states `consistency_weight` x the L1 between each chunk's actions 1.. and the next
+    state's chunk's 0..); also the plain terms (the whole chunk's L1, its first `head_steps` actions' L1,
+    the path's, the offsets', the consistency's), for logging."""
     images, words, proprio, targets, offsets, mask, live = batch
     use_aux = aux_weight > 0 and offsets is not None
     out = model(images, words, proprio, with_aux=use_aux)
@@ -230,6 +246,13 @@ def planner_loss(
     if use_aux:
         terms["aux_l1"] = (out[2].float() - offsets).abs().mean()
         loss = loss + aux_weight * terms["aux_l1"]
+    if following is not None and consistency_weight > 0:
+        images2, words2, proprio2 = following[:3]
+        upcoming = model(images2, words2, proprio2, with_aux=False)[0].float()
+        gap = (pred[:, 1:] - upcoming[:, :-1]).abs().mean(-1)  # (B, K-1)
+        both = live[:, 1:]  # the next state exists, and the action compared lies before the demonstration's end
+        terms["consistency_l1"] = (gap * both).sum() / both.sum().clamp(min=1.0)
+        loss = loss + consistency_weight * terms["consistency_l1"]
     return loss, terms
 
 
@@ -345,8 +368,12 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         cfg.out,
         cfg,
         identity={"trainer": "planner"},
-        sample=lambda rng: train_b.sample(rng, cfg.batch_size),
-        loss_fn=lambda m, batch: planner_loss(m, batch, weights, aux_weight, cfg.head_steps, cfg.path_weight)[0],
+        sample=(lambda rng: train_b.sample_with_next(rng, cfg.batch_size))
+        if cfg.consistency_weight > 0
+        else (lambda rng: (train_b.sample(rng, cfg.batch_size), None)),
+        loss_fn=lambda m, pair: planner_loss(
+            m, pair[0], weights, aux_weight, cfg.head_steps, cfg.path_weight, pair[1], cfg.consistency_weight
+        )[0],
         evaluate=(lambda m: evaluate(m, val_b, weights, aux_weight, cfg.head_steps, cfg.path_weight))
         if val_b is not None
         else None,
@@ -363,7 +390,8 @@ def train_planner(cfg: PlannerTrainConfig, command: str = "", log: Callable[[str
         log(
             f"chunk life on {len(episodes)} held-out demonstrations: {life['chunk_life_mean']:.1f} actions on average "
             f"({life['chunk_life_censored']:.0%} censored); alive at 8 / 16 / 24 actions: "
-            f"{life['alive_at_8']:.0%} / {life['alive_at_16']:.0%} / {life['alive_at_24']:.0%}"
+            f"{life['alive_at_8']:.0%} / {life['alive_at_16']:.0%} / {life['alive_at_24']:.0%}; "
+            f"one-step deviation {life['one_step_deviation']:.3f}"
         )
     export(history, cfg.steps, chunk_life=life)
     vals = [h["val_l1"] for h in history if "val_l1" in h]
@@ -433,6 +461,7 @@ def main_args(args, argv: list[str]) -> int:
             head_steps=args.head_steps,
             head_weight=args.head_weight,
             path_weight=args.path_weight,
+            consistency_weight=args.consistency_weight,
             dagger_rows=args.dagger_rows,
             own_data=args.own_data,
             aux_weight=args.aux_weight,
