@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from svvla.evaluation.tables import known_method, load_results, scene_of
+from svvla.evaluation.tables import known_method, load_results, results_file, scene_of
 
 INDEX_BINS = ((1, 1), (2, 7), (8, 15), (16, 31), (32, 63))
 Row = dict[str, Any]
@@ -206,7 +206,7 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     rows: list[dict] = []
     for given in args.results:
-        path = given / "results.jsonl" if given.is_dir() else given
+        path = results_file(given)
         if not path.is_file():
             parser.exit(2, f"svvla eval analyze: no results file {path}\n")
         try:

@@ -32,6 +32,11 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def results_file(path: Path) -> Path:
+    """The results file a command-line argument names: the file itself, or an evaluation folder's."""
+    return path / "results.jsonl" if path.is_dir() else path
+
+
 def load_results(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         return []

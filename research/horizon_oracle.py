@@ -18,7 +18,7 @@ from collections import defaultdict
 from pathlib import Path
 from statistics import mean, median
 
-from svvla.evaluation.tables import load_results
+from svvla.evaluation.tables import load_results, results_file
 
 _BASE = re.compile(r"base-k\d+")
 
@@ -69,7 +69,7 @@ def main() -> int:
     parser.add_argument("results", type=Path, nargs="+", help="results.jsonl files (their rows together)")
     parser.add_argument("--method", default=None, help="also: how this method's successes spend their calls")
     args = parser.parse_args()
-    rows = [r for p in args.results for r in load_results(p / "results.jsonl" if p.is_dir() else p)]
+    rows = [r for p in args.results for r in load_results(results_file(p))]
     for scene, o in horizon_oracle(rows).items():
         print(
             f"{scene}: hindsight-best fixed horizon over {o['horizons']} horizons, {o['episodes']} episodes: "

@@ -43,6 +43,11 @@ def dataset_file(path: Path) -> Path:
     return path / DATASET_FILE if path.is_dir() else path
 
 
+def collection_file(path: Path) -> Path:
+    """The settings file `svvla data collect` wrote beside the dataset a `--data` argument names."""
+    return dataset_file(path).parent / COLLECTION_FILE
+
+
 def dataset_files(path: Path) -> list[Path]:
     """The HDF5 files a `--data` argument names: a file, a dataset folder's `demo.hdf5`, or else every
     `*.hdf5` of a folder in name order (LIBERO ships a suite as one file per task)."""

@@ -130,6 +130,7 @@ def test_own_closed_loop_episodes_supervise_whole_chunks_with_what_ran_and_stop_
     (tmp_path / COLLECTION_FILE).write_text(json.dumps({**meta, "horizon": 1}))
     demos = own_demos([tmp_path])
     assert len(demos) == 2 and all(d.driver == OWN and d.success for d in demos)  # the failure is left out
+    assert len(own_demos([tmp_path / "demo.hdf5"])) == 2  # the file itself names the same collection
     np.testing.assert_array_equal(demos[0].actions, arrays["executed"])  # what ran, not the expert's labels
     assert np.abs(load_demos([tmp_path])[0].actions - arrays["executed"]).max() > 0.05
 

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from pydantic import Field
 from svvla.server.oft import Normalization, OFTConfig, OFTModel, OFTPlanner, tokenize
-from svvla.sim.record import COLLECTION_FILE
+from svvla.sim.record import collection_file
 from svvla.train.chunk_life import chunk_life
 from svvla.train.data import (
     Demo,
@@ -180,7 +180,7 @@ def own_demos(paths: list[Path]) -> list[Demo]:
     replaced by the actions that ran (each the planner's fresh plan's first action at that state)."""
     demos: list[Demo] = []
     for path in paths:
-        meta_file = Path(path) / COLLECTION_FILE
+        meta_file = collection_file(Path(path))
         meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
         if meta.get("policy") is None or meta.get("horizon") != 1:
             raise ValueError(

@@ -104,9 +104,9 @@ def add_ar(root: Path, planner: Path) -> dict[str, Any]:
 def _collections(data: list[str]) -> dict[str, Any]:
     """How each dataset was recorded (`svvla data collect`'s settings; for DAgger data, which policy
     drove), by folder, for those whose settings file is there."""
-    from svvla.sim.record import COLLECTION_FILE, dataset_file
+    from svvla.sim.record import collection_file
 
-    files = [dataset_file(Path(d)).parent / COLLECTION_FILE for d in data]
+    files = [collection_file(Path(d)) for d in data]
     return {str(f.parent): json.loads(f.read_text()) for f in files if f.is_file()}
 
 
