@@ -54,6 +54,7 @@ def _data_rollouts(args: argparse.Namespace) -> int:
             gate_tau=args.gate_tau,
             gate_miss=args.gate_miss,
             gate_correct=args.gate_correct,
+            expert_horizon=args.expert_horizon,
         )
         collect_rollouts(config, progress=lambda line: print(line, flush=True))
     except (ValueError, OSError) as exc:
@@ -303,6 +304,12 @@ def build_parser() -> argparse.ArgumentParser:
     rollouts.add_argument(
         "--gate-correct", action="store_true", help="with --gate: execute its correction head's actions between replans"
     )
+    rollouts.add_argument(
+        "--expert-horizon",
+        type=int,
+        default=16,
+        help="also record the fresh plan's and the scripted expert's next this many actions (0: neither)",
+    )
     rollouts.add_argument("--out", type=Path, required=True, help="folder; rerunning resumes it")
     rollouts.set_defaults(run=_data_rollouts)
 
@@ -415,9 +422,16 @@ def build_parser() -> argparse.ArgumentParser:
     gate.add_argument(
         "--label",
         default="stale",
-        choices=("stale", "corrected"),
+        choices=("stale", "corrected", "benefit"),
         help="a replan is needed where the planned a_t (stale) or, with --correct, the corrected a_t deviates "
-        "from the fresh plan by more than tau",
+        "from the fresh plan by more than tau, or (benefit) where a fresh plan's next --label-horizon actions "
+        "stay nearer the scripted expert's course than the chunk's by more than tau",
+    )
+    gate.add_argument(
+        "--label-horizon", type=int, default=8, help="with --label benefit: how many actions ahead it compares"
+    )
+    gate.add_argument(
+        "--taus", type=float, nargs="+", default=None, help="the replan heads' thresholds (default: --init's)"
     )
     gate.add_argument(
         "--label-window",

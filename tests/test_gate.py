@@ -221,6 +221,19 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
     assert data["deviation"][first] == pytest.approx(want, abs=1e-5)
     assert np.allclose(data["fresh"][first], normalize_action(fresh, low, high), atol=1e-6)  # the correction's target
     assert np.array_equal(data["image_wrist"][first], downsample(obs["images"]["wrist"], 64))
+    # and the fresh plan's next 16 actions beside the scripted expert's clean course from the same state
+    from svvla.sim.branch import expert_continuation
+    from svvla.sim.expert import ExpertConfig, ScriptedExpert
+
+    planned = planner.plan([Observation(**obs)]).actions[0]
+    assert np.allclose(data["fresh_chunk"][first], normalize_action(planned[:16], low, high), atol=1e-6)
+    env.reset(seed=50_000)
+    expert = ScriptedExpert(env, ExpertConfig(), np.random.default_rng(50_000))
+    expert.act()  # its phase follows every state, as in the rollout
+    env.step(chunk[0])
+    course = expert_continuation(env, expert, expert.act(), 16)
+    assert np.allclose(data["expert_chunk"][first], normalize_action(course, low, high), atol=1e-5)
+    assert not np.allclose(data["expert_chunk"][first], data["fresh_chunk"][first], atol=1e-2)  # an untrained planner
     env.close()
 
     gcfg = GateConfig(
@@ -298,6 +311,58 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
         needed = smooth > tau
         if needed.any():
             assert np.sum(probs3[needed, i] <= windowed.threshold(tau, 0.1)) / (needed.sum() + 1) <= 0.1
+
+
+    # labelled by what a replan buys, fine-tuned under new taus: calibrated on that label, heads renamed
+    from svvla.train.gate import replan_benefit
+
+    benefit = TorchGate.load(
+        train_gate(
+            tcfg.model_copy(
+                update={
+                    "label": "benefit",
+                    "label_horizon": 4,
+                    "taus": (0.05, 0.1, 0.2, 0.4, 0.8),
+                    "gate": None,
+                    "init": tmp_path / "run" / "gate",
+                    "out": tmp_path / "run4",
+                }
+            ),
+            log=lambda _: None,
+        )
+    )
+    assert benefit.cfg.taus == (0.05, 0.1, 0.2, 0.4, 0.8)
+    probs4, _, _ = scores(benefit.model, GateSamples(cal, np.arange(len(cal["index"]))))
+    bought = replan_benefit(cal, 4)
+    assert not np.allclose(bought, dev)
+    for i, tau in enumerate(benefit.cfg.taus):
+        needed = bought > tau
+        if needed.any():
+            assert np.sum(probs4[needed, i] <= benefit.threshold(tau, 0.1)) / (needed.sum() + 1) <= 0.1
+        else:
+            assert benefit.threshold(tau, 0.1) == 1.0
+    with pytest.raises(ValueError, match="record 16 actions ahead"):
+        train_gate(tcfg.model_copy(update={"label": "benefit", "label_horizon": 17}), log=lambda _: None)
+
+
+def test_a_replans_benefit_is_how_much_farther_the_stale_path_strays_from_the_experts() -> None:
+    from svvla.train.gate import replan_benefit
+
+    still = np.zeros((1, 3, 7), np.float32)
+    still[..., 6] = -1.0  # the expert stands still with the gripper open
+    chunk = still.copy()
+    chunk[0, 1, 0], chunk[0, 2, 0] = 0.5, 1.0  # the stale chunk at index 1: x moves 0.5, then 1.0 (its last, held)
+    chunk[0, 2, 6] = 1.0  # and it closes the gripper at its last action
+    fresh = still.copy()
+    fresh[0, 0, 1] = 0.3  # the fresh plan moves y 0.3 once
+    data = {"chunk": chunk, "index": np.array([1]), "fresh_chunk": fresh, "expert_chunk": still.copy()}
+    # stale path over 3 actions: x at 0.5, 1.5, 2.5 -> mean over 3 steps x 3 dims (4.5 / 9); gripper closed
+    # on 2 of 3 steps -> 2/3; fresh path: y at 0.3 on every step -> 0.9 / 9
+    want = 4.5 / 9 + (1 + 1 + 0) / 3 - 0.9 / 9
+    assert replan_benefit(data, 3)[0] == pytest.approx(want)
+    assert replan_benefit(data, 1)[0] == pytest.approx(0.5 / 3 - 0.3 / 3)
+    with pytest.raises(ValueError, match="expert's course"):
+        replan_benefit({k: v for k, v in data.items() if k != "expert_chunk"}, 1)
 
 
 def test_corrected_labels_come_from_what_the_correction_leaves_and_do_not_train_it() -> None:
@@ -468,10 +533,18 @@ def test_a_gate_widened_to_larger_frames_computes_what_it_did_on_the_frames_aver
 
 
 def test_widening_refuses_any_other_difference_in_architecture() -> None:
+    import torch
     from svvla.train.gate import widened_patches
 
     state = GateModel(TINY_GATE).state_dict()
-    changes = ({"dim": TINY_GATE.dim * 2}, {"image_size": TINY_GATE.image_size * 2}, {"correct": not TINY_GATE.correct})
+    changes = (
+        {"dim": TINY_GATE.dim * 2},
+        {"image_size": TINY_GATE.image_size * 2},
+        {"correct": not TINY_GATE.correct},
+        {"taus": TINY_GATE.taus[:-1]},  # a head fewer
+    )
     for change in changes:
         with pytest.raises(ValueError, match="another gate architecture"):
             widened_patches(state, TINY_GATE, TINY_GATE.model_copy(update=change))
+    renamed = TINY_GATE.model_copy(update={"taus": tuple(t / 2 for t in TINY_GATE.taus)})  # heads' labels only
+    assert all(torch.equal(a, b) for a, b in zip(widened_patches(state, TINY_GATE, renamed).values(), state.values()))

@@ -4,7 +4,9 @@ Loss: binary cross-entropy of P(E*_t > tau) for every tau of the gate's heads, p
 itself (a dense signal that shapes the features the thresholds share), plus, with `--correct`, L1 of
 the correction head's estimate of the fresh plan's normalised a_0 (what the edge executes instead of
 the stale a_t between replans); with `label="corrected"` the replan heads learn instead where the
-deviation the correction leaves exceeds tau. `init` fine-tunes an exported gate. Held-out rollouts (whole
+deviation the correction leaves exceeds tau, and with `label="benefit"` where a replan would bring the
+next `label_horizon` actions closer to the scripted expert's course from the state by more than tau
+(`replan_benefit`). `init` fine-tunes an exported gate. Held-out rollouts (whole
 episodes, `--val-fraction`) give the AUC per tau while it trains. At the end, the calibration
 rollouts (other seeds, never trained on) give the threshold for each (tau, miss rate) and the
 report: the gate's ROC AUC against the fresh-plan decision beside the paper-style verifier's (when
@@ -46,7 +48,11 @@ class GateTrainConfig(LoopConfig):
     correct: bool = False  # train a correction head (the rollouts must record the fresh plans' a_0)
     # what a replan is needed for: the stale a_t's deviation from the fresh plan, or (with a correction
     # head) the deviation left after correcting, so the gate replans only what the correction cannot fix
-    label: Literal["stale", "corrected"] = "stale"
+    # or (benefit) how much nearer the expert's course a fresh plan's next actions keep the gripper than the
+    # stale chunk's do: a replan is needed where it buys something, not where two plans merely differ
+    label: Literal["stale", "corrected", "benefit"] = "stale"
+    label_horizon: int = Field(default=8, ge=1)  # with label="benefit": actions ahead it compares
+    taus: tuple[float, ...] | None = None  # the replan heads' thresholds (default: --init's, or TAUS)
     # E*_t averaged over this many consecutive states of the same chunk (as many as the rollout ran it for): a
     # replan is needed where the chunk and the fresh plans part for a while, not where one fresh plan jitters
     label_window: int = Field(default=1, ge=1)
@@ -60,16 +66,18 @@ def widened_patches(state: dict[str, torch.Tensor], src: GateConfig, dst: GateCo
 
     Each patch kernel is spread over f x f pixels at 1/f^2 of its weight, so the new gate computes
     exactly what the old one did on frames averaged down to its size, and fine-tuning starts from there
-    with the finer detail within reach. Any other difference is refused.
+    with the finer detail within reach. The heads' taus may be renamed (as many heads: a head's tau is
+    only the label it learns). Any other difference is refused.
     """
     if src == dst:
         return state
     factor = dst.patch // src.patch
-    same_rest = src.model_copy(update={"image_size": dst.image_size, "patch": dst.patch}) == dst
+    rest = {"image_size": dst.image_size, "patch": dst.patch, "taus": dst.taus}
+    same_rest = src.model_copy(update=rest) == dst and len(src.taus) == len(dst.taus)
     if not same_rest or src.image_size // src.patch != dst.image_size // dst.patch or src.patch * factor != dst.patch:
         raise ValueError(
-            "--init has another gate architecture than this run's (only the image size may differ, "
-            f"on the same patch grid): {src} against {dst}"
+            "--init has another gate architecture than this run's (only the image size may differ, on the "
+            f"same patch grid, and the taus of as many heads): {src} against {dst}"
         )
     out = dict(state)
     for cam in src.cameras:
@@ -111,6 +119,38 @@ def windowed_deviation(data: dict[str, np.ndarray], window: int) -> np.ndarray:
         total[:-j] += np.where(alive[:-j], dev[j:], 0.0)
         count += alive
     return total / count
+
+
+POSITION_DIMS = slice(0, 3)
+GRIPPER_DIM = 6
+
+
+def replan_benefit(data: dict[str, np.ndarray], horizon: int) -> np.ndarray:
+    """What a replan buys at each state over the next `horizon` actions, against the scripted expert's clean
+    continuation from it (`svvla data rollouts` records it): how much farther the stale chunk's path
+    (its actions from the state's index on, summed: where it takes the gripper) strays from the
+    expert's than the fresh plan's does, per position dimension and step, plus how much more often its
+    gripper command disagrees with the expert's (0-1 per step). Positive: a replan steers back.
+
+    A fresh plan whose first action only jitters about the chunk's buys about nothing; a chunk that has
+    gone stale (the scene moved, the grasp slipped, the path drifted) and a fresh plan that sets it
+    right buy much. All in the planner's normalised action units."""
+    if "expert_chunk" not in data or "fresh_chunk" not in data:
+        raise ValueError("--label benefit needs rollouts that record the expert's course (svvla data rollouts)")
+    if horizon > data["expert_chunk"].shape[1]:
+        raise ValueError(f"the rollouts record {data['expert_chunk'].shape[1]} actions ahead, not {horizon}")
+    chunk, index = data["chunk"], np.asarray(data["index"], np.int64)
+    ahead = np.minimum(index[:, None] + np.arange(horizon), chunk.shape[1] - 1)  # the chunk's last action holds
+    stale = np.take_along_axis(chunk, ahead[:, :, None], 1).astype(np.float64)
+    fresh = data["fresh_chunk"][:, :horizon].astype(np.float64)
+    expert = data["expert_chunk"][:, :horizon].astype(np.float64)
+
+    def strays(plan: np.ndarray) -> np.ndarray:
+        path = np.abs(np.cumsum(plan[..., POSITION_DIMS] - expert[..., POSITION_DIMS], 1)).mean((1, 2))
+        grip = (np.abs(plan[..., GRIPPER_DIM] - expert[..., GRIPPER_DIM]) / 2).mean(1)
+        return path + grip
+
+    return strays(stale) - strays(fresh)
 
 
 class GateSamples(SampleSet):
@@ -254,7 +294,12 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
     cfg.out.mkdir(parents=True, exist_ok=True)
     data = load_rollouts(cfg.data)
     cal = load_rollouts(cfg.calibration)
-    if cfg.label_window > 1:  # the labels the heads learn and the thresholds are calibrated on
+    if cfg.label == "benefit":  # the labels the heads learn and the thresholds are calibrated on
+        if cfg.label_window > 1:
+            raise ValueError("--label benefit already looks --label-horizon actions ahead; leave --label-window 1")
+        data["deviation"] = replan_benefit(data, cfg.label_horizon)
+        cal["deviation"] = replan_benefit(cal, cfg.label_horizon)
+    if cfg.label_window > 1:
         data["deviation"] = windowed_deviation(data, cfg.label_window)
         cal["deviation"] = windowed_deviation(cal, cfg.label_window)
     size = data["image_wrist"].shape[1]
@@ -267,12 +312,19 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
         grid = init.cfg.image_size // init.cfg.patch
         if size % grid:
             raise ValueError(f"the rollouts' {size} px frames do not split into --init's {grid} x {grid} patches")
-        gcfg = init.cfg.model_copy(update={"image_size": size, "patch": size // grid})
+        gcfg = init.cfg.model_copy(
+            update={"image_size": size, "patch": size // grid, "taus": cfg.taus or init.cfg.taus}
+        )
+        GateConfig.model_validate(gcfg.model_dump())  # the taus given are checked like any gate's
     else:
         if size % PATCH_GRID:
             raise ValueError(f"the rollouts' frames are {size} px, not a multiple of {PATCH_GRID}")
         gcfg = GateConfig(
-            image_size=size, patch=size // PATCH_GRID, context_dim=data["context"].shape[1], correct=cfg.correct
+            image_size=size,
+            patch=size // PATCH_GRID,
+            context_dim=data["context"].shape[1],
+            correct=cfg.correct,
+            taus=cfg.taus or TAUS,
         )
     if gcfg.correct != cfg.correct:
         raise ValueError("the gate config's `correct` and --correct disagree")
@@ -297,7 +349,8 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
     log(
         f"gate {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; {len(train_s.rows)} train, "
         f"{len(val_s.rows) if val_s else 0} validation and {len(cal_s.rows)} calibration samples; "
-        f"share needing a replan at tau 0.2: {(data['deviation'] > 0.2).mean():.3f}"
+        f"share needing a replan at tau {gcfg.taus[0]:g} / {gcfg.taus[-1]:g}: "
+        f"{(data['deviation'] > gcfg.taus[0]).mean():.3f} / {(data['deviation'] > gcfg.taus[-1]).mean():.3f}"
     )
     data_sha256, cal_sha256 = _dir_hash(cfg.data), _dir_hash(cfg.calibration)
     planner_identity = rollouts_planner([*cfg.data, *cfg.calibration])  # the planner the gate is for
@@ -360,6 +413,8 @@ def main_args(args, argv: list[str]) -> int:
             correct=args.correct,
             label=args.label,
             label_window=args.label_window,
+            label_horizon=args.label_horizon,
+            taus=tuple(args.taus) if args.taus else None,
             init=args.init,
             **run_args(args),
         )
@@ -370,4 +425,12 @@ def main_args(args, argv: list[str]) -> int:
     return 0
 
 
-__all__ = ["TAUS", "GateTrainConfig", "main_args", "train_gate", "widened_patches", "windowed_deviation"]
+__all__ = [
+    "TAUS",
+    "GateTrainConfig",
+    "main_args",
+    "replan_benefit",
+    "train_gate",
+    "widened_patches",
+    "windowed_deviation",
+]

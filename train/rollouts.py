@@ -8,7 +8,10 @@ still label every state): the states a gate's own decisions lead to, for its nex
 Every state past a chunk's first action is a sample: the observation (both
 cameras, downsampled to `image_size`, and proprio), the stale chunk's F0 and normalised actions, its
 index, the label E*_t = ||fresh a_0 - a_t||_1 / (2 * action_dim) in the planner's normalised space, and
-the fresh a_0 itself (normalised: the target of the gate's correction head).
+the fresh a_0 itself (normalised: the target of the gate's correction head). With `expert_horizon` H
+each sample also keeps the fresh plan's first H actions and the scripted expert's clean continuation from
+the state (`svvla.sim.branch`, H actions, simulated without rendering and undone), normalised alike: what
+a replan would buy over the next H actions (`svvla train gate --label benefit`).
 
 Samples go to `shard-<first seed>.npz` files of `shard_episodes` episodes each, written through a
 temporary file and a rename: an interrupted run keeps its finished shards and a rerun skips them.
@@ -61,10 +64,13 @@ class RolloutConfig:
     gate_tau: float = 0.2
     gate_miss: float = 0.3
     gate_correct: bool = False  # with `gate`: execute its correction head's action between replans
+    expert_horizon: int = 16  # record the fresh plan's and the expert's next this many actions (0: neither)
 
     def __post_init__(self) -> None:
         if self.gate_correct and self.gate is None:
             raise ValueError("gate_correct needs a gate (--gate)")
+        if self.expert_horizon < 0:
+            raise ValueError("expert_horizon must be >= 0")
         if self.episodes < 1 or self.shard_episodes < 1 or self.first_seed < 0:
             raise ValueError("episodes and shard_episodes must be >= 1, first_seed >= 0")
         last = self.first_seed + self.episodes - 1
@@ -86,20 +92,25 @@ def downsample(image: np.ndarray, size: int) -> np.ndarray:
 
 
 def _episode(
-    env, planner, verifier, gate, seed: int, tau_exec: float, size: int, rows: dict[str, list]
+    env, planner, verifier, gate, seed: int, tau_exec: float, size: int, rows: dict[str, list], horizon: int = 0
 ) -> tuple[bool, int]:
     """One rollout; appends its samples to `rows`; (success, steps). `gate`: (TorchGate, tau, threshold,
     correct) decides the replans instead of the fresh plan's deviation, and with `correct` its correction
-    head's action is executed between them."""
+    head's action is executed between them. `horizon` > 0 also records the fresh plan's and the scripted
+    expert's next `horizon` actions."""
     from svvla.client.deviation import deviation, normalize_action
     from svvla.protocol import Observation
     from svvla.protocol.actions import unnormalize
+    from svvla.sim.branch import expert_continuation
+    from svvla.sim.expert import ExpertConfig, ScriptedExpert
 
     low, high = np.asarray(planner.norm.action_low, np.float64), np.asarray(planner.norm.action_high, np.float64)
     obs, _ = env.reset(seed=seed)
+    expert = ScriptedExpert(env, ExpertConfig(), np.random.default_rng(seed)) if horizon else None
     chunk = context = None
     idx, t = 0, 0
     while True:
+        label = expert.act() if expert is not None else None  # every step, so its phase follows the real state
         out = planner.plan([Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])])
         fresh, fresh_ctx = out.actions[0], out.contexts[0]
         corrected = None
@@ -115,6 +126,10 @@ def _episode(
             rows["fresh"].append(normalize_action(fresh[0], low, high).astype(np.float32))
             rows["seed"].append(seed)
             rows["step"].append(t)
+            if expert is not None:
+                rows["fresh_chunk"].append(normalize_action(fresh[:horizon], low, high).astype(np.float32))
+                ahead = expert_continuation(env, expert, label, horizon)
+                rows["expert_chunk"].append(normalize_action(ahead, low, high).astype(np.float32))
             if verifier is not None:
                 ref = verifier.reference_action(obs["images"][verifier.camera], context)
                 rows["verifier_deviation"].append(deviation(ref, chunk[idx], low, high))
@@ -181,10 +196,12 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
             rows.update({f"image_{cam}": [] for cam in ("agentview", "wrist")})
             if verifier is not None:
                 rows["verifier_deviation"] = []
+            if cfg.expert_horizon:
+                rows["fresh_chunk"], rows["expert_chunk"] = [], []
             wins = []
             for e in range(s0, min(s0 + cfg.shard_episodes, cfg.episodes)):
                 seed, tau = cfg.first_seed + e, float(taus[e])
-                ok, _steps = _episode(env, planner, verifier, gate, seed, tau, cfg.image_size, rows)
+                ok, _steps = _episode(env, planner, verifier, gate, seed, tau, cfg.image_size, rows, cfg.expert_horizon)
                 wins.append(ok)
             arrays = {k: np.asarray(v) for k, v in rows.items()}
             arrays["success"] = np.asarray(wins)
