@@ -255,9 +255,10 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
     )
     gate = TorchGate.load(train_gate(tcfg, log=lambda _: None))
     cal = load_rollouts([tmp_path / "cal"])
-    probs, dev, left = scores(gate.model, GateSamples(cal, np.arange(len(cal["index"]))))
+    probs, dev, left, stale = scores(gate.model, GateSamples(cal, np.arange(len(cal["index"]))))
     # the correction head's deviation left from the fresh plan, as the gate's own estimate recomputes it
     assert gate.corrects and left is not None and left.shape == dev.shape
+    assert stale is not None and np.allclose(stale, dev, atol=1e-5)  # E*_t recomputed from the stale a_t
     j = int(np.argmax(dev))
     sample = {"images": {c: cal[f"image_{c}"][j] for c in ("agentview", "wrist")}, "proprio": cal["proprio"][j]}
     _, est = gate.assess(sample, cal["context"][j], cal["chunk"][j], int(cal["index"][j]), 0.2)
@@ -288,7 +289,7 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
             log=lambda _: None,
         )
     )
-    probs2, dev2, left2 = scores(tuned.model, GateSamples(cal, np.arange(len(cal["index"]))))
+    probs2, dev2, left2, _ = scores(tuned.model, GateSamples(cal, np.arange(len(cal["index"]))))
     assert np.array_equal(dev2, dev) and left2 is not None
     for i, tau in enumerate(gcfg.taus):
         needed = left2 > tau
@@ -304,14 +305,13 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
     windowed = TorchGate.load(
         train_gate(tcfg.model_copy(update={"label_window": 3, "out": tmp_path / "run3"}), log=lambda _: None)
     )
-    probs3, _, _ = scores(windowed.model, GateSamples(cal, np.arange(len(cal["index"]))))
+    probs3, *_ = scores(windowed.model, GateSamples(cal, np.arange(len(cal["index"]))))
     smooth = windowed_deviation(cal, 3)
     assert not np.allclose(smooth, dev)
     for i, tau in enumerate(gcfg.taus):
         needed = smooth > tau
         if needed.any():
             assert np.sum(probs3[needed, i] <= windowed.threshold(tau, 0.1)) / (needed.sum() + 1) <= 0.1
-
 
     # labelled by what a replan buys, fine-tuned under new taus: calibrated on that label, heads renamed
     from svvla.train.gate import replan_benefit
@@ -332,9 +332,14 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
         )
     )
     assert benefit.cfg.taus == (0.05, 0.1, 0.2, 0.4, 0.8)
-    probs4, _, _ = scores(benefit.model, GateSamples(cal, np.arange(len(cal["index"]))))
+    probs4, _, _, stale4 = scores(benefit.model, GateSamples(cal, np.arange(len(cal["index"]))))
     bought = replan_benefit(cal, 4)
     assert not np.allclose(bought, dev)
+    # whatever the label, the correction's report compares the stale a_t's E*_t with what it leaves
+    assert stale4 is not None and np.allclose(stale4, dev, atol=1e-5)
+    record4 = json.loads((tmp_path / "run4" / "gate" / "gate.json").read_text())["training"]
+    assert record4["correction"]["mean_deviation_stale"] == pytest.approx(float(dev.mean()), abs=1e-4)
+    assert all("over_tau_after_correction" not in row for row in record4["report"].values())
     for i, tau in enumerate(benefit.cfg.taus):
         needed = bought > tau
         if needed.any():
@@ -547,4 +552,7 @@ def test_widening_refuses_any_other_difference_in_architecture() -> None:
         with pytest.raises(ValueError, match="another gate architecture"):
             widened_patches(state, TINY_GATE, TINY_GATE.model_copy(update=change))
     renamed = TINY_GATE.model_copy(update={"taus": tuple(t / 2 for t in TINY_GATE.taus)})  # heads' labels only
-    assert all(torch.equal(a, b) for a, b in zip(widened_patches(state, TINY_GATE, renamed).values(), state.values()))
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(widened_patches(state, TINY_GATE, renamed).values(), state.values(), strict=True)
+    )

@@ -212,10 +212,11 @@ def make_loss(label: str, taus: tuple[float, ...]) -> Callable[[GateModel, tuple
 
 def scores(
     model: GateModel, samples: GateSamples, limit: int = 100_000
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """P(E*_t > tau) per tau (N, len(taus)), the true E*_t (N,) over up to `limit` samples, and with a
-    correction head the deviation left after correcting, ||fresh a_0 - corrected a_t||_1 / (2 * dim) (N,)."""
-    probs, devs, left = [], [], []
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """P(label > tau) per tau (N, len(taus)) and the true label (N,) over up to `limit` samples, and with a
+    correction head the deviation from the fresh a_0 that the corrected a_t leaves and the one the stale a_t
+    has (E*_t, whatever the label), each ||fresh a_0 - a_t||_1 / (2 * dim) (N,)."""
+    probs, devs, left, stale = [], [], [], []
     with torch.no_grad():
         for rows in samples.fixed(limit, 256):
             inputs, dev, fresh = samples.make(rows)
@@ -224,7 +225,10 @@ def scores(
             devs.append(dev.numpy())
             if corrected is not None:
                 left.append(left_after(corrected, fresh).numpy())
-    return np.concatenate(probs), np.concatenate(devs), (np.concatenate(left) if left else None)
+                stale.append(left_after(inputs[3][:, : fresh.shape[-1]], fresh).numpy())  # a_t leads the lookahead
+    if not left:
+        return np.concatenate(probs), np.concatenate(devs), None, None
+    return np.concatenate(probs), np.concatenate(devs), np.concatenate(left), np.concatenate(stale)
 
 
 def judged(label: str, dev: np.ndarray, left: np.ndarray | None) -> np.ndarray:
@@ -233,13 +237,13 @@ def judged(label: str, dev: np.ndarray, left: np.ndarray | None) -> np.ndarray:
 
 
 def evaluate(model: GateModel, samples: GateSamples, label: str = "stale") -> dict[str, float]:
-    probs, dev, left = scores(model, samples, 4096)
+    probs, dev, left, stale = scores(model, samples, 4096)
     needed_dev = judged(label, dev, left)
     out = {}
     for i, tau in enumerate(model.cfg.taus):
         out[f"val_auc_tau{tau:g}"] = roc_auc(probs[:, i], needed_dev > tau)
-    if left is not None:
-        out["val_deviation_stale"] = float(dev.mean())
+    if left is not None and stale is not None:
+        out["val_deviation_stale"] = float(stale.mean())
         out["val_deviation_corrected"] = float(left.mean())
     return out
 
@@ -253,7 +257,7 @@ def report(
 ) -> dict:
     """Thresholds per (tau, miss rate) from the calibration samples, with AUCs and replan shares; with
     `label="corrected"` a replan is needed where the deviation left after correcting exceeds tau."""
-    probs, dev, left = scores(model, samples)
+    probs, dev, left, stale = scores(model, samples)
     needed_dev = judged(label, dev, left)
     calibration: dict[str, dict[str, float]] = {}
     summary: dict[str, dict] = {}
@@ -271,12 +275,12 @@ def report(
             "paper_verifier_auc": round(roc_auc(paper[: len(dev)], needed), 4) if paper is not None else None,
             "replan_share_by_miss_rate": share,
         }
-        if left is not None:
+        if left is not None and label != "benefit":  # (a benefit's taus are not on E*_t's scale)
             summary[f"{tau:g}"]["over_tau_after_correction"] = round(float((left > tau).mean()), 4)
     out = {"calibration": calibration, "summary": summary, "samples": len(dev), "label": label}
-    if left is not None:
+    if left is not None and stale is not None:
         out["correction"] = {
-            "mean_deviation_stale": round(float(dev.mean()), 4),
+            "mean_deviation_stale": round(float(stale.mean()), 4),
             "mean_deviation_corrected": round(float(left.mean()), 4),
         }
     return out
@@ -344,8 +348,10 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
     model = GateModel(gcfg)
     if init_state is not None:
         model.load_state_dict(init_state)
-        widened = "" if init.cfg == gcfg else f" (patches widened {init.cfg.patch} -> {gcfg.patch} px)"
-        log(f"weights initialised from {cfg.init}{widened}")
+        changes = [f"patches widened {init.cfg.patch} -> {gcfg.patch} px"] if init.cfg.patch != gcfg.patch else []
+        if init.cfg.taus != gcfg.taus:
+            changes.append(f"heads renamed to tau {', '.join(f'{t:g}' for t in gcfg.taus)}")
+        log(f"weights initialised from {cfg.init}" + (f" ({'; '.join(changes)})" if changes else ""))
     log(
         f"gate {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; {len(train_s.rows)} train, "
         f"{len(val_s.rows) if val_s else 0} validation and {len(cal_s.rows)} calibration samples; "
@@ -396,10 +402,15 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
         )
     if "correction" in final:
         c = final["correction"]
+        over = [
+            f"{tau} {row['over_tau_after_correction']:.1%}"
+            for tau, row in final["summary"].items()
+            if "over_tau_after_correction" in row
+        ]
         log(
             f"correction head: mean deviation from the fresh plan {c['mean_deviation_stale']:.4f} stale, "
-            f"{c['mean_deviation_corrected']:.4f} corrected; share over tau after correction: "
-            + ", ".join(f"{tau} {row['over_tau_after_correction']:.1%}" for tau, row in final["summary"].items())
+            f"{c['mean_deviation_corrected']:.4f} corrected"
+            + (f"; share over tau after correction: {', '.join(over)}" if over else "")
         )
     log(f"gate checkpoint written to {target}")
     return target
