@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--tau",
         type=float,
         default=None,
-        help="deviation threshold in (0, 1) (default: 0.1 with a correcting replan gate, else the paper's 0.2)",
+        help="deviation threshold in (0, 1) (default: a correcting gate's operating point, else the paper's 0.2)",
     )
     p.add_argument("--chunk", type=int, default=64, help="actions of each plan that may be used")
     p.add_argument(
@@ -90,8 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--replan-backoff",
         type=int,
         default=None,
-        help="sv: after a quick replan double the replan gap, up to B actions (default: 16 with a replan gate, "
-        "0 with a verifier, as in the paper)",
+        help="sv: after a quick replan double the replan gap, up to B actions (default: a correcting gate's "
+        "operating point, 16 with another replan gate, 0 with a verifier, as in the paper)",
     )
     p.add_argument(
         "--gripper-check",
@@ -120,8 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--miss-rate",
         type=float,
-        default=0.1,
-        help="replan gate: the share of needed replans its calibrated threshold may miss (default 0.1)",
+        default=None,
+        help="replan gate: the share of needed replans its calibrated threshold may miss (default: a correcting "
+        "gate's operating point, else 0.1)",
     )
     p.add_argument(
         "--no-correct",
@@ -427,7 +428,7 @@ def main(argv: list[str] | None = None) -> int:
             min_replan_gap=args.min_replan_gap,
             gripper_check=args.gripper_check,
             relative_check=args.relative_check,
-            gate_miss=args.miss_rate,
+            gate_miss=EdgeConfig.gate_miss if args.miss_rate is None else args.miss_rate,
             replan_backoff=args.replan_backoff or 0,
             plan_timeout=args.plan_timeout,
         )
@@ -506,10 +507,19 @@ def main(argv: list[str] | None = None) -> int:
 
                 edge_config = dataclasses.replace(edge_config, replan_backoff=GATE_BACKOFF)
             if args.policy == "sv" and not args.no_correct and getattr(verifier, "corrects", False):
-                from svvla.client.gate import GATE_CORRECT_MIN, GATE_CORRECT_TAU
+                from svvla.client.gate import GATE_CORRECT_MIN
 
-                tau = GATE_CORRECT_TAU if args.tau is None else args.tau
-                edge_config = dataclasses.replace(edge_config, gate_correct=True, correct_min=GATE_CORRECT_MIN, tau=tau)
+                point = verifier.operating_point  # the gate's own default: its head, miss rate, backoff, budget
+                edge_config = dataclasses.replace(
+                    edge_config,
+                    gate_correct=True,
+                    correct_min=GATE_CORRECT_MIN,
+                    tau=point.tau if args.tau is None else args.tau,
+                    gate_miss=point.gate_miss if args.miss_rate is None else args.miss_rate,
+                    replan_backoff=point.replan_backoff if args.replan_backoff is None else args.replan_backoff,
+                    replan_budget=point.replan_budget,
+                    budget_refill=point.budget_refill,
+                )
             edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
             env = make_environment(
                 args.suite,

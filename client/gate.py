@@ -41,6 +41,41 @@ whose corrections are off, the paper's 0.2): chosen on the selection seeds with 
 GATE_CORRECT_MIN = 0.08
 """A correcting gate's deadband by default (`EdgeConfig.correct_min`): a planned action its correction would
 move by E_t <= this is executed as planned. Chosen on the selection seeds against 0, 0.02, 0.05 and 0.12."""
+GATE_MISS = 0.1
+"""The miss rate a gate's replan threshold is calibrated for when neither its operating point nor the user says."""
+
+
+class OperatingPoint(BaseModel):
+    """Where `svvla-edge` runs a correcting gate by default: the replan head's tau, the calibrated miss rate, the
+    backoff and the replan budget. It is chosen on the selection seeds for one gate and stored in its folder
+    (`svvla checkpoints add-gate --operating-point`): a head's tau means what that gate's label means (a
+    deviation, a replan's benefit), so the point belongs to the gate. A gate without one runs at the constants
+    above (tau 0.1, miss rate 0.1, backoff 16, no budget)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    tau: float = Field(default=GATE_CORRECT_TAU, gt=0, lt=1)
+    gate_miss: float = Field(default=GATE_MISS, gt=0, lt=1)
+    replan_backoff: int = Field(default=GATE_BACKOFF, ge=0)
+    replan_budget: int = Field(default=0, ge=0)
+    budget_refill: int = Field(default=24, ge=1)
+
+    def method(self) -> str:
+        """Its name in `svvla eval`'s grid (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>]`)."""
+        name = f"sv-gate-correct-tau{self.tau:g}"
+        if self.gate_miss != GATE_MISS:
+            name += f"-miss{self.gate_miss:g}"
+        if self.replan_backoff != GATE_BACKOFF:
+            if not self.replan_backoff:
+                raise ValueError("the method grid names no gate method without a backoff")
+            name += f"-backoff{self.replan_backoff}"
+        if self.replan_budget:
+            name += f"-budget{self.replan_budget}r{self.budget_refill}"
+        return name
+
+    def edge_settings(self) -> dict[str, Any]:
+        """The `EdgeConfig` fields it sets."""
+        return self.model_dump()
 
 
 class GateConfig(BaseModel):
@@ -172,6 +207,7 @@ class TorchGate(Verifier):
         self.calibration = calibration or {}  # f"{tau:g}" -> {f"{miss:g}": p}
         self.checkpoint = checkpoint
         self.trained = trained
+        self.operating_point = OperatingPoint()
 
     @classmethod
     def load(cls, path: str | Path) -> TorchGate:
@@ -181,7 +217,15 @@ class TorchGate(Verifier):
         model.load_state_dict(load_file(path / GATE_WEIGHTS_FILE))
         gate = cls(model, meta.get("calibration"), checkpoint=str(path), trained=True)
         gate.trained_for = recorded_planner(meta)
+        if "operating_point" in meta:
+            gate.with_operating_point(OperatingPoint.model_validate(meta["operating_point"]))
         return gate
+
+    def with_operating_point(self, point: OperatingPoint) -> TorchGate:
+        """Set where the edge runs this gate by default; refused unless it has that head and that calibration."""
+        self.threshold(point.tau, point.gate_miss)
+        self.operating_point = point
+        return self
 
     @staticmethod
     def is_gate_folder(path: str | Path) -> bool:
@@ -192,6 +236,8 @@ class TorchGate(Verifier):
         path.mkdir(parents=True, exist_ok=True)
         save_file({k: v.contiguous() for k, v in self.model.state_dict().items()}, path / GATE_WEIGHTS_FILE)
         meta = {"config": self.cfg.model_dump(mode="json"), "calibration": self.calibration, **(extra or {})}
+        if self.operating_point != OperatingPoint():
+            meta["operating_point"] = self.operating_point.model_dump()
         (path / GATE_CONFIG_FILE).write_text(json.dumps(meta, indent=2))
 
     def check_context(self, context_dim: int) -> None:

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass, replace
 from typing import Any
 
 from svvla.client.config import parse_settings
-from svvla.client.gate import GATE_BACKOFF, GATE_CORRECT_MIN, GATE_CORRECT_TAU
+from svvla.client.gate import GATE_BACKOFF, GATE_CONFIG_FILE, GATE_CORRECT_MIN, OperatingPoint
 from svvla.client.runtime import EdgeConfig
 
 SPEC_DECODING = (("decoding", "speculative"), ("gamma", "4"), ("relax", "0"))  # Spec-VLA, exact acceptance
@@ -88,7 +89,7 @@ METHODS: dict[str, Method] = {
         # with the replan gap doubling after quick replans up to 16 actions (svvla-edge's default with a gate)
         Method("sv-gate", "sv", tau=0.2, verifier="gate", replan_backoff=GATE_BACKOFF),
         # the same gate, and between its replans every action past a chunk's first moved to its correction head's
-        # estimate of a fresh plan's, at the paper's tau (svvla-edge's default is its tau 0.1 point: EDGE_DEFAULT)
+        # estimate of a fresh plan's, at the paper's tau (svvla-edge's default: the gate's operating point)
         Method(
             "sv-gate-correct",
             "sv",
@@ -109,7 +110,17 @@ METHODS: dict[str, Method] = {
 }
 
 
-EDGE_DEFAULT = f"sv-gate-correct-tau{GATE_CORRECT_TAU:g}"
+def shipped_operating_point() -> OperatingPoint:
+    """Where `svvla-edge` runs the shipped (correcting) gate by default: the operating point stored in its folder,
+    or the constants' for a gate without one (or none shipped)."""
+    from svvla.server.defaults import default_verifier_checkpoint
+
+    path = default_verifier_checkpoint("gate")
+    meta = json.loads((path / GATE_CONFIG_FILE).read_text()) if path is not None else {}
+    return OperatingPoint.model_validate(meta.get("operating_point", {}))
+
+
+EDGE_DEFAULT = shipped_operating_point().method()
 """The method `svvla-edge` runs by default with the shipped (correcting) gate, by its grid name."""
 
 

@@ -150,7 +150,8 @@ def _checkpoints(args: argparse.Namespace) -> int:
         elif args.action == "add-gate":
             from svvla.train.ship import add_gate
 
-            manifest = add_gate(args.root, args.gate)
+            point = dict(item.split("=", 1) for item in args.operating_point) if args.operating_point else None
+            manifest = add_gate(args.root, args.gate, point)
             print(f"{args.root}: replan gate added; {', '.join(manifest['models'])} listed")
         elif args.action == "add-ar":
             from svvla.train.ship import add_ar
@@ -521,6 +522,14 @@ def build_parser() -> argparse.ArgumentParser:
             )
         if action == "add-gate":
             sub.add_argument("--gate", type=Path, required=True, help="exported gate folder (svvla train gate)")
+            sub.add_argument(
+                "--operating-point",
+                nargs="+",
+                metavar="KEY=VALUE",
+                default=None,
+                help="where svvla-edge runs it by default (tau, gate_miss, replan_backoff, replan_budget, "
+                "budget_refill; the rest as without), chosen on the selection seeds",
+            )
         if action == "add-ar":
             sub.add_argument("--planner", type=Path, required=True, help="exported ar planner (svvla train ar)")
         if action == "results":

@@ -58,12 +58,18 @@ def test_embedded_default_starts_a_local_planner_and_reports(tmp_path: Path) -> 
     assert data["config"]["policy"] == "sv" and data["config"]["tau"] is None  # no --tau given
     ran = data["config"]["edge"]
     if default_planner_checkpoint() is not None:  # what ran: the shipped correcting gate's defaults
-        from svvla.client.gate import GATE_BACKOFF, GATE_CORRECT_MIN, GATE_CORRECT_TAU
+        from svvla.client.gate import GATE_CORRECT_MIN
+        from svvla.evaluation.methods import EDGE_DEFAULT, method_named, shipped_operating_point
 
-        assert (ran["replan_backoff"], ran["gate_correct"]) == (GATE_BACKOFF, True)
-        assert (ran["correct_min"], ran["tau"]) == (GATE_CORRECT_MIN, GATE_CORRECT_TAU)
-        assert f"tau {GATE_CORRECT_TAU:g}," in out
-        from svvla.evaluation.methods import EDGE_DEFAULT, method_named
+        point = shipped_operating_point()  # the shipped gate's own, from its folder
+        assert (ran["replan_backoff"], ran["gate_correct"], ran["correct_min"]) == (
+            point.replan_backoff,
+            True,
+            GATE_CORRECT_MIN,
+        )
+        assert (ran["tau"], ran["gate_miss"]) == (point.tau, point.gate_miss)
+        assert (ran["replan_budget"], ran["budget_refill"]) == (point.replan_budget, point.budget_refill)
+        assert f"tau {point.tau:g}, miss rate {point.gate_miss:g}" in out
 
         assert dataclasses.asdict(method_named(EDGE_DEFAULT).edge_config(ran["plan_timeout"])) == ran
     else:  # an untrained verifier: the paper's tau

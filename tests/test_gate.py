@@ -170,6 +170,40 @@ def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> 
         method_named("base-k8-budget6r24")  # the budget limits deviation replans: sv only
 
 
+@pytest.mark.parametrize(
+    "point",
+    [
+        {},
+        {"tau": 0.6, "gate_miss": 0.3, "replan_budget": 8, "budget_refill": 32},
+        {"tau": 0.25, "replan_backoff": 32},
+        {"tau": 0.2, "gate_miss": 0.05, "replan_budget": 4},
+    ],
+)
+def test_an_operating_points_method_name_runs_exactly_that_point(point: dict[str, Any]) -> None:
+    from svvla.client.gate import OperatingPoint
+
+    op = OperatingPoint(**point)
+    config = method_named(op.method()).edge_config(5.0)
+    assert config.gate_correct and {k: getattr(config, k) for k in op.edge_settings()} == op.edge_settings()
+
+
+def test_a_gate_keeps_its_operating_point_only_where_it_has_that_head_and_calibration(tmp_path: Path) -> None:
+    from svvla.client.gate import OperatingPoint
+
+    gate = TorchGate(GateModel(TINY_GATE), {"0.2": {"0.1": 0.37, "0.3": 0.2}})
+    with pytest.raises(ValueError, match="heads for tau"):
+        gate.with_operating_point(OperatingPoint(tau=0.55))
+    with pytest.raises(ValueError, match="no calibration"):
+        gate.with_operating_point(OperatingPoint(tau=0.2, gate_miss=0.2))
+    gate.with_operating_point(OperatingPoint(tau=0.2, gate_miss=0.3, replan_budget=8)).save(tmp_path / "g")
+    assert TorchGate.load(tmp_path / "g").operating_point == OperatingPoint(tau=0.2, gate_miss=0.3, replan_budget=8)
+    meta = json.loads((tmp_path / "g" / "gate.json").read_text())
+    meta["operating_point"]["tau"] = 0.15  # a head the gate has, with no calibration: refused at load
+    (tmp_path / "g" / "gate.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"no calibration for tau 0\.15"):
+        TorchGate.load(tmp_path / "g")
+
+
 def test_a_saved_gate_loads_with_its_calibration_and_scores_alike(tmp_path: Path) -> None:
     import torch
 

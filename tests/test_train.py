@@ -361,6 +361,23 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
         verify(root)
     with pytest.raises(ValueError, match="not an exported replan gate"):
         add_gate(root, tmp_path)
+    # shipped with an operating point: stored in the shipped copy (and hashed), the trained folder untouched
+    from svvla.client.gate import OperatingPoint
+
+    source_meta = (gate_dir / "gate.json").read_text()
+    with pytest.raises(ValueError, match=r"no calibration for tau 0\.2 at miss rate 0\.3"):
+        add_gate(root, gate_dir, {"tau": 0.2, "gate_miss": 0.3})
+    with pytest.raises(ValueError, match="heads for tau"):
+        add_gate(root, gate_dir, {"tau": 0.5})
+    with pytest.raises(ValueError, match="replan_budget"):
+        add_gate(root, gate_dir, {"tau": 0.2, "replan_budget": -1})
+    with pytest.raises(ValueError, match=r"gate\.safetensors"):
+        verify(root)  # the refusals replaced nothing: the shipped copy is still the one with the flipped byte
+    add_gate(root, gate_dir, {"tau": "0.2", "gate_miss": "0.1", "replan_budget": "8", "budget_refill": "32"})
+    shipped = TorchGate.load(root / "verifier-gate")
+    assert shipped.operating_point == OperatingPoint(tau=0.2, gate_miss=0.1, replan_budget=8, budget_refill=32)
+    assert TorchGate.load(gate_dir).operating_point == OperatingPoint()
+    assert (gate_dir / "gate.json").read_text() == source_meta and sorted(verify(root)["models"])[-1] == "verifier-gate"
     pack(root, planner, verifier, {"base_k8": report}, {"main": evaluation})
     assert not (root / "verifier-gate").exists() and sorted(verify(root)["models"]) == ["planner", "verifier"]
 

@@ -15,8 +15,11 @@ import hashlib
 import json
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from pydantic import ValidationError
 
 MANIFEST = "manifest.json"
 SIZE_LIMIT = 30 * 1024 * 1024  # what may be committed, all files together
@@ -76,20 +79,36 @@ def _meta_file(name: str) -> str:
     return {"planner": "config.json", AR: "config.json", GATE: "gate.json"}.get(name, "verifier.json")
 
 
-def add_gate(root: Path, gate: Path) -> dict[str, Any]:
+def add_gate(root: Path, gate: Path, operating_point: dict[str, Any] | None = None) -> dict[str, Any]:
     """Copy an exported replan gate to `root/verifier-gate` and list it in the manifest (replacing an
-    earlier one), with its training record and its rollouts' settings; the other models untouched."""
-    from svvla.client.gate import TorchGate
+    earlier one), with its training record and its rollouts' settings; the other models untouched.
+    `operating_point` (`OperatingPoint` fields) is stored in the shipped copy's gate.json: where `svvla-edge`
+    runs it by default, refused unless the gate has that head and calibration."""
+    from svvla.client.gate import GATE_CONFIG_FILE, OperatingPoint, TorchGate
     from svvla.train.rollouts import ROLLOUT_FILE
 
     if not TorchGate.is_gate_folder(gate):
         raise ValueError(f"{gate} is not an exported replan gate (no gate.json)")
+    point = None
+    if operating_point is not None:
+        try:
+            point = OperatingPoint.model_validate(operating_point)
+        except ValidationError as exc:
+            raise ValueError(f"--operating-point: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}") from None
+        TorchGate.load(gate).with_operating_point(point)  # refused before anything is copied
+
+    def stamp(folder: Path) -> None:
+        if point is not None:
+            meta_file = folder / GATE_CONFIG_FILE
+            meta = json.loads(meta_file.read_text())
+            meta["operating_point"] = point.model_dump()
+            meta_file.write_text(json.dumps(meta, indent=2))
 
     def settings(training: dict[str, Any]) -> dict[str, Any]:
         folders = [Path(d) for d in training.get("data", []) + training.get("calibration_data", [])]
         return {str(d): json.loads((d / ROLLOUT_FILE).read_text()) for d in folders if (d / ROLLOUT_FILE).is_file()}
 
-    return _add_model(root, GATE, gate, settings)
+    return _add_model(root, GATE, gate, settings, prepare=stamp)
 
 
 def add_ar(root: Path, planner: Path) -> dict[str, Any]:
@@ -126,14 +145,19 @@ def _write_manifest(root: Path, manifest: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def _add_model(root: Path, name: str, source: Path, settings: Any) -> dict[str, Any]:
-    """Copy `source` to `root/name` and list it in the manifest with its training record and
-    `settings(training)` (how its data was recorded), atomically; the other models untouched."""
+def _add_model(
+    root: Path, name: str, source: Path, settings: Any, prepare: Callable[[Path], None] | None = None
+) -> dict[str, Any]:
+    """Copy `source` to `root/name` (then `prepare(root/name)`, before its files are hashed) and list it in the
+    manifest with its training record and `settings(training)` (how its data was recorded), atomically; the
+    other models untouched."""
     manifest = _read_manifest(root)
     target = root / name
     if target.resolve() != source.resolve():
         shutil.rmtree(target, ignore_errors=True)
         shutil.copytree(source, target)
+    if prepare is not None:
+        prepare(target)
     files = {p.name: {"sha256": _sha256(p), "bytes": p.stat().st_size} for p in sorted(target.iterdir())}
     entry: dict[str, Any] = {"path": name, "files": files, "training": _record(target, _meta_file(name))}
     recorded = settings(entry["training"])
