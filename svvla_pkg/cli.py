@@ -150,7 +150,11 @@ def _checkpoints(args: argparse.Namespace) -> int:
         elif args.action == "add-gate":
             from svvla.train.ship import add_gate
 
-            point = dict(item.split("=", 1) for item in args.operating_point) if args.operating_point else None
+            point = None
+            if args.operating_point:
+                if any("=" not in item for item in args.operating_point):
+                    raise ValueError(f"--operating-point takes KEY=VALUE items, not {args.operating_point}")
+                point = dict(item.split("=", 1) for item in args.operating_point)
             manifest = add_gate(args.root, args.gate, point)
             print(f"{args.root}: replan gate added; {', '.join(manifest['models'])} listed")
         elif args.action == "add-ar":
