@@ -519,6 +519,7 @@ def main(argv: list[str] | None = None) -> int:
                     replan_backoff=point.replan_backoff if args.replan_backoff is None else args.replan_backoff,
                     replan_budget=point.replan_budget,
                     budget_refill=point.budget_refill,
+                    budget_after=point.budget_after,
                 )
             edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
             env = make_environment(
@@ -574,7 +575,9 @@ def main(argv: list[str] | None = None) -> int:
             )
             + (f", replan backoff {edge_config.replan_backoff}" if edge_config.replan_backoff else "")
             + (
-                f", replan budget {edge_config.replan_budget} (one more every {edge_config.budget_refill} steps)"
+                f", replan budget {edge_config.replan_budget} (one more every {edge_config.budget_refill} steps"
+                + (f", from step {edge_config.budget_after}" if edge_config.budget_after else "")
+                + ")"
                 if edge_config.replan_budget
                 else ""
             )

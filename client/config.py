@@ -34,6 +34,9 @@ class EdgeConfig:
     # correcting gate) and the next check may ask again. A used-up chunk is replanned whatever the budget.
     replan_budget: int = 0
     budget_refill: int = 24
+    # the budget holds from this step of an episode on (0: from the start): the early replans that rescue an
+    # episode stay free, and only an episode still running by then (a stuck one, mostly) is paced
+    budget_after: int = 0
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
     gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
     relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
@@ -65,8 +68,10 @@ class EdgeConfig:
             raise ValueError("backoff_quick_age must lie in [0, chunk]")
         if self.backoff_halve and not self.replan_backoff:
             raise ValueError("backoff_halve changes the replan backoff: it needs replan_backoff")
-        if self.replan_budget < 0 or self.budget_refill < 1:
-            raise ValueError("replan_budget must be >= 0 and budget_refill >= 1")
+        if self.replan_budget < 0 or self.budget_refill < 1 or self.budget_after < 0:
+            raise ValueError("replan_budget and budget_after must be >= 0 and budget_refill >= 1")
+        if self.budget_after and not self.replan_budget:
+            raise ValueError("budget_after says when the replan budget starts to hold: it needs replan_budget")
         if self.replan_budget and self.policy != "sv":
             raise ValueError("replan_budget limits deviation replans: it needs policy 'sv'")
         if self.relative_check and self.policy != "sv":

@@ -59,9 +59,10 @@ class OperatingPoint(BaseModel):
     replan_backoff: int = Field(default=GATE_BACKOFF, ge=0)
     replan_budget: int = Field(default=0, ge=0)
     budget_refill: int = Field(default=24, ge=1)
+    budget_after: int = Field(default=0, ge=0)
 
     def method(self) -> str:
-        """Its name in `svvla eval`'s grid (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>]`)."""
+        """Its name in `svvla eval`'s grid (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>[a<A>]]`)."""
         name = f"sv-gate-correct-tau{self.tau:g}"
         if self.gate_miss != GATE_MISS:
             name += f"-miss{self.gate_miss:g}"
@@ -71,6 +72,10 @@ class OperatingPoint(BaseModel):
             name += f"-backoff{self.replan_backoff}"
         if self.replan_budget:
             name += f"-budget{self.replan_budget}r{self.budget_refill}"
+            if self.budget_after:
+                name += f"a{self.budget_after}"
+        elif self.budget_after:
+            raise ValueError("budget_after needs a replan budget")
         return name
 
     def edge_settings(self) -> dict[str, Any]:

@@ -334,7 +334,7 @@ class EdgeRuntime:
             ep.stats.fallbacks += 1
             self.emit("verifier_fallback", ep.t, index=ep.idx, deviation=score, tau=threshold)
             return self.to_action(ref), None
-        if self.config.replan_budget:
+        if self.config.replan_budget and ep.t >= self.config.budget_after:  # (full until then: nothing spent)
             ep.credit, ep.credit_t = self.rule.budget_credit(ep.credit, ep.t - ep.credit_t), ep.t
             if not self.rule.budget_allows(ep.credit):  # over budget: run on with the chunk, ask again later
                 ep.stats.deferred += 1

@@ -36,6 +36,7 @@ class Method:
     backoff_quick_age: int = 0  # sv with a backoff: a replan of a chunk no older than this also counts as quick
     replan_budget: int = 0  # sv: a token bucket of deviation replans, this many in a burst (0: none) ...
     budget_refill: int = 24  # ... one more earned every this many steps
+    budget_after: int = 0  # ... holding from this step of an episode on
     gate_correct: bool = False  # verifier "gate": execute its correction head's action between replans
     correct_min: float = 0.0  # gate_correct: a correction moving a_t by E_t <= this keeps a_t
     verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
@@ -62,6 +63,7 @@ class Method:
             backoff_quick_age=self.backoff_quick_age,
             replan_budget=self.replan_budget,
             budget_refill=self.budget_refill,
+            budget_after=self.budget_after,
             gate_correct=self.gate_correct,
             correct_min=self.correct_min,
             plan_timeout=plan_timeout,
@@ -133,12 +135,13 @@ EDGE_DEFAULT = shipped_operating_point().method()
 # the same executing the gate's corrections between replans (a gate with a correction head); -backoff8 doubles
 # the replan gap after each quick replan, up to 8 actions (replans that keep coming back cost no more than base-k8);
 # -quick2 also counts a replan of a chunk no older than 2 actions as quick (the backoff doubles after it);
-# -budget6r24 a replan budget: at most 6 deviation replans in a burst, one more earned every 24 steps.
+# -budget6r24 a replan budget: at most 6 deviation replans in a burst, one more earned every 24 steps;
+# -budget2r48a100 the same holding only from step 100 of an episode on.
 _SV_GRID = re.compile(
     r"sv(?P<variant>-plan|-no-image|-no-context|-self|-gate-correct|-gate)?(?P<grip>-gripcheck)?(?P<rel>-rel)?"
     r"(?:-tau(?P<tau>0?\.\d+))?(?:-miss(?P<miss>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?"
     r"(?:-gap(?P<gap>\d+))?(?:-backoff(?P<backoff>[1-9]\d*))?(?:-quick(?P<quick>\d+))?"
-    r"(?:-budget(?P<budget>[1-9]\d*)r(?P<refill>[1-9]\d*))?"
+    r"(?:-budget(?P<budget>[1-9]\d*)r(?P<refill>[1-9]\d*)(?:a(?P<after>[1-9]\d*))?)?"
     r"(?:-k(?P<k>[1-9]\d*))?"
 )
 
@@ -215,7 +218,7 @@ def method_named(name: str) -> Method:
             f"unknown method {name!r}; known: {known}, base-k<N>, or "
             "sv[-plan|-no-image|-no-context|-self|-gate|-gate-correct][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>"
             "-gap<G>"
-            "-backoff<B>-quick<A>-budget<C>r<R>-k<K> (any of the parts), "
+            "-backoff<B>-quick<A>-budget<C>r<R>[a<A>]-k<K> (any of the parts), "
             "any of them with -vgrip and then +prefetch, +moving or +creep<N>, and then +align; "
             "spec-decoding[-gamma<G>][-relax<R>]"
         )
@@ -245,6 +248,7 @@ def method_named(name: str) -> Method:
         backoff_quick_age=int(grid["quick"]) if grid["quick"] else base.backoff_quick_age,
         replan_budget=int(grid["budget"]) if grid["budget"] else base.replan_budget,
         budget_refill=int(grid["refill"]) if grid["refill"] else base.budget_refill,
+        budget_after=int(grid["after"]) if grid["after"] else base.budget_after,
     )
 
 

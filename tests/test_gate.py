@@ -161,6 +161,8 @@ def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> 
     budget = method_named("sv-gate-correct-tau0.1-miss0.3-budget6r24").edge_config(5.0)
     assert (budget.tau, budget.gate_miss, budget.replan_budget, budget.budget_refill) == (0.1, 0.3, 6, 24)
     assert method_named("sv-gate-correct").edge_config(5.0).replan_budget == 0  # no budget unless named
+    late = method_named("sv-gate-correct-tau0.1-budget2r48a100").edge_config(5.0)
+    assert (late.replan_budget, late.budget_refill, late.budget_after) == (2, 48, 100) and budget.budget_after == 0
     quick = method_named("sv-gate-correct-tau0.1-miss0.3-quick2")
     assert quick.edge_config(5.0) == method_named("sv-gate-correct-tau0.1-miss0.3[backoff_quick_age=2]").edge_config(
         5.0
@@ -177,6 +179,7 @@ def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> 
         {"tau": 0.6, "gate_miss": 0.3, "replan_budget": 8, "budget_refill": 32},
         {"tau": 0.25, "replan_backoff": 32},
         {"tau": 0.2, "gate_miss": 0.05, "replan_budget": 4},
+        {"tau": 0.6, "gate_miss": 0.3, "replan_budget": 2, "budget_refill": 48, "budget_after": 100},
     ],
 )
 def test_an_operating_points_method_name_runs_exactly_that_point(point: dict[str, Any]) -> None:
