@@ -61,6 +61,12 @@ class OperatingPoint(BaseModel):
     budget_refill: int = Field(default=24, ge=1)
     budget_after: int = Field(default=0, ge=0)
 
+    @model_validator(mode="after")
+    def _budget_after_needs_a_budget(self) -> OperatingPoint:
+        if self.budget_after and not self.replan_budget:
+            raise ValueError("budget_after says when the replan budget starts to hold: it needs replan_budget")
+        return self
+
     def method(self) -> str:
         """Its name in `svvla eval`'s grid (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>[a<A>]]`)."""
         name = f"sv-gate-correct-tau{self.tau:g}"
@@ -74,8 +80,6 @@ class OperatingPoint(BaseModel):
             name += f"-budget{self.replan_budget}r{self.budget_refill}"
             if self.budget_after:
                 name += f"a{self.budget_after}"
-        elif self.budget_after:
-            raise ValueError("budget_after needs a replan budget")
         return name
 
     def edge_settings(self) -> dict[str, Any]:
