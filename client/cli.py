@@ -509,18 +509,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.policy == "sv" and not args.no_correct and getattr(verifier, "corrects", False):
                 from svvla.client.gate import GATE_CORRECT_MIN
 
-                point = verifier.operating_point  # the gate's own default: its head, miss rate, backoff, budget
-                edge_config = dataclasses.replace(
-                    edge_config,
-                    gate_correct=True,
-                    correct_min=GATE_CORRECT_MIN,
-                    tau=point.tau if args.tau is None else args.tau,
-                    gate_miss=point.gate_miss if args.miss_rate is None else args.miss_rate,
-                    replan_backoff=point.replan_backoff if args.replan_backoff is None else args.replan_backoff,
-                    replan_budget=point.replan_budget,
-                    budget_refill=point.budget_refill,
-                    budget_after=point.budget_after,
-                )
+                point = verifier.operating_point.edge_settings()  # the gate's own: head, miss rate, backoff, budget
+                flags = {"tau": args.tau, "gate_miss": args.miss_rate, "replan_backoff": args.replan_backoff}
+                point.update({k: v for k, v in flags.items() if v is not None})  # the flags given win
+                edge_config = dataclasses.replace(edge_config, gate_correct=True, correct_min=GATE_CORRECT_MIN, **point)
             edge_config = dataclasses.replace(edge_config, **settings)  # --set wins over the gate's default too
             env = make_environment(
                 args.suite,

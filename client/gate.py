@@ -56,7 +56,7 @@ class OperatingPoint(BaseModel):
 
     tau: float = Field(default=GATE_CORRECT_TAU, gt=0, lt=1)
     gate_miss: float = Field(default=GATE_MISS, gt=0, lt=1)
-    replan_backoff: int = Field(default=GATE_BACKOFF, ge=0)
+    replan_backoff: int = Field(default=GATE_BACKOFF, ge=1)  # (the method grid names no gate without one)
     replan_budget: int = Field(default=0, ge=0)
     budget_refill: int = Field(default=24, ge=1)
     budget_after: int = Field(default=0, ge=0)
@@ -73,8 +73,6 @@ class OperatingPoint(BaseModel):
         if self.gate_miss != GATE_MISS:
             name += f"-miss{self.gate_miss:g}"
         if self.replan_backoff != GATE_BACKOFF:
-            if not self.replan_backoff:
-                raise ValueError("the method grid names no gate method without a backoff")
             name += f"-backoff{self.replan_backoff}"
         if self.replan_budget:
             name += f"-budget{self.replan_budget}r{self.budget_refill}"

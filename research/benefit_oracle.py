@@ -34,8 +34,8 @@ def episode(env: TabletopEnv, planner: OFTPlanner, seed: int, rule: str, tau: fl
     while True:
         label = expert.act()  # every step, so its phase follows the real state
         fresh = planner.plan([Observation(**obs)]).actions[0]
+        fresh_norm = normalize_action(fresh, low, high)
         if chunk is not None and chunk_norm is not None and idx < len(chunk):
-            fresh_norm = normalize_action(fresh, low, high)
             if rule == "estar":
                 replan = deviation(fresh_norm[0], chunk[idx], low, high) > tau
             else:
@@ -50,7 +50,7 @@ def episode(env: TabletopEnv, planner: OFTPlanner, seed: int, rule: str, tau: fl
             if replan:
                 chunk = None
         if chunk is None or idx >= len(chunk):
-            chunk, chunk_norm, idx = fresh, normalize_action(fresh, low, high), 0
+            chunk, chunk_norm, idx = fresh, fresh_norm, 0
             calls += 1
         obs, _, terminated, truncated, info = env.step(chunk[idx])
         idx += 1

@@ -189,6 +189,8 @@ def test_an_operating_points_method_name_runs_exactly_that_point(point: dict[str
     config = method_named(op.method()).edge_config(5.0)
     with pytest.raises(ValueError, match="needs replan_budget"):
         OperatingPoint(**{**point, "replan_budget": 0, "budget_after": 50})
+    with pytest.raises(ValueError, match="replan_backoff"):  # refused when made, not when EDGE_DEFAULT is named
+        OperatingPoint(**{**point, "replan_backoff": 0})
     assert config.gate_correct and {k: getattr(config, k) for k in op.edge_settings()} == op.edge_settings()
 
 
