@@ -29,6 +29,13 @@ class EdgeConfig:
     # sv with replan_backoff: a chunk that outlives the gap halves it instead of resetting it to 1, so one calm
     # chunk does not send the edge back up the whole ladder of quick replans (1, 2, 4, ...)
     backoff_halve: bool = False
+    # sv with replan_backoff: a deviation replan's own plan says whether it was needed (its first action against
+    # the a_t it replaced: E*_t, known when it arrives, at no extra call). One that lies within this of a_t was a
+    # false alarm and doubles the gap as a quick replan does, whatever the chunk's age (0: off)
+    confirm_tau: float = 0.0
+    # with confirm_tau: a replan its plan confirms (E*_t above confirm_tau) sets the gap back to 1, so the checks
+    # stay close where fresh plans really change (a grasp, a slip), and only false alarms back off
+    confirm_reset: bool = False
     # sv: a budget of deviation replans, a token bucket: at most this many in a burst (0: no budget), one more
     # earned every `budget_refill` steps; a replan it denies is deferred (the chunk runs on, corrected by a
     # correcting gate) and the next check may ask again. A used-up chunk is replanned whatever the budget.
@@ -68,6 +75,12 @@ class EdgeConfig:
             raise ValueError("backoff_quick_age must lie in [0, chunk]")
         if self.backoff_halve and not self.replan_backoff:
             raise ValueError("backoff_halve changes the replan backoff: it needs replan_backoff")
+        if not 0.0 <= self.confirm_tau < 1.0:
+            raise ValueError("confirm_tau must lie in [0, 1)")
+        if self.confirm_tau and not self.replan_backoff:
+            raise ValueError("confirm_tau moves the replan backoff: it needs replan_backoff")
+        if self.confirm_reset and not self.confirm_tau:
+            raise ValueError("confirm_reset acts on confirmed replans: it needs confirm_tau")
         if self.replan_budget < 0 or self.budget_refill < 1 or self.budget_after < 0:
             raise ValueError("replan_budget and budget_after must be >= 0 and budget_refill >= 1")
         if self.budget_after and not self.replan_budget:

@@ -82,6 +82,8 @@ class EpisodeStats:
     wall_s: float = 0.0
     aborted: str | None = None
     deviations: list[float] = field(default_factory=list)
+    # E*_t of each deviation replan whose plan arrived: its first action against the a_t it replaced (no extra call)
+    replan_needs: list[float] = field(default_factory=list)
     verify_steps: list[int] = field(default_factory=list)  # the step of each entry of `deviations`
     replan_steps: list[int] = field(default_factory=list)  # the checks that asked for a plan (past gap and backoff)
     score_name: str = "E_t"  # what `deviations` holds: E_t, or a replan gate's replan probability
@@ -92,6 +94,7 @@ class EpisodeStats:
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d["deviations"] = [round(x, 5) for x in self.deviations]
+        d["replan_needs"] = [round(x, 5) for x in self.replan_needs]
         return d
 
 
@@ -143,6 +146,7 @@ class Episode:
     latency_s: float | None = None  # EMA of request-to-arrival seconds (wall clock)
     credit: int = 0  # the replan budget's credit in steps at step `credit_t` (`EdgeConfig.replan_budget`)
     credit_t: int = 0
+    replaced: tuple[np.ndarray, int] | None = None  # a deviation replan's a_t and youngest checked age, until its plan
 
     def state(self) -> ChunkState:
         return ChunkState(held=self.chunk is not None, idx=self.idx, first=self.first, gap=self.gap)
@@ -344,6 +348,7 @@ class EdgeRuntime:
         ep.stats.replans += 1
         ep.stats.replan_steps.append(ep.t)
         ep.gap = self.rule.gap_after_replan(state)
+        ep.replaced = (np.asarray(planned, np.float64), self.rule.youngest_checked(state))
         self.emit("deviation_replan", ep.t, index=ep.idx, deviation=score, tau=threshold)
         if ep.pending is not None:  # asked from an older observation than this one
             self.planner.cancel(ep.pending.future)
@@ -442,6 +447,8 @@ class EdgeRuntime:
             self.emit("chunk_stale", ep.t, request_id=plan.request_id, skipped=offset)
             return
         self.count_plan(plan, ep.t, ep.stats)
+        if done.reason == "deviation" and ep.replaced is not None:
+            self._confirm(ep, plan.actions[0])
         if offset > 0 and self.realtime is not None and self.realtime.align == "position":
             offset = self.nearest_index(plan.actions, done.proprio_at_ask, ep.obs.get("proprio"))
         ep.chunk, ep.context, ep.idx, ep.first = plan.actions[: self.config.chunk], plan.context, offset, offset
@@ -459,6 +466,16 @@ class EdgeRuntime:
             transport_ms=round(plan.transport_ms, 3),
             **fields,
         )
+
+    def _confirm(self, ep: Episode, fresh_first: np.ndarray) -> None:
+        """A deviation replan's plan has come: its first action (planned from the observation the replan saw)
+        against the a_t it replaced is that replan's E*_t, recorded, and with `confirm_tau` it moves the gap."""
+        assert ep.replaced is not None
+        planned, youngest = ep.replaced
+        ep.replaced = None
+        needed = deviation(normalize_action(fresh_first, self._low, self._high), planned, self._low, self._high)
+        ep.stats.replan_needs.append(needed)
+        ep.gap = self.rule.gap_after_plan(ep.gap, youngest, needed)
 
     # ---- pieces --------------------------------------------------------------------------------
 

@@ -100,6 +100,18 @@ class StepRule:
             return min(2 * max(youngest, 1), cfg.replan_backoff)
         return max(s.gap // 2, 1) if cfg.backoff_halve else 1
 
+    def gap_after_plan(self, gap: int, youngest: int, needed: float) -> int:
+        """The gap once a deviation replan's plan has arrived (`confirm_tau`): `needed` is its E*_t, the plan's
+        first action against the a_t it replaced, and `youngest` the youngest checked age when it was asked. A
+        false alarm (E*_t within `confirm_tau`) doubles the gap as a quick replan does; with `confirm_reset` a
+        confirmed one sets it back to 1; otherwise the age rule's `gap` stands."""
+        cfg = self.config
+        if not cfg.confirm_tau:
+            return gap
+        if needed <= cfg.confirm_tau:
+            return max(gap, min(2 * max(youngest, 1), cfg.replan_backoff))
+        return 1 if cfg.confirm_reset else gap
+
     @property
     def budget_full(self) -> int:
         """The replan budget's credit when full (an episode starts with it), in steps: `replan_budget` replans."""

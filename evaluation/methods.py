@@ -37,6 +37,8 @@ class Method:
     replan_budget: int = 0  # sv: a token bucket of deviation replans, this many in a burst (0: none) ...
     budget_refill: int = 24  # ... one more earned every this many steps
     budget_after: int = 0  # ... holding from this step of an episode on
+    confirm_tau: float = 0.0  # sv with a backoff: a replan its own plan shows unneeded (E*_t <= this) doubles the gap
+    confirm_reset: bool = False  # ... and one it confirms sets the gap back to 1
     gate_correct: bool = False  # verifier "gate": execute its correction head's action between replans
     correct_min: float = 0.0  # gate_correct: a correction moving a_t by E_t <= this keeps a_t
     verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
@@ -64,6 +66,8 @@ class Method:
             replan_budget=self.replan_budget,
             budget_refill=self.budget_refill,
             budget_after=self.budget_after,
+            confirm_tau=self.confirm_tau,
+            confirm_reset=self.confirm_reset,
             gate_correct=self.gate_correct,
             correct_min=self.correct_min,
             plan_timeout=plan_timeout,
@@ -142,6 +146,7 @@ _SV_GRID = re.compile(
     r"(?:-tau(?P<tau>0?\.\d+))?(?:-miss(?P<miss>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?"
     r"(?:-gap(?P<gap>\d+))?(?:-backoff(?P<backoff>[1-9]\d*))?(?:-quick(?P<quick>\d+))?"
     r"(?:-budget(?P<budget>[1-9]\d*)r(?P<refill>[1-9]\d*)(?:a(?P<after>[1-9]\d*))?)?"
+    r"(?:-confirm(?P<confirm>0?\.\d+)(?P<reset>r)?)?"
     r"(?:-k(?P<k>[1-9]\d*))?"
 )
 
@@ -218,7 +223,7 @@ def method_named(name: str) -> Method:
             f"unknown method {name!r}; known: {known}, base-k<N>, or "
             "sv[-plan|-no-image|-no-context|-self|-gate|-gate-correct][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>"
             "-gap<G>"
-            "-backoff<B>-quick<A>-budget<C>r<R>[a<A>]-k<K> (any of the parts), "
+            "-backoff<B>-quick<A>-budget<C>r<R>[a<A>]-confirm<C>[r]-k<K> (any of the parts), "
             "any of them with -vgrip and then +prefetch, +moving or +creep<N>, and then +align; "
             "spec-decoding[-gamma<G>][-relax<R>]"
         )
@@ -249,6 +254,8 @@ def method_named(name: str) -> Method:
         replan_budget=int(grid["budget"]) if grid["budget"] else base.replan_budget,
         budget_refill=int(grid["refill"]) if grid["refill"] else base.budget_refill,
         budget_after=int(grid["after"]) if grid["after"] else base.budget_after,
+        confirm_tau=float(grid["confirm"]) if grid["confirm"] else base.confirm_tau,
+        confirm_reset=bool(grid["reset"]) or base.confirm_reset,
     )
 
 

@@ -597,3 +597,53 @@ def test_widening_refuses_any_other_difference_in_architecture() -> None:
         torch.equal(a, b)
         for a, b in zip(widened_patches(state, TINY_GATE, renamed).values(), state.values(), strict=True)
     )
+
+
+class _ShiftPlanner(ScriptedPlanner):
+    """Every chunk holds one action; `shift` moves its dimension 0 by that much from the last chunk's (0: each
+    fresh plan agrees with the chunk it replaces, a replan that was not needed)."""
+
+    def __init__(self, shift: float) -> None:
+        super().__init__()
+        self.shift = shift
+
+    def plan(self, obs: Any, *, timeout: float | None = None) -> Any:
+        plan = super().plan(obs, timeout=timeout)
+        plan.actions[:] = 0.0
+        plan.actions[:, 0] = self.shift * (self.calls % 2)  # alternates: each fresh a_0 is `shift` from the last
+        return plan
+
+
+@pytest.mark.parametrize(
+    ("shift", "settings", "replans_at"),
+    [
+        # the age rule alone (the fresh plans make no difference): the replan at 10 drops a chunk older than the
+        # gap (1), then quick ones at ages 1, 2, 4, 8
+        (0.0, {}, [10, 11, 13, 17, 25]),
+        # each fresh plan agrees with the chunk it replaces: the replan at 10 was a false alarm, so the gap doubles
+        # to 2 although the chunk was old, and the ladder starts a rung higher
+        (0.0, {"confirm_tau": 0.05}, [10, 12, 16, 24]),
+        # each fresh plan confirms its replan (E*_t = 1 / 14 > 0.05): the age rule stands ...
+        (1.0, {"confirm_tau": 0.05}, [10, 11, 13, 17, 25]),
+        # ... or, with confirm_reset, the gap goes back to 1 and the edge replans at every check the gate flags
+        (1.0, {"confirm_tau": 0.05, "confirm_reset": True}, list(range(10, 31))),
+    ],
+)
+def test_a_replans_own_plan_says_whether_it_was_needed_and_moves_the_backoff(
+    shift: float, settings: dict[str, Any], replans_at: list[int]
+) -> None:
+    planner = _ShiftPlanner(shift)
+    config = EdgeConfig(policy="sv", tau=0.2, replan_backoff=8, **settings)
+    stats = EdgeRuntime(StepEnv(length=40), planner, ScriptedGate(high_at=set(range(10, 31))), config).run_episode(0)
+    assert stats.replan_steps == replans_at and planner.seen_steps == [0, *replans_at]
+    assert stats.replan_needs == pytest.approx([shift / 14] * len(replans_at))  # every replan's E*_t, recorded
+
+
+def test_confirming_replans_needs_a_backoff_and_names_its_method() -> None:
+    with pytest.raises(ValueError, match="confirm_tau"):
+        EdgeConfig(policy="sv", confirm_tau=0.1)  # nothing to move without a backoff
+    with pytest.raises(ValueError, match="confirm_reset"):
+        EdgeConfig(policy="sv", replan_backoff=8, confirm_reset=True)
+    config = method_named("sv-gate-correct-tau0.1-confirm0.05r").edge_config(5.0)
+    assert (config.confirm_tau, config.confirm_reset, config.replan_backoff) == (0.05, True, 16)
+    assert not method_named("sv-gate-correct-tau0.1-confirm0.05").edge_config(5.0).confirm_reset
