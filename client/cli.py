@@ -567,6 +567,13 @@ def main(argv: list[str] | None = None) -> int:
             )
             + (f", replan backoff {edge_config.replan_backoff}" if edge_config.replan_backoff else "")
             + (
+                f" (a replan whose plan lies within {edge_config.confirm_tau:g} of the action it replaced doubles it"
+                + ("; a confirmed one resets it" if edge_config.confirm_reset else "")
+                + ")"
+                if edge_config.confirm_tau
+                else ""
+            )
+            + (
                 f", replan budget {edge_config.replan_budget} (one more every {edge_config.budget_refill} steps"
                 + (f", from step {edge_config.budget_after}" if edge_config.budget_after else "")
                 + ")"

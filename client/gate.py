@@ -60,15 +60,20 @@ class OperatingPoint(BaseModel):
     replan_budget: int = Field(default=0, ge=0)
     budget_refill: int = Field(default=24, ge=1)
     budget_after: int = Field(default=0, ge=0)
+    confirm_tau: float = Field(default=0.0, ge=0, lt=1)  # a replan its own plan shows unneeded doubles the gap
+    confirm_reset: bool = False
 
     @model_validator(mode="after")
     def _budget_after_needs_a_budget(self) -> OperatingPoint:
         if self.budget_after and not self.replan_budget:
             raise ValueError("budget_after says when the replan budget starts to hold: it needs replan_budget")
+        if self.confirm_reset and not self.confirm_tau:
+            raise ValueError("confirm_reset acts on confirmed replans: it needs confirm_tau")
         return self
 
     def method(self) -> str:
-        """Its name in `svvla eval`'s grid (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>[a<A>]]`)."""
+        """Its name in `svvla eval`'s grid
+        (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>[a<A>]][-confirm<C>[r]]`)."""
         name = f"sv-gate-correct-tau{self.tau:g}"
         if self.gate_miss != GATE_MISS:
             name += f"-miss{self.gate_miss:g}"
@@ -78,6 +83,8 @@ class OperatingPoint(BaseModel):
             name += f"-budget{self.replan_budget}r{self.budget_refill}"
             if self.budget_after:
                 name += f"a{self.budget_after}"
+        if self.confirm_tau:
+            name += f"-confirm{self.confirm_tau:g}" + ("r" if self.confirm_reset else "")
         return name
 
     def edge_settings(self) -> dict[str, Any]:

@@ -2,7 +2,9 @@
 
 - `calls`: where the planner calls go — per method, the mean calls of the episodes that succeed and
   of those that fail, and the share of all calls spent in failing episodes (a failing episode runs to
-  the step limit, so it can dominate the mean).
+  the step limit, so it can dominate the mean); and, where the rows record each deviation replan's E*_t
+  (its own plan's first action against the a_t it replaced), the share of those replans that were not
+  needed at the method's τ.
 - `perturbations` (dynamic scenes): success by what the scene did (`displace`, `slip`, `target`;
   `none` when the trigger never came, `-skipped` when no free spot was found), and how soon each
   method acted on the change: steps from the perturbation to the first chunk that began after it.
@@ -38,12 +40,17 @@ def _by_method(rows: list[Row], scene: str | None) -> dict[tuple[str, str], list
 
 def calls_by_outcome(rows: list[Row], scene: str | None = None) -> list[Row]:
     """Per (scene, method): episodes, success rate, mean planner calls overall / in successes / in
-    failures, mean steps of the failures, and the share of all calls made in failing episodes."""
+    failures, mean steps of the failures, the share of all calls made in failing episodes, and the share
+    of the successes' deviation replans whose own plan came within the method's τ of the a_t it replaced
+    (None where no such replan is recorded: open loop, or results from before the record)."""
     out = []
     for (sc, method), eps in _by_method(rows, scene).items():
         won = [e for e in eps if e["success"]]
         lost = [e for e in eps if not e["success"]]
         calls = sum(e["planner_calls"] for e in eps)
+        named = known_method(method)
+        needs = [x for e in won for x in e.get("replan_needs", ())]
+        unneeded = float(np.mean([x <= named.tau for x in needs])) if needs and named is not None else None
         out.append(
             {
                 "scene": sc,
@@ -55,6 +62,7 @@ def calls_by_outcome(rows: list[Row], scene: str | None = None) -> list[Row]:
                 "calls_failure": float(np.mean([e["planner_calls"] for e in lost])) if lost else None,
                 "steps_failure": float(np.mean([e["steps"] for e in lost])) if lost else None,
                 "failure_share_of_calls": sum(e["planner_calls"] for e in lost) / calls if calls else 0.0,
+                "unneeded_replans_success": unneeded,
             }
         )
     return out

@@ -223,6 +223,11 @@ def test_eval_analyze_answers_its_three_questions_from_results_rows(
     (calls,) = calls_by_outcome(base)
     assert calls["calls_success"] == 3.0 and calls["calls_failure"] == 30.0 and calls["steps_failure"] == 300.0
     assert calls["success"] == pytest.approx(2 / 3) and calls["failure_share_of_calls"] == pytest.approx(30 / 36)
+    assert calls["unneeded_replans_success"] is None  # open loop: no deviation replans
+    gated = [_row("sv-gate-tau0.1", True, 3, 40, replan_needs=[0.02, 0.3]), _row("sv-gate-tau0.1", True, 2, 30,
+             replan_needs=[0.1]), _row("sv-gate-tau0.1", False, 9, 300, replan_needs=[0.01] * 8)]  # fmt: skip
+    # the successes' three replans: 0.02 and 0.1 within tau 0.1 (the failure's are left out)
+    assert calls_by_outcome(gated)[0]["unneeded_replans_success"] == pytest.approx(2 / 3)
 
     dynamic = [
         _row("base-k8", False, 9, 300, "dynamic", perturbations=[{"kind": "slip", "step": 5}], chunk_steps=[0, 8, 16]),

@@ -180,6 +180,8 @@ def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> 
         {"tau": 0.25, "replan_backoff": 32},
         {"tau": 0.2, "gate_miss": 0.05, "replan_budget": 4},
         {"tau": 0.6, "gate_miss": 0.3, "replan_budget": 2, "budget_refill": 48, "budget_after": 100},
+        {"tau": 0.1, "confirm_tau": 0.15},
+        {"tau": 0.1, "confirm_tau": 0.1, "confirm_reset": True, "replan_budget": 4},
     ],
 )
 def test_an_operating_points_method_name_runs_exactly_that_point(point: dict[str, Any]) -> None:
