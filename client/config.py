@@ -36,6 +36,10 @@ class EdgeConfig:
     # with confirm_tau: a replan its plan confirms (E*_t above confirm_tau) sets the gap back to 1, so the checks
     # stay close where fresh plans really change (a grasp, a slip), and only false alarms back off
     confirm_reset: bool = False
+    # with confirm_tau and a replan gate: a false alarm also moves the gate's replan head up by this much (tau 0.1 to
+    # 0.15, ..., up to its largest head calibrated at gate_miss), so the next replan needs stronger evidence; a
+    # confirmed replan brings it back to tau (0: off)
+    confirm_raise: float = 0.0
     # sv: a budget of deviation replans, a token bucket: at most this many in a burst (0: no budget), one more
     # earned every `budget_refill` steps; a replan it denies is deferred (the chunk runs on, corrected by a
     # correcting gate) and the next check may ask again. A used-up chunk is replanned whatever the budget.
@@ -81,6 +85,10 @@ class EdgeConfig:
             raise ValueError("confirm_tau moves the replan backoff: it needs replan_backoff")
         if self.confirm_reset and not self.confirm_tau:
             raise ValueError("confirm_reset acts on confirmed replans: it needs confirm_tau")
+        if not 0.0 <= self.confirm_raise < 1.0:
+            raise ValueError("confirm_raise must lie in [0, 1)")
+        if self.confirm_raise and not self.confirm_tau:
+            raise ValueError("confirm_raise acts on false alarms: it needs confirm_tau")
         if self.replan_budget < 0 or self.budget_refill < 1 or self.budget_after < 0:
             raise ValueError("replan_budget and budget_after must be >= 0 and budget_refill >= 1")
         if self.budget_after and not self.replan_budget:

@@ -62,18 +62,19 @@ class OperatingPoint(BaseModel):
     budget_after: int = Field(default=0, ge=0)
     confirm_tau: float = Field(default=0.0, ge=0, lt=1)  # a replan its own plan shows unneeded doubles the gap
     confirm_reset: bool = False
+    confirm_raise: float = Field(default=0.0, ge=0, lt=1)
 
     @model_validator(mode="after")
     def _budget_after_needs_a_budget(self) -> OperatingPoint:
         if self.budget_after and not self.replan_budget:
             raise ValueError("budget_after says when the replan budget starts to hold: it needs replan_budget")
-        if self.confirm_reset and not self.confirm_tau:
-            raise ValueError("confirm_reset acts on confirmed replans: it needs confirm_tau")
+        if (self.confirm_reset or self.confirm_raise) and not self.confirm_tau:
+            raise ValueError("confirm_reset and confirm_raise act on what replans show: they need confirm_tau")
         return self
 
     def method(self) -> str:
         """Its name in `svvla eval`'s grid
-        (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>[a<A>]][-confirm<C>[r]]`)."""
+        (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>[a<A>]][-confirm<C>[r][-raise<R>]]`)."""
         name = f"sv-gate-correct-tau{self.tau:g}"
         if self.gate_miss != GATE_MISS:
             name += f"-miss{self.gate_miss:g}"
@@ -85,6 +86,8 @@ class OperatingPoint(BaseModel):
                 name += f"a{self.budget_after}"
         if self.confirm_tau:
             name += f"-confirm{self.confirm_tau:g}" + ("r" if self.confirm_reset else "")
+            if self.confirm_raise:
+                name += f"-raise{self.confirm_raise:g}"
         return name
 
     def edge_settings(self) -> dict[str, Any]:

@@ -147,6 +147,7 @@ class Episode:
     credit: int = 0  # the replan budget's credit in steps at step `credit_t` (`EdgeConfig.replan_budget`)
     credit_t: int = 0
     replaced: tuple[np.ndarray, int] | None = None  # a deviation replan's a_t and youngest checked age, until its plan
+    tau: float = 0.0  # the replan gate's head this step (`EdgeConfig.confirm_raise` moves it; else the config's tau)
 
     def state(self) -> ChunkState:
         return ChunkState(held=self.chunk is not None, idx=self.idx, first=self.first, gap=self.gap)
@@ -184,16 +185,20 @@ class EdgeRuntime:
         self._low = np.asarray(self.info.action_low, np.float64)
         self._high = np.asarray(self.info.action_high, np.float64)
         self._gate_p: float | None = None  # a replan gate's calibrated threshold on P(E*_t > tau)
+        self._heads: dict[float, float] = {config.tau: 0.0}  # the heads confirm_raise climbs -> their thresholds
         if getattr(verifier, "is_gate", False):
             if config.policy != "sv" or config.verifier_gripper or config.gripper_check:
                 raise ValueError("a replan gate decides replans only: policy 'sv' without -vgrip or -gripcheck")
             if config.relative_check:
                 raise ValueError("a replan gate has no reference action for relative_check")
             self._gate_p = verifier.threshold(config.tau, config.gate_miss)  # type: ignore[union-attr]
+            self._heads = self._raised_heads(verifier)
             if config.gate_correct and not verifier.corrects:  # type: ignore[union-attr]
                 raise ValueError("gate_correct needs a replan gate with a correction head (svvla train gate --correct)")
         elif config.gate_correct:
             raise ValueError("gate_correct needs a replan gate as the checker")
+        elif config.confirm_raise:
+            raise ValueError("confirm_raise moves a replan gate's head: it needs a replan gate as the checker")
         self.rule = StepRule(config, corrects=self._gate_p is None, adjusts=config.gate_correct)
         self._chunk_norm: tuple[np.ndarray, np.ndarray] | None = None  # (chunk, normalised), for the gate
         self.sinks = sinks
@@ -301,6 +306,23 @@ class EdgeRuntime:
             new_chunk=new_chunk,
         )
 
+    def _raised_heads(self, gate: Any) -> dict[float, float]:
+        """The gate's heads from tau up that are calibrated at the miss rate, with their thresholds: the ladder
+        `confirm_raise` climbs (tau alone without it)."""
+        cfg = self.config
+        heads = {cfg.tau: gate.threshold(cfg.tau, cfg.gate_miss)}
+        if cfg.confirm_raise:
+            for tau in gate.cfg.taus:
+                if tau > cfg.tau and f"{cfg.gate_miss:g}" in gate.calibration.get(f"{tau:g}", {}):
+                    heads[tau] = gate.threshold(tau, cfg.gate_miss)
+        return dict(sorted(heads.items()))
+
+    def _raised(self, tau: float) -> float:
+        """The head a false alarm moves to from `tau`: the lowest at least `confirm_raise` above it (the top one
+        past the last)."""
+        above = [t for t in self._heads if t >= tau + self.config.confirm_raise - 1e-9]
+        return above[0] if above else max(self._heads)
+
     def _score_name(self) -> str:
         """What a check's score is: the deviation E_t, or a replan gate's replan probability."""
         return "E_t" if self._gate_p is None else "replan_probability"
@@ -320,7 +342,7 @@ class EdgeRuntime:
         planned = ep.chunk[ep.idx]
         corrected: np.ndarray | None = None
         if self._gate_p is not None:
-            (score, corrected), threshold, ref = self._gate_assess(ep), self._gate_p, None
+            (score, corrected), threshold, ref = self._gate_assess(ep), self._heads[ep.tau], None
         else:
             ref = self.reference(ep, planned)
             skip = self.config.gripper_index if self.config.verifier_gripper else None
@@ -366,7 +388,7 @@ class EdgeRuntime:
         if self._chunk_norm is None or self._chunk_norm[0] is not ep.chunk:
             self._chunk_norm = (ep.chunk, normalize_action(ep.chunk, self._low, self._high))
         v0 = time.perf_counter()
-        p, fresh = self.verifier.assess(ep.obs, ep.context, self._chunk_norm[1], ep.idx, self.config.tau)  # type: ignore[attr-defined]
+        p, fresh = self.verifier.assess(ep.obs, ep.context, self._chunk_norm[1], ep.idx, ep.tau)  # type: ignore[attr-defined]
         ep.stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
         ep.stats.verifier_calls += 1
         if fresh is not None:
@@ -476,6 +498,8 @@ class EdgeRuntime:
         needed = deviation(normalize_action(fresh_first, self._low, self._high), planned, self._low, self._high)
         ep.stats.replan_needs.append(needed)
         ep.gap = self.rule.gap_after_plan(ep.gap, youngest, needed)
+        if self.config.confirm_raise:
+            ep.tau = self._raised(ep.tau) if needed <= self.config.confirm_tau else self.config.tau
 
     # ---- pieces --------------------------------------------------------------------------------
 
@@ -588,7 +612,7 @@ class EdgeRuntime:
                     "tau": self.config.tau,
                 }
             )
-        return Episode(obs=obs, stats=stats, credit=self.rule.budget_full)
+        return Episode(obs=obs, stats=stats, credit=self.rule.budget_full, tau=self.config.tau)
 
     def finish_episode(self, stats: EpisodeStats, t: int, start: float) -> EpisodeStats:
         stats.steps = t

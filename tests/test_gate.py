@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +13,7 @@ from svvla.client.gate import GateConfig, GateModel, TorchGate, calibrate, looka
 from svvla.client.runtime import EdgeConfig, EdgeRuntime
 from svvla.evaluation.methods import method_named
 
-from tests.fakes import TINY_GATE, ScriptedGate, ScriptedPlanner, StepEnv, tags
+from tests.fakes import TINY_GATE, ScriptedGate, ScriptedPlanner, ScriptedVerifier, StepEnv, tags
 
 
 def test_calibrated_threshold_misses_about_the_stated_share_of_needed_replans_on_new_data() -> None:
@@ -649,3 +650,35 @@ def test_confirming_replans_needs_a_backoff_and_names_its_method() -> None:
     config = method_named("sv-gate-correct-tau0.1-confirm0.05r").edge_config(5.0)
     assert (config.confirm_tau, config.confirm_reset, config.replan_backoff) == (0.05, True, 16)
     assert not method_named("sv-gate-correct-tau0.1-confirm0.05").edge_config(5.0).confirm_reset
+
+
+class _HeadGate(ScriptedGate):
+    """Flags steps in `high_at` on the tau 0.1 head only (the 0.15 head never), calibrated for both."""
+
+    def __init__(self, high_at: set[int]) -> None:
+        super().__init__(high_at)
+        self.cfg = self.cfg.model_copy(update={"taus": (0.1, 0.15, 0.2)})
+        self.calibration = {"0.1": {"0.1": 0.5}, "0.15": {"0.1": 0.5}, "0.2": {"0.3": 0.5}}  # 0.2: not at 0.1
+        self.heads: list[float] = []
+
+    def assess(self, obs: Any, context: np.ndarray, chunk_norm: np.ndarray, idx: int, tau: float) -> Any:
+        p, fresh = super().assess(obs, context, chunk_norm, idx, tau)
+        self.heads.append(tau)
+        return (p if tau == 0.1 else 0.1), fresh
+
+
+@pytest.mark.parametrize(("shift", "replans_at"), [(0.0, [10]), (1.0, [10, 11, 13, 17, 25])])
+def test_a_false_alarm_moves_the_gate_to_its_next_head_and_a_confirmed_replan_keeps_it(
+    shift: float, replans_at: list[int]
+) -> None:
+    gate = _HeadGate(high_at=set(range(10, 31)))
+    config = EdgeConfig(policy="sv", tau=0.1, replan_backoff=8, confirm_tau=0.05, confirm_raise=0.05)
+    stats = EdgeRuntime(StepEnv(length=40), _ShiftPlanner(shift), gate, config).run_episode(0)
+    assert stats.replan_steps == replans_at
+    # agreeing plans: after the false alarm at 10 every check reads the 0.15 head, which never flags
+    assert set(gate.heads[10:]) == ({0.15} if shift == 0.0 else {0.1})
+    raised = EdgeRuntime(StepEnv(length=40), _ShiftPlanner(0.0), _HeadGate(set()), config)
+    assert [raised._raised(t) for t in (0.1, 0.15)] == [0.15, 0.15]  # 0.2 is not calibrated at miss 0.1: the top
+    with pytest.raises(ValueError, match="needs a replan gate"):
+        EdgeRuntime(StepEnv(length=5), ScriptedPlanner(), ScriptedVerifier(set()), replace(config, gate_correct=False))
+    assert method_named("sv-gate-correct-tau0.1-confirm0.1-raise0.05").edge_config(5.0).confirm_raise == 0.05
