@@ -113,3 +113,14 @@ def test_the_replan_budget_earns_one_replan_per_refill_up_to_its_burst() -> None
         EdgeConfig(policy="sv", replan_budget=2, budget_refill=0)
     with pytest.raises(ValueError, match="needs policy 'sv'"):
         EdgeConfig(policy="open-loop", replan_budget=2)
+
+
+def test_a_replans_verdict_moves_the_gap_only_where_it_is_asked_to() -> None:
+    plain = StepRule(EdgeConfig(policy="sv", replan_backoff=8))
+    confirm = StepRule(EdgeConfig(policy="sv", replan_backoff=8, confirm_tau=0.1))
+    reset = StepRule(EdgeConfig(policy="sv", replan_backoff=8, confirm_tau=0.1, confirm_reset=True))
+    assert plain.gap_after_plan(1, 1, 0.0) == 1  # off: the age rule's gap stands
+    assert confirm.gap_after_plan(1, 1, 0.1) == 2  # a false alarm (at the threshold) doubles from the youngest age
+    assert confirm.gap_after_plan(4, 2, 0.05) == 4  # never below what the age rule already gave
+    assert confirm.gap_after_plan(8, 8, 0.0) == 8  # capped at the backoff
+    assert confirm.gap_after_plan(4, 2, 0.3) == 4 and reset.gap_after_plan(4, 2, 0.3) == 1  # a confirmed replan

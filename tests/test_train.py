@@ -378,6 +378,15 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
     assert shipped.operating_point == OperatingPoint(tau=0.2, gate_miss=0.1, replan_budget=8, budget_refill=32)
     assert TorchGate.load(gate_dir).operating_point == OperatingPoint()
     assert (gate_dir / "gate.json").read_text() == source_meta and sorted(verify(root)["models"])[-1] == "verifier-gate"
+    # stamped again in place, the shipped copy as its own source, where its rollouts are not on this machine: the
+    # manifest keeps how they were recorded
+    listed = json.loads((root / "manifest.json").read_text())
+    listed["models"]["verifier-gate"]["data_collection"] = {"runs/roll/train-goal": {"suite": "goal"}}
+    (root / "manifest.json").write_text(json.dumps(listed))
+    again = add_gate(root, root / "verifier-gate", {"tau": 0.2, "confirm_tau": 0.1})
+    assert again["models"]["verifier-gate"]["data_collection"] == {"runs/roll/train-goal": {"suite": "goal"}}
+    assert TorchGate.load(root / "verifier-gate").operating_point.confirm_tau == 0.1
+    assert sorted(verify(root)["models"])[-1] == "verifier-gate"  # hashed after the stamp
     pack(root, planner, verifier, {"base_k8": report}, {"main": evaluation})
     assert not (root / "verifier-gate").exists() and sorted(verify(root)["models"]) == ["planner", "verifier"]
 

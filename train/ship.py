@@ -161,6 +161,9 @@ def _add_model(
     files = {p.name: {"sha256": _sha256(p), "bytes": p.stat().st_size} for p in sorted(target.iterdir())}
     entry: dict[str, Any] = {"path": name, "files": files, "training": _record(target, _meta_file(name))}
     recorded = settings(entry["training"])
+    before = manifest["models"].get(name, {})
+    if not recorded and before.get("training") == entry["training"]:  # the same model again, its data gone here
+        recorded = before.get("data_collection", {})
     if recorded:
         entry["data_collection"] = recorded
     manifest["models"][name] = entry
