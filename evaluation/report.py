@@ -19,12 +19,16 @@ HEADLINE: tuple[tuple[str, str, str], ...] = (
     ("heldout", "base-k8", "BASE, replan every 8"),
     ("heldout", "sv", "the paper's verifier"),
     ("heldout", "sv-gate-correct", "replan gate + correction at τ 0.2"),
+    ("heldout", "sv-gate-correct-tau0.1", "replan gate + correction at τ 0.1, every replan's gap by age"),
     ("heldout", EDGE_DEFAULT, "**replan gate + correction, default**"),
+    ("heldout-confirm", EDGE_DEFAULT, "**replan gate + correction, default**"),
     ("heldout", "sv-self", "bound: a fresh plan"),
     ("heldout-ar", "spec-decoding", "Spec-VLA: speculative decoding, chunks of 4"),
     ("heldout-realtime", "base-k8", "BASE, replan every 8"),
     ("heldout-realtime", "sv-gate-correct", "replan gate + correction at τ 0.2"),
+    ("heldout-realtime", "sv-gate-correct-tau0.1", "replan gate + correction at τ 0.1, every replan's gap by age"),
     ("heldout-realtime", EDGE_DEFAULT, "**replan gate + correction, default**"),
+    ("heldout-realtime-confirm", EDGE_DEFAULT, "**replan gate + correction, default**"),
 )
 """The README headline's rows: (manifest record, method, note), grouped by scene in this order. A scene's rows
 may come from several records (the speculative-decoding baseline from its own); docs/results.md has every row
@@ -36,6 +40,13 @@ RECORD_NOTES = {
     'the default are; docs/replan-gate.md, "Where the calls go".',
     "confirmation": "Fresh seeds 20700–20729 per suite, where a point that passed the selection rule had to hold "
     "again beside base-k8 and the default; none did.",
+    "heldout-confirm": "The default since a replan's own plan moves the backoff (`-confirm0.2`, docs/replan-gate.md, "
+    '"What each replan shows"), on the seeds and with the models of `heldout`, run once.',
+    "heldout-realtime-confirm": "The same default in real time, on the seeds and with the settings of "
+    "`heldout-realtime`.",
+    "selection-confirm": "Stage B for the replans' verdicts (`-confirm<C>`), seeds 20860–20899 per suite.",
+    "confirmation-confirm": "Fresh seeds 20620–20659 per suite, where the verdict points that passed had to hold "
+    "beside base-k8 and the previous default; both did, and the one with fewer calls ships.",
 }
 BEGIN, END = "<!-- results:begin (svvla checkpoints results --markdown) -->", "<!-- results:end -->"
 
