@@ -56,6 +56,10 @@ class EdgeConfig:
     # estimate of what a fresh plan would do now (the planned a_t plus a residual), replans as before
     gate_correct: bool = False
     correct_min: float = 0.0  # gate_correct: keep a_t as planned where the correction moves it by E_t <= this
+    # gate_correct: a replan the gate asks for goes out only where its correction head's estimate of the fresh plan
+    # differs from a_t by more than this (E_t); elsewhere the step executes the correction and the chunk runs on, a
+    # replan the gate's own estimate says would change little (0: off)
+    replan_min: float = 0.0
     plan_timeout: float = 5.0
     max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
     gripper_index: int = 6
@@ -106,6 +110,10 @@ class EdgeConfig:
             )
         if not 0.0 <= self.correct_min < 1.0:
             raise ValueError("correct_min must lie in [0, 1)")
+        if not 0.0 <= self.replan_min < 1.0:
+            raise ValueError("replan_min must lie in [0, 1)")
+        if self.replan_min and not self.gate_correct:
+            raise ValueError("replan_min reads a correcting gate's estimate of the fresh plan: it needs gate_correct")
         if self.gripper_check and self.verifier_gripper:
             raise ValueError("gripper_check compares the gripper alone; verifier_gripper leaves it out: pick one")
 

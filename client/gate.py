@@ -63,6 +63,7 @@ class OperatingPoint(BaseModel):
     confirm_tau: float = Field(default=0.0, ge=0, lt=1)  # a replan its own plan shows unneeded doubles the gap
     confirm_reset: bool = False
     confirm_raise: float = Field(default=0.0, ge=0, lt=1)
+    replan_min: float = Field(default=0.0, ge=0, lt=1)  # a replan goes out only where the correction moves a_t more
 
     @model_validator(mode="after")
     def _budget_after_needs_a_budget(self) -> OperatingPoint:
@@ -74,7 +75,7 @@ class OperatingPoint(BaseModel):
 
     def method(self) -> str:
         """Its name in `svvla eval`'s grid
-        (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>[a<A>]][-confirm<C>[r][-raise<R>]]`)."""
+        (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>[a<A>]][-confirm<C>[r][-raise<R>]][-rmin<X>]`)."""
         name = f"sv-gate-correct-tau{self.tau:g}"
         if self.gate_miss != GATE_MISS:
             name += f"-miss{self.gate_miss:g}"
@@ -88,6 +89,8 @@ class OperatingPoint(BaseModel):
             name += f"-confirm{self.confirm_tau:g}" + ("r" if self.confirm_reset else "")
             if self.confirm_raise:
                 name += f"-raise{self.confirm_raise:g}"
+        if self.replan_min:
+            name += f"-rmin{self.replan_min:g}"
         return name
 
     def edge_settings(self) -> dict[str, Any]:

@@ -73,6 +73,7 @@ class EpisodeStats:
     slow_steps: int = 0  # real time with a stretch: steps that ran part of an action while the next chunk computed
     faults: int = 0
     deferred: int = 0  # deviation replans the replan budget denied (the chunk ran on)
+    vetoed: int = 0  # replans the gate asked for where its correction differed from a_t by <= replan_min (ran on)
     planner_ms: float = 0.0
     target_passes: int = 0  # decoder passes the planner reported (an autoregressive planner's; 0: none reported)
     draft_passes: int = 0  # draft-model passes it reported (speculative decoding)
@@ -360,6 +361,12 @@ class EdgeRuntime:
             ep.stats.fallbacks += 1
             self.emit("verifier_fallback", ep.t, index=ep.idx, deviation=score, tau=threshold)
             return self.to_action(ref), None
+        if self.config.replan_min and corrected is not None:
+            estimate = deviation(corrected, planned, self._low, self._high)
+            if estimate <= self.config.replan_min:  # the gate's own estimate: a fresh plan would change little
+                ep.stats.vetoed += 1
+                self.emit("replan_vetoed", ep.t, index=ep.idx, deviation=score, estimate=estimate)
+                return self._corrected(ep, corrected), None
         if self.config.replan_budget and ep.t >= self.config.budget_after:  # (full until then: nothing spent)
             ep.credit, ep.credit_t = self.rule.budget_credit(ep.credit, ep.t - ep.credit_t), ep.t
             if not self.rule.budget_allows(ep.credit):  # over budget: run on with the chunk, ask again later

@@ -40,6 +40,7 @@ class Method:
     confirm_tau: float = 0.0  # sv with a backoff: a replan its own plan shows unneeded (E*_t <= this) doubles the gap
     confirm_reset: bool = False  # ... and one it confirms sets the gap back to 1
     confirm_raise: float = 0.0  # ... and a false alarm moves the gate's head up by this (a confirmed one back)
+    replan_min: float = 0.0  # gate_correct: a replan goes out only where the correction moves a_t by more than this
     gate_correct: bool = False  # verifier "gate": execute its correction head's action between replans
     correct_min: float = 0.0  # gate_correct: a correction moving a_t by E_t <= this keeps a_t
     verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
@@ -70,6 +71,7 @@ class Method:
             confirm_tau=self.confirm_tau,
             confirm_reset=self.confirm_reset,
             confirm_raise=self.confirm_raise,
+            replan_min=self.replan_min,
             gate_correct=self.gate_correct,
             correct_min=self.correct_min,
             plan_timeout=plan_timeout,
@@ -149,6 +151,7 @@ _SV_GRID = re.compile(
     r"(?:-gap(?P<gap>\d+))?(?:-backoff(?P<backoff>[1-9]\d*))?(?:-quick(?P<quick>\d+))?"
     r"(?:-budget(?P<budget>[1-9]\d*)r(?P<refill>[1-9]\d*)(?:a(?P<after>[1-9]\d*))?)?"
     r"(?:-confirm(?P<confirm>0?\.\d+)(?P<reset>r)?(?:-raise(?P<raise>0?\.\d+))?)?"
+    r"(?:-rmin(?P<rmin>0?\.\d+))?"
     r"(?:-k(?P<k>[1-9]\d*))?"
 )
 
@@ -225,7 +228,7 @@ def method_named(name: str) -> Method:
             f"unknown method {name!r}; known: {known}, base-k<N>, or "
             "sv[-plan|-no-image|-no-context|-self|-gate|-gate-correct][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>"
             "-gap<G>"
-            "-backoff<B>-quick<A>-budget<C>r<R>[a<A>]-confirm<C>[r][-raise<R>]-k<K> (any of the parts), "
+            "-backoff<B>-quick<A>-budget<C>r<R>[a<A>]-confirm<C>[r][-raise<R>]-rmin<X>-k<K> (any of the parts), "
             "any of them with -vgrip and then +prefetch, +moving or +creep<N>, and then +align; "
             "spec-decoding[-gamma<G>][-relax<R>]"
         )
@@ -259,6 +262,7 @@ def method_named(name: str) -> Method:
         confirm_tau=float(grid["confirm"]) if grid["confirm"] else base.confirm_tau,
         confirm_reset=bool(grid["reset"]) or base.confirm_reset,
         confirm_raise=float(grid["raise"]) if grid["raise"] else base.confirm_raise,
+        replan_min=float(grid["rmin"]) if grid["rmin"] else base.replan_min,
     )
 
 

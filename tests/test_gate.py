@@ -183,6 +183,7 @@ def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> 
         {"tau": 0.6, "gate_miss": 0.3, "replan_budget": 2, "budget_refill": 48, "budget_after": 100},
         {"tau": 0.1, "confirm_tau": 0.15},
         {"tau": 0.1, "confirm_tau": 0.1, "confirm_reset": True, "replan_budget": 4},
+        {"tau": 0.1, "confirm_tau": 0.2, "replan_min": 0.12},
     ],
 )
 def test_an_operating_points_method_name_runs_exactly_that_point(point: dict[str, Any]) -> None:
@@ -682,3 +683,22 @@ def test_a_false_alarm_moves_the_gate_to_its_next_head_and_a_confirmed_replan_ke
     with pytest.raises(ValueError, match="needs a replan gate"):
         EdgeRuntime(StepEnv(length=5), ScriptedPlanner(), ScriptedVerifier(set()), replace(config, gate_correct=False))
     assert method_named("sv-gate-correct-tau0.1-confirm0.1-raise0.05").edge_config(5.0).confirm_raise == 0.05
+
+
+@pytest.mark.parametrize(("replan_min", "replans_at"), [(0.0, [10, 11, 13, 17, 25]), (0.03, [10, 11, 13, 17, 25]),
+                                                         (0.05, [])])  # fmt: skip
+def test_a_replan_goes_out_only_where_the_gates_own_estimate_moves_the_action_by_more_than_replan_min(
+    replan_min: float, replans_at: list[int]
+) -> None:
+    # the scripted correction sets dimension 1 to 0.5 where the plan has 0: E_t = 0.5 / 14 = 0.036 from a_t
+    env, planner, gate = StepEnv(length=40), ScriptedPlanner(), ScriptedGate(high_at=set(range(10, 31)), correct=True)
+    config = EdgeConfig(policy="sv", tau=0.2, replan_backoff=8, gate_correct=True, replan_min=replan_min)
+    stats = EdgeRuntime(env, planner, gate, config).run_episode(0)
+    assert stats.replan_steps == replans_at and planner.seen_steps == [0, *replans_at]
+    # vetoed: every flagged check (steps 10 to 30) of the one chunk, which runs on corrected
+    assert stats.vetoed == (21 if replans_at == [] else 0)
+    starts = {0, *replans_at}  # a chunk's first action runs as planned; every other one is corrected
+    assert all((a[1] == pytest.approx(0.5)) != (t in starts) for t, a in enumerate(env.executed))
+    with pytest.raises(ValueError, match="replan_min"):
+        EdgeConfig(policy="sv", replan_min=0.05)  # no correction to read
+    assert method_named("sv-gate-correct-tau0.1-confirm0.2-rmin0.12").edge_config(5.0).replan_min == 0.12
