@@ -532,8 +532,8 @@ def build_parser() -> argparse.ArgumentParser:
                 metavar="KEY=VALUE",
                 default=None,
                 help="where svvla-edge runs it by default (tau, gate_miss, replan_backoff, replan_budget, "
-                "budget_refill, budget_after, confirm_tau, confirm_reset, confirm_raise, replan_min; the rest as without), chosen "
-                "on the selection seeds",
+                "budget_refill, budget_after, confirm_tau, confirm_reset, confirm_raise, replan_min; the rest as "
+                "without), chosen on the selection seeds",
             )
         if action == "add-ar":
             sub.add_argument("--planner", type=Path, required=True, help="exported ar planner (svvla train ar)")
