@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from safetensors.torch import load_file, save_file
+from svvla.client.config import EdgeConfig
 from svvla.client.verifier import TinyViT, Verifier, VerifierConfig, recorded_planner
 from torch import nn
 
@@ -66,11 +67,9 @@ class OperatingPoint(BaseModel):
     replan_min: float = Field(default=0.0, ge=0, lt=1)  # a replan goes out only where the correction moves a_t more
 
     @model_validator(mode="after")
-    def _budget_after_needs_a_budget(self) -> OperatingPoint:
-        if self.budget_after and not self.replan_budget:
-            raise ValueError("budget_after says when the replan budget starts to hold: it needs replan_budget")
-        if (self.confirm_reset or self.confirm_raise) and not self.confirm_tau:
-            raise ValueError("confirm_reset and confirm_raise act on what replans show: they need confirm_tau")
+    def _fields_go_together(self) -> OperatingPoint:
+        """What goes together is `EdgeConfig`'s to say (a budget_after needs a budget, ...), for a correcting gate."""
+        EdgeConfig(policy="sv", gate_correct=True, **self.edge_settings())
         return self
 
     def method(self) -> str:
@@ -278,6 +277,14 @@ class TorchGate(Verifier):
             known = ", ".join(sorted(table)) or "none"
             raise ValueError(f"the gate has no calibration for tau {tau:g} at miss rate {miss_rate:g} (has: {known})")
         return float(table[f"{miss_rate:g}"])
+
+    def calibrated_heads(self, miss_rate: float) -> dict[float, float]:
+        """The heads calibrated at this miss rate, tau -> threshold, in increasing tau."""
+        return {
+            t: self.threshold(t, miss_rate)
+            for t in self.cfg.taus
+            if f"{miss_rate:g}" in self.calibration.get(f"{t:g}", {})
+        }
 
     def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
         raise TypeError("a replan gate gives no reference action; it answers replan_probability")

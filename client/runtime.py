@@ -186,14 +186,14 @@ class EdgeRuntime:
         self._low = np.asarray(self.info.action_low, np.float64)
         self._high = np.asarray(self.info.action_high, np.float64)
         self._gate_p: float | None = None  # a replan gate's calibrated threshold on P(E*_t > tau)
-        self._heads: dict[float, float] = {config.tau: 0.0}  # the heads confirm_raise climbs -> their thresholds
+        self._heads: dict[float, float] = {}  # a gate's heads confirm_raise climbs (tau alone without) -> thresholds
         if getattr(verifier, "is_gate", False):
             if config.policy != "sv" or config.verifier_gripper or config.gripper_check:
                 raise ValueError("a replan gate decides replans only: policy 'sv' without -vgrip or -gripcheck")
             if config.relative_check:
                 raise ValueError("a replan gate has no reference action for relative_check")
-            self._gate_p = verifier.threshold(config.tau, config.gate_miss)  # type: ignore[union-attr]
             self._heads = self._raised_heads(verifier)
+            self._gate_p = self._heads[config.tau]
             if config.gate_correct and not verifier.corrects:  # type: ignore[union-attr]
                 raise ValueError("gate_correct needs a replan gate with a correction head (svvla train gate --correct)")
         elif config.gate_correct:
@@ -311,11 +311,9 @@ class EdgeRuntime:
         """The gate's heads from tau up that are calibrated at the miss rate, with their thresholds: the ladder
         `confirm_raise` climbs (tau alone without it)."""
         cfg = self.config
-        heads = {cfg.tau: gate.threshold(cfg.tau, cfg.gate_miss)}
+        heads = {cfg.tau: gate.threshold(cfg.tau, cfg.gate_miss)}  # (refused here when the gate lacks it)
         if cfg.confirm_raise:
-            for tau in gate.cfg.taus:
-                if tau > cfg.tau and f"{cfg.gate_miss:g}" in gate.calibration.get(f"{tau:g}", {}):
-                    heads[tau] = gate.threshold(tau, cfg.gate_miss)
+            heads.update({t: p for t, p in gate.calibrated_heads(cfg.gate_miss).items() if t > cfg.tau})
         return dict(sorted(heads.items()))
 
     def _raised(self, tau: float) -> float:

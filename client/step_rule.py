@@ -97,8 +97,12 @@ class StepRule:
         youngest = self.youngest_checked(s)
         quick = s.age <= max(youngest, cfg.backoff_quick_age)
         if quick:
-            return min(2 * max(youngest, 1), cfg.replan_backoff)
+            return self._doubled(youngest)
         return max(s.gap // 2, 1) if cfg.backoff_halve else 1
+
+    def _doubled(self, youngest: int) -> int:
+        """The gap after a quick replan (or a false alarm) made when `youngest` was the youngest checked age."""
+        return min(2 * max(youngest, 1), self.config.replan_backoff)
 
     def gap_after_plan(self, gap: int, youngest: int, needed: float) -> int:
         """The gap once a deviation replan's plan has arrived (`confirm_tau`): `needed` is its E*_t, the plan's
@@ -109,7 +113,7 @@ class StepRule:
         if not cfg.confirm_tau:
             return gap
         if needed <= cfg.confirm_tau:
-            return max(gap, min(2 * max(youngest, 1), cfg.replan_backoff))
+            return max(gap, self._doubled(youngest))
         return 1 if cfg.confirm_reset else gap
 
     @property
