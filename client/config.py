@@ -60,6 +60,10 @@ class EdgeConfig:
     # differs from a_t by more than this (E_t); elsewhere the step executes the correction and the chunk runs on, a
     # replan the gate's own estimate says would change little (0: off)
     replan_min: float = 0.0
+    # sv: no deviation replan while the chunk holds the gripper closed at a_t and opens it within its next this
+    # many actions: the object is being set down where the chunk meant to, and a fresh plan would only move the
+    # release by millimetres (the step runs on, corrected with a correcting gate; 0: off)
+    release_hold: int = 0
     plan_timeout: float = 5.0
     max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
     gripper_index: int = 6
@@ -114,6 +118,10 @@ class EdgeConfig:
             raise ValueError("replan_min must lie in [0, 1)")
         if self.replan_min and not self.gate_correct:
             raise ValueError("replan_min reads a correcting gate's estimate of the fresh plan: it needs gate_correct")
+        if self.release_hold < 0:
+            raise ValueError("release_hold must be >= 0")
+        if self.release_hold and self.policy != "sv":
+            raise ValueError("release_hold holds back deviation replans: it needs policy 'sv'")
         if self.gripper_check and self.verifier_gripper:
             raise ValueError("gripper_check compares the gripper alone; verifier_gripper leaves it out: pick one")
 

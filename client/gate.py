@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -114,6 +114,9 @@ class GateConfig(BaseModel):
     hidden: int = Field(default=256, ge=8)
     taus: tuple[float, ...] = TAUS
     correct: bool = False  # a correction head: the fresh plan's a_0 as a residual on the planned a_t
+    # the E*_t its replan heads learned: the whole action's, or the arm's alone (the gripper command left to
+    # the correction head, which the edge executes anyway); the edge measures a replan's own E*_t alike
+    measure: Literal["action", "arm"] = "action"
 
     @model_validator(mode="after")
     def _check(self) -> GateConfig:

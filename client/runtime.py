@@ -73,7 +73,7 @@ class EpisodeStats:
     slow_steps: int = 0  # real time with a stretch: steps that ran part of an action while the next chunk computed
     faults: int = 0
     deferred: int = 0  # deviation replans the replan budget denied (the chunk ran on)
-    vetoed: int = 0  # replans the gate asked for where its correction differed from a_t by <= replan_min (ran on)
+    vetoed: int = 0  # replans held back (the chunk ran on): the correction moved a_t by <= replan_min, or releasing
     planner_ms: float = 0.0
     target_passes: int = 0  # decoder passes the planner reported (an autoregressive planner's; 0: none reported)
     draft_passes: int = 0  # draft-model passes it reported (speculative decoding)
@@ -187,11 +187,15 @@ class EdgeRuntime:
         self._high = np.asarray(self.info.action_high, np.float64)
         self._gate_p: float | None = None  # a replan gate's calibrated threshold on P(E*_t > tau)
         self._heads: dict[float, float] = {}  # a gate's heads confirm_raise climbs (tau alone without) -> thresholds
+        self._skip: int | None = None  # the dimension a replan's E*_t leaves out (an arm gate's: the gripper)
         if getattr(verifier, "is_gate", False):
             if config.policy != "sv" or config.verifier_gripper or config.gripper_check:
                 raise ValueError("a replan gate decides replans only: policy 'sv' without -vgrip or -gripcheck")
             if config.relative_check:
                 raise ValueError("a replan gate has no reference action for relative_check")
+            # a replan's own E*_t is measured as the gate's heads learned it: over the arm alone for an arm gate
+            if getattr(verifier.cfg, "measure", "action") == "arm":  # type: ignore[union-attr]
+                self._skip = config.gripper_index
             self._heads = self._raised_heads(verifier)
             self._gate_p = self._heads[config.tau]
             if config.gate_correct and not verifier.corrects:  # type: ignore[union-attr]
@@ -365,6 +369,10 @@ class EdgeRuntime:
                 ep.stats.vetoed += 1
                 self.emit("replan_vetoed", ep.t, index=ep.idx, deviation=score, estimate=estimate)
                 return self._corrected(ep, corrected), None
+        if self.config.release_hold and self._releasing(ep):
+            ep.stats.vetoed += 1
+            self.emit("replan_vetoed", ep.t, index=ep.idx, deviation=score, releasing=True)
+            return self._corrected(ep, corrected), None
         if self.config.replan_budget and ep.t >= self.config.budget_after:  # (full until then: nothing spent)
             ep.credit, ep.credit_t = self.rule.budget_credit(ep.credit, ep.t - ep.credit_t), ep.t
             if not self.rule.budget_allows(ep.credit):  # over budget: run on with the chunk, ask again later
@@ -385,6 +393,12 @@ class EdgeRuntime:
             return (planned if moved is None else moved), "deviation"
         ep.chunk = None
         return None, "deviation"
+
+    def _releasing(self, ep: Episode) -> bool:
+        """Whether the chunk holds the gripper closed at a_t and opens it within `release_hold` actions."""
+        assert ep.chunk is not None
+        grip = ep.chunk[ep.idx : ep.idx + 1 + self.config.release_hold, self.config.gripper_index]
+        return bool(grip[0] > 0 and np.any(grip[1:] < 0))
 
     def _gate_assess(self, ep: Episode) -> tuple[float, np.ndarray | None]:
         """The replan gate's P(a fresh plan now differs from chunk[idx] by more than tau) and, with a
@@ -500,7 +514,9 @@ class EdgeRuntime:
         assert ep.replaced is not None
         planned, youngest = ep.replaced
         ep.replaced = None
-        needed = deviation(normalize_action(fresh_first, self._low, self._high), planned, self._low, self._high)
+        needed = deviation(
+            normalize_action(fresh_first, self._low, self._high), planned, self._low, self._high, skip=self._skip
+        )
         ep.stats.replan_needs.append(needed)
         ep.gap = self.rule.gap_after_plan(ep.gap, youngest, needed)
         if self.config.confirm_raise:

@@ -427,10 +427,11 @@ def build_parser() -> argparse.ArgumentParser:
     gate.add_argument(
         "--label",
         default="stale",
-        choices=("stale", "corrected", "benefit"),
+        choices=("stale", "corrected", "benefit", "arm"),
         help="a replan is needed where the planned a_t (stale) or, with --correct, the corrected a_t deviates "
         "from the fresh plan by more than tau, or (benefit) where a fresh plan's next --label-horizon actions "
-        "stay nearer the scripted expert's course than the chunk's by more than tau",
+        "stay nearer the scripted expert's course than the chunk's by more than tau, or (arm) where the planned "
+        "a_t's arm dimensions alone deviate by more than tau (the gripper left to the correction head)",
     )
     gate.add_argument(
         "--label-horizon", type=int, default=8, help="with --label benefit: how many actions ahead it compares"

@@ -124,8 +124,8 @@ class ScriptedGate(TorchGate):
     """A real TorchGate whose probability is scripted by step (read from the frame), recording its inputs.
     `correct`: it has a correction head, whose estimate is the planned action with dimension 1 set to 0.5."""
 
-    def __init__(self, high_at: set[int], correct: bool = False) -> None:
-        cfg = TINY_GATE.model_copy(update={"correct": correct})
+    def __init__(self, high_at: set[int], correct: bool = False, measure: str = "action") -> None:
+        cfg = TINY_GATE.model_copy(update={"correct": correct, "measure": measure})
         super().__init__(GateModel(cfg), {"0.2": {"0.1": 0.5}})
         self.high_at = high_at
         self.seen: list[tuple[int, int, float]] = []  # (step, chunk index, a_idx's tag)

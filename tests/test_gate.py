@@ -394,6 +394,29 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
     with pytest.raises(ValueError, match="record 16 actions ahead"):
         train_gate(tcfg.model_copy(update={"label": "benefit", "label_horizon": 17}), log=lambda _: None)
 
+    # labelled over the arm alone, fine-tuned from the first gate: it says so (the edge measures its replans
+    # alike) and is calibrated on the arm's E*_t of the calibration states
+    from svvla.train.gate import arm_deviation
+
+    arm = TorchGate.load(
+        train_gate(
+            tcfg.model_copy(
+                update={"label": "arm", "gate": None, "init": tmp_path / "run" / "gate", "out": tmp_path / "run5"}
+            ),
+            log=lambda _: None,
+        )
+    )
+    assert arm.cfg.measure == "arm" and gate.cfg.measure == "action"
+    probs5, *_ = scores(arm.model, GateSamples(cal, np.arange(len(cal["index"]))))
+    arm_dev = arm_deviation(cal)
+    assert not np.allclose(arm_dev, dev)
+    for i, tau in enumerate(arm.cfg.taus):
+        needed = arm_dev > tau
+        if needed.any():
+            assert np.sum(probs5[needed, i] <= arm.threshold(tau, 0.1)) / (needed.sum() + 1) <= 0.1
+    with pytest.raises(ValueError, match="measures E\\*_t over the action"):  # an action gate's config, arm labels
+        train_gate(tcfg.model_copy(update={"label": "arm", "out": tmp_path / "run6"}), log=lambda _: None)
+
 
 def test_a_replans_benefit_is_how_much_farther_the_stale_path_strays_from_the_experts() -> None:
     from svvla.train.gate import replan_benefit
@@ -641,6 +664,84 @@ def test_a_replans_own_plan_says_whether_it_was_needed_and_moves_the_backoff(
     stats = EdgeRuntime(StepEnv(length=40), planner, ScriptedGate(high_at=set(range(10, 31))), config).run_episode(0)
     assert stats.replan_steps == replans_at and planner.seen_steps == [0, *replans_at]
     assert stats.replan_needs == pytest.approx([shift / 14] * len(replans_at))  # every replan's E*_t, recorded
+
+
+class _GripperFlipPlanner(_ShiftPlanner):
+    """`_ShiftPlanner` whose fresh plans also open and close the gripper in turn (each replaced a_t's gripper
+    command is the opposite of the next plan's a_0): a difference an arm gate leaves to its correction head."""
+
+    def plan(self, obs: Any, *, timeout: float | None = None) -> Any:
+        plan = super().plan(obs, timeout=timeout)
+        plan.actions[:, 6] = 1.0 if self.calls % 2 else -1.0
+        return plan
+
+
+@pytest.mark.parametrize(
+    ("measure", "shift", "needs", "replans_at"),
+    [
+        # the whole action: each gripper flip alone is 2 / 14 over confirm_tau, so every replan is confirmed
+        ("action", 0.0, 2 / 14, [10, 11, 13, 17, 25]),
+        # the arm alone: the same replans agree with their chunks on the arm, false alarms that double the gap
+        ("arm", 0.0, 0.0, [10, 12, 16, 24]),
+        # the arm moving 0.9 on one of six dimensions (0.9 / 12 > 0.05) is confirmed however the gripper goes
+        ("arm", 0.9, 0.9 / 12, [10, 11, 13, 17, 25]),
+    ],
+)
+def test_an_arm_gates_replans_measure_their_own_need_without_the_gripper(
+    measure: str, shift: float, needs: float, replans_at: list[int]
+) -> None:
+    planner = _GripperFlipPlanner(shift)
+    config = EdgeConfig(policy="sv", tau=0.2, replan_backoff=8, confirm_tau=0.05)
+    gate = ScriptedGate(high_at=set(range(10, 31)), measure=measure)
+    stats = EdgeRuntime(StepEnv(length=40), planner, gate, config).run_episode(0)
+    assert stats.replan_steps == replans_at
+    assert stats.replan_needs == pytest.approx([needs] * len(replans_at))
+
+
+def test_an_arm_label_leaves_the_gripper_out_of_each_states_need() -> None:
+    from svvla.train.gate import arm_deviation
+
+    chunk = np.zeros((2, 4, 7), np.float32)
+    chunk[:, :, 6] = 1.0  # the stale chunks keep the gripper closed
+    chunk[1, 2, :3] = (0.3, -0.3, 0.6)  # the second state's a_2 moves the arm
+    fresh = np.zeros((2, 7), np.float32)
+    fresh[:, 6] = -1.0  # both fresh plans open it
+    data = {"chunk": chunk, "index": np.array([1, 2]), "fresh": fresh}
+    assert arm_deviation(data).tolist() == pytest.approx([0.0, 1.2 / 12])  # the stale E*_t: 2/14 and 3.2/14
+
+
+class _PlacingPlanner(ScriptedPlanner):
+    """Chunks that hold the gripper closed for 20 actions and open it from index 20 on (set the object down)."""
+
+    def plan(self, obs: Any, *, timeout: float | None = None) -> Any:
+        plan = super().plan(obs, timeout=timeout)
+        plan.actions[:, 6] = np.where(np.arange(len(plan.actions)) < 20, 1.0, -1.0)
+        return plan
+
+
+@pytest.mark.parametrize(
+    ("hold", "replans_at", "vetoed"),
+    [
+        (0, [5, 22], 0),  # every flagged step replans
+        # at step 22 the chunk asked at step 5 is at index 17 and opens the gripper at index 20, 3 actions on:
+        # within a hold of 4 the replan is held back, and the chunk runs on (corrected) into its release
+        (4, [5], 1),
+        (2, [5, 22], 0),  # a hold of 2 does not reach the release
+    ],
+)
+def test_a_chunk_about_to_release_is_not_replanned_within_the_release_hold(
+    hold: int, replans_at: list[int], vetoed: int
+) -> None:
+    env, planner = StepEnv(length=40), _PlacingPlanner()
+    config = EdgeConfig(policy="sv", tau=0.2, gate_correct=True, release_hold=hold)
+    stats = EdgeRuntime(env, planner, ScriptedGate(high_at={5, 22}, correct=True), config).run_episode(0)
+    assert stats.replan_steps == replans_at and stats.vetoed == vetoed
+    assert planner.seen_steps == [0, *replans_at]
+    # the last chunk ran on from where it was asked, corrected past its first action, never past its end
+    last = replans_at[-1]
+    assert [tag for tag in tags(env)[last:]] == [(len(replans_at) + 1, i) for i in range(40 - last)]
+    with pytest.raises(ValueError, match="release_hold"):
+        EdgeConfig(policy="open-loop", release_hold=4)
 
 
 def test_confirming_replans_needs_a_backoff_and_names_its_method() -> None:

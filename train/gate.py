@@ -6,10 +6,12 @@ the correction head's estimate of the fresh plan's normalised a_0 (what the edge
 the stale a_t between replans); with `label="corrected"` the replan heads learn instead where the
 deviation the correction leaves exceeds tau, and with `label="benefit"` where a replan would bring the
 next `label_horizon` actions closer to the scripted expert's course from the state by more than tau
-(`replan_benefit`). `init` fine-tunes an exported gate. Held-out rollouts (whole
-episodes, `--val-fraction`) give the AUC per tau while it trains. At the end, the calibration
-rollouts (other seeds, never trained on) give the threshold for each (tau, miss rate) and the
-report: the gate's ROC AUC against the fresh-plan decision beside the paper-style verifier's (when
+(`replan_benefit`), and with `label="arm"` where the arm's dimensions alone deviate by more than tau
+(`arm_deviation`: the gripper command is the correction head's to set, and one step's difference in when a
+chunk and a fresh plan open or close it is no reason to call the planner). `init` fine-tunes an exported
+gate. Held-out rollouts (whole episodes, `--val-fraction`) give the AUC per tau while it trains. At the
+end, the calibration rollouts (other seeds, never trained on) give the threshold for each (tau, miss
+rate) and the report: the gate's ROC AUC against the fresh-plan decision beside the paper-style verifier's (when
 the calibration rollouts recorded its E_t), and the share of states each threshold would replan at.
 """
 
@@ -50,7 +52,8 @@ class GateTrainConfig(LoopConfig):
     # head) the deviation left after correcting, so the gate replans only what the correction cannot fix
     # or (benefit) how much nearer the expert's course a fresh plan's next actions keep the gripper than the
     # stale chunk's do: a replan is needed where it buys something, not where two plans merely differ
-    label: Literal["stale", "corrected", "benefit"] = "stale"
+    # or (arm) the stale a_t's deviation over the arm's dimensions, the gripper left out
+    label: Literal["stale", "corrected", "benefit", "arm"] = "stale"
     label_horizon: int = Field(default=8, ge=1)  # with label="benefit": actions ahead it compares
     taus: tuple[float, ...] | None = None  # the replan heads' thresholds (default: --init's, or TAUS)
     # E*_t averaged over this many consecutive states of the same chunk (as many as the rollout ran it for): a
@@ -72,7 +75,7 @@ def widened_patches(state: dict[str, torch.Tensor], src: GateConfig, dst: GateCo
     if src == dst:
         return state
     factor = dst.patch // src.patch
-    rest = {"image_size": dst.image_size, "patch": dst.patch, "taus": dst.taus}
+    rest = {"image_size": dst.image_size, "patch": dst.patch, "taus": dst.taus, "measure": dst.measure}
     same_rest = src.model_copy(update=rest) == dst and len(src.taus) == len(dst.taus)
     if not same_rest or src.image_size // src.patch != dst.image_size // dst.patch or src.patch * factor != dst.patch:
         raise ValueError(
@@ -123,6 +126,16 @@ def windowed_deviation(data: dict[str, np.ndarray], window: int) -> np.ndarray:
 
 POSITION_DIMS = slice(0, 3)
 GRIPPER_DIM = 6
+
+
+def arm_deviation(data: dict[str, np.ndarray]) -> np.ndarray:
+    """Each state's E*_t over the arm's dimensions: ||fresh a_0 - a_t||_1 without the gripper, over 2 x the
+    dimensions left (`svvla.client.deviation.deviation` with the gripper skipped, as the edge measures it)."""
+    chunk, index = data["chunk"], np.asarray(data["index"], np.int64)
+    planned = chunk[np.arange(len(index)), index].astype(np.float64)
+    gap = np.abs(data["fresh"].astype(np.float64) - planned)
+    keep = np.arange(gap.shape[1]) != GRIPPER_DIM
+    return gap[:, keep].sum(-1) / (2 * keep.sum())
 
 
 def replan_benefit(data: dict[str, np.ndarray], horizon: int) -> np.ndarray:
@@ -303,6 +316,10 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
             raise ValueError("--label benefit already looks --label-horizon actions ahead; leave --label-window 1")
         data["deviation"] = replan_benefit(data, cfg.label_horizon)
         cal["deviation"] = replan_benefit(cal, cfg.label_horizon)
+    if cfg.label == "arm":
+        if not ("fresh" in data and "fresh" in cal):
+            raise ValueError("--label arm needs rollouts that record the fresh plans' a_0 (svvla data rollouts)")
+        data["deviation"], cal["deviation"] = arm_deviation(data), arm_deviation(cal)
     if cfg.label_window > 1:
         data["deviation"] = windowed_deviation(data, cfg.label_window)
         cal["deviation"] = windowed_deviation(cal, cfg.label_window)
@@ -310,6 +327,7 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
     if cfg.correct and not ("fresh" in data and "fresh" in cal):
         raise ValueError("--correct needs rollouts that record the fresh plans' a_0 (svvla data rollouts writes them)")
     init = TorchGate.load(cfg.init) if cfg.init is not None else None
+    measure = "arm" if cfg.label == "arm" else "action"  # what the heads' E*_t is taken over
     if cfg.gate is not None:
         gcfg = cfg.gate
     elif init is not None:  # the init's architecture at the rollouts' frame size, on its patch grid
@@ -317,7 +335,7 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
         if size % grid:
             raise ValueError(f"the rollouts' {size} px frames do not split into --init's {grid} x {grid} patches")
         gcfg = init.cfg.model_copy(
-            update={"image_size": size, "patch": size // grid, "taus": cfg.taus or init.cfg.taus}
+            update={"image_size": size, "patch": size // grid, "taus": cfg.taus or init.cfg.taus, "measure": measure}
         )
         GateConfig.model_validate(gcfg.model_dump())  # the taus given are checked like any gate's
     else:
@@ -329,6 +347,11 @@ def train_gate(cfg: GateTrainConfig, command: str = "", log: Callable[[str], Non
             context_dim=data["context"].shape[1],
             correct=cfg.correct,
             taus=cfg.taus or TAUS,
+            measure=measure,
+        )
+    if gcfg.measure != measure:
+        raise ValueError(
+            f"the gate config measures E*_t over the {gcfg.measure}, --label {cfg.label} over the {measure}"
         )
     if gcfg.correct != cfg.correct:
         raise ValueError("the gate config's `correct` and --correct disagree")
@@ -439,6 +462,7 @@ def main_args(args, argv: list[str]) -> int:
 __all__ = [
     "TAUS",
     "GateTrainConfig",
+    "arm_deviation",
     "main_args",
     "replan_benefit",
     "train_gate",
