@@ -70,7 +70,7 @@ def widened_patches(state: dict[str, torch.Tensor], src: GateConfig, dst: GateCo
     Each patch kernel is spread over f x f pixels at 1/f^2 of its weight, so the new gate computes
     exactly what the old one did on frames averaged down to its size, and fine-tuning starts from there
     with the finer detail within reach. The heads' taus may be renamed (as many heads: a head's tau is
-    only the label it learns). Any other difference is refused.
+    only the label it learns), and so may what they measure (`GateConfig.measure`). Any other difference is refused.
     """
     if src == dst:
         return state
