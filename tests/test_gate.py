@@ -407,6 +407,8 @@ def test_rollouts_label_states_with_fresh_plans_and_train_a_calibrated_gate(tmp_
         )
     )
     assert arm.cfg.measure == "arm" and gate.cfg.measure == "action"
+    record5 = json.loads((tmp_path / "run5" / "gate" / "gate.json").read_text())["training"]
+    assert all("over_tau_after_correction" not in row for row in record5["report"].values())  # (a 7-D deviation)
     probs5, *_ = scores(arm.model, GateSamples(cal, np.arange(len(cal["index"]))))
     arm_dev = arm_deviation(cal)
     assert not np.allclose(arm_dev, dev)

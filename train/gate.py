@@ -288,7 +288,7 @@ def report(
             "paper_verifier_auc": round(roc_auc(paper[: len(dev)], needed), 4) if paper is not None else None,
             "replan_share_by_miss_rate": share,
         }
-        if left is not None and label != "benefit":  # (a benefit's taus are not on E*_t's scale)
+        if left is not None and label not in ("benefit", "arm"):  # (their taus are not on E*_t's scale)
             summary[f"{tau:g}"]["over_tau_after_correction"] = round(float((left > tau).mean()), 4)
     out = {"calibration": calibration, "summary": summary, "samples": len(dev), "label": label}
     if left is not None and stale is not None:
