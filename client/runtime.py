@@ -194,7 +194,7 @@ class EdgeRuntime:
             if config.relative_check:
                 raise ValueError("a replan gate has no reference action for relative_check")
             # a replan's own E*_t is measured as the gate's heads learned it: over the arm alone for an arm gate
-            if getattr(verifier.cfg, "measure", "action") == "arm":  # type: ignore[union-attr]
+            if verifier.cfg.measure == "arm":  # type: ignore[union-attr]
                 self._skip = config.gripper_index
             self._heads = self._raised_heads(verifier)
             self._gate_p = self._heads[config.tau]
@@ -363,15 +363,10 @@ class EdgeRuntime:
             ep.stats.fallbacks += 1
             self.emit("verifier_fallback", ep.t, index=ep.idx, deviation=score, tau=threshold)
             return self.to_action(ref), None
-        if self.config.replan_min and corrected is not None:
-            estimate = deviation(corrected, planned, self._low, self._high)
-            if estimate <= self.config.replan_min:  # the gate's own estimate: a fresh plan would change little
-                ep.stats.vetoed += 1
-                self.emit("replan_vetoed", ep.t, index=ep.idx, deviation=score, estimate=estimate)
-                return self._corrected(ep, corrected), None
-        if self.config.release_hold and self._releasing(ep):
+        veto = self._veto(ep, planned, corrected)
+        if veto is not None:  # the replan is held back: the chunk runs on (corrected)
             ep.stats.vetoed += 1
-            self.emit("replan_vetoed", ep.t, index=ep.idx, deviation=score, releasing=True)
+            self.emit("replan_vetoed", ep.t, index=ep.idx, deviation=score, **veto)
             return self._corrected(ep, corrected), None
         if self.config.replan_budget and ep.t >= self.config.budget_after:  # (full until then: nothing spent)
             ep.credit, ep.credit_t = self.rule.budget_credit(ep.credit, ep.t - ep.credit_t), ep.t
@@ -394,11 +389,21 @@ class EdgeRuntime:
         ep.chunk = None
         return None, "deviation"
 
-    def _releasing(self, ep: Episode) -> bool:
-        """Whether the chunk holds the gripper closed at a_t and opens it within `release_hold` actions."""
-        assert ep.chunk is not None
-        grip = ep.chunk[ep.idx : ep.idx + 1 + self.config.release_hold, self.config.gripper_index]
-        return bool(grip[0] > 0 and np.any(grip[1:] < 0))
+    def _veto(self, ep: Episode, planned: np.ndarray, corrected: np.ndarray | None) -> dict[str, Any] | None:
+        """Why a replan the check asked for is held back (the event's fields), or None to let it go out:
+        `replan_min` (the gate's own estimate says a fresh plan would change little) or `release_hold` (the chunk
+        keeps the gripper closed at a_t and opens it within that many actions)."""
+        cfg = self.config
+        if cfg.replan_min and corrected is not None:
+            estimate = deviation(corrected, planned, self._low, self._high)
+            if estimate <= cfg.replan_min:
+                return {"estimate": estimate}
+        if cfg.release_hold:
+            assert ep.chunk is not None
+            grip = ep.chunk[ep.idx : ep.idx + 1 + cfg.release_hold, cfg.gripper_index]
+            if grip[0] > 0 and np.any(grip[1:] < 0):
+                return {"releasing": True}
+        return None
 
     def _gate_assess(self, ep: Episode) -> tuple[float, np.ndarray | None]:
         """The replan gate's P(a fresh plan now differs from chunk[idx] by more than tau) and, with a

@@ -10,14 +10,10 @@ lay within the method's tau of the a_t it replaced (`replan_needs`), and their m
 from __future__ import annotations
 
 import argparse
-import json
 from collections import defaultdict
 from pathlib import Path
 
-
-def rows_of(path: Path) -> list[dict]:
-    file = path / "results.jsonl" if path.is_dir() else path
-    return [json.loads(line) for line in file.read_text().splitlines() if line.strip()]
+from svvla.evaluation.tables import load_results, results_file
 
 
 def main() -> None:
@@ -27,7 +23,7 @@ def main() -> None:
     args = parser.parse_args()
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for path in args.results:
-        for row in rows_of(path):
+        for row in load_results(results_file(path)):
             if row["success"]:
                 groups[(row["scene"], row["method"])].append(row)
     print(
