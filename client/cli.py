@@ -575,7 +575,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             + (
                 f", replan budget {edge_config.replan_budget} (one more every {edge_config.budget_refill} steps"
-                + (f", from step {edge_config.budget_after}" if edge_config.budget_after else "")
+                + (f", after {edge_config.budget_after} actions" if edge_config.budget_after else "")
                 + ")"
                 if edge_config.replan_budget
                 else ""

@@ -45,8 +45,9 @@ class EdgeConfig:
     # correcting gate) and the next check may ask again. A used-up chunk is replanned whatever the budget.
     replan_budget: int = 0
     budget_refill: int = 24
-    # the budget holds from this step of an episode on (0: from the start): the early replans that rescue an
-    # episode stay free, and only an episode still running by then (a stuck one, mostly) is paced
+    # the budget holds once the episode has executed this many actions (0: from the start; holds while a plan
+    # computes do not count): the early replans that rescue an episode stay free, and only an episode still
+    # running by then (a stuck one, mostly) is paced
     budget_after: int = 0
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
     gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)

@@ -36,7 +36,7 @@ class Method:
     backoff_quick_age: int = 0  # sv with a backoff: a replan of a chunk no older than this also counts as quick
     replan_budget: int = 0  # sv: a token bucket of deviation replans, this many in a burst (0: none) ...
     budget_refill: int = 24  # ... one more earned every this many steps
-    budget_after: int = 0  # ... holding from this step of an episode on
+    budget_after: int = 0  # ... holding once the episode has executed this many actions
     confirm_tau: float = 0.0  # sv with a backoff: a replan its own plan shows unneeded (E*_t <= this) doubles the gap
     confirm_reset: bool = False  # ... and one it confirms sets the gap back to 1
     confirm_raise: float = 0.0  # ... and a false alarm moves the gate's head up by this (a confirmed one back)
@@ -144,7 +144,7 @@ EDGE_DEFAULT = shipped_operating_point().method()
 # the replan gap after each quick replan, up to 8 actions (replans that keep coming back cost no more than base-k8);
 # -quick2 also counts a replan of a chunk no older than 2 actions as quick (the backoff doubles after it);
 # -budget6r24 a replan budget: at most 6 deviation replans in a burst, one more earned every 24 steps;
-# -budget2r48a100 the same holding only from step 100 of an episode on.
+# -budget2r48a100 the same holding only once the episode has executed 100 actions.
 _SV_GRID = re.compile(
     r"sv(?P<variant>-plan|-no-image|-no-context|-self|-gate-correct|-gate)?(?P<grip>-gripcheck)?(?P<rel>-rel)?"
     r"(?:-tau(?P<tau>0?\.\d+))?(?:-miss(?P<miss>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?"
