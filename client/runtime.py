@@ -368,7 +368,7 @@ class EdgeRuntime:
             ep.stats.vetoed += 1
             self.emit("replan_vetoed", ep.t, index=ep.idx, deviation=score, **veto)
             return self._corrected(ep, corrected), None
-        # the budget holds from the `budget_after`-th executed action on (full until then: nothing spent); counted in
+        # the budget holds once `budget_after` actions have executed (full until then: nothing spent); counted in
         # actions, not steps, so the still steps of real-time replans do not bring it forward
         if self.config.replan_budget and ep.moves >= self.config.budget_after:
             ep.credit, ep.credit_t = self.rule.budget_credit(ep.credit, ep.t - ep.credit_t), ep.t
