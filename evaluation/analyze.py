@@ -30,7 +30,8 @@ INDEX_BINS = ((1, 1), (2, 7), (8, 15), (16, 31), (32, 63))
 Row = dict[str, Any]
 
 
-def _by_method(rows: list[Row], scene: str | None) -> dict[tuple[str, str], list[Row]]:
+def by_method(rows: list[Row], scene: str | None = None) -> dict[tuple[str, str], list[Row]]:
+    """Rows grouped by (scene, method), in order of first appearance; only `scene`'s where one is given."""
     groups: dict[tuple[str, str], list[Row]] = defaultdict(list)
     for r in rows:
         if scene is None or scene_of(r) == scene:
@@ -44,7 +45,7 @@ def calls_by_outcome(rows: list[Row], scene: str | None = None) -> list[Row]:
     of the successes' deviation replans whose own plan came within the method's τ of the a_t it replaced
     (None where no such replan is recorded: open loop, or results from before the record)."""
     out = []
-    for (sc, method), eps in _by_method(rows, scene).items():
+    for (sc, method), eps in by_method(rows, scene).items():
         won = [e for e in eps if e["success"]]
         lost = [e for e in eps if not e["success"]]
         calls = sum(e["planner_calls"] for e in eps)
@@ -88,7 +89,7 @@ def perturbation_outcomes(rows: list[Row]) -> list[Row]:
     """Per dynamic method and perturbation kind: successes and episodes; per method, the median steps
     to the first chunk after the change and the share within 4 steps (kind `reaction`)."""
     out = []
-    for (_, method), eps in _by_method(rows, "dynamic").items():
+    for (_, method), eps in by_method(rows, "dynamic").items():
         cells: dict[str, list[int]] = defaultdict(lambda: [0, 0])
         for e in eps:
             cell = cells[perturbation_kind(e)]
@@ -139,7 +140,7 @@ def replan_index(rows: list[Row], scene: str = "static") -> list[Row]:
     chunk-index bin, the checks, their share of all checks, the share over tau and the median E_t;
     and a row (bin `chunks`) with the chunks run and the share that ran one action."""
     out = []
-    for (_, method), eps in _by_method(rows, scene).items():
+    for (_, method), eps in by_method(rows, scene).items():
         policy, tau = _threshold(eps[0])
         known = known_method(method)
         if policy != "sv" or tau is None or (known is not None and known.verifier == "gate"):

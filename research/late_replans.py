@@ -11,9 +11,9 @@ over `--confirm`), which the backoff's verdicts do not slow. Paused runs only: t
 from __future__ import annotations
 
 import argparse
-from collections import defaultdict
 from pathlib import Path
 
+from svvla.evaluation.analyze import by_method
 from svvla.evaluation.tables import load_results, results_file
 
 
@@ -23,10 +23,7 @@ def main() -> None:
     parser.add_argument("--after", type=int, default=100, help="the step from which a replan counts as late")
     parser.add_argument("--confirm", type=float, default=0.2, help="a replan's own E*_t over this confirms it")
     args = parser.parse_args()
-    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
-    for path in args.results:
-        for row in load_results(results_file(path)):
-            groups[(row["scene"], row["method"])].append(row)
+    groups = by_method([row for path in args.results for row in load_results(results_file(path))])
     print(
         f"| scene | method | episodes | successes replanning after step {args.after} | calls of failures from then "
         f"on (per failure) | of those replans confirmed (E*_t > {args.confirm:g}) |"

@@ -10,9 +10,9 @@ lay within the method's tau of the a_t it replaced (`replan_needs`), and their m
 from __future__ import annotations
 
 import argparse
-from collections import defaultdict
 from pathlib import Path
 
+from svvla.evaluation.analyze import by_method
 from svvla.evaluation.tables import load_results, results_file
 
 
@@ -21,11 +21,8 @@ def main() -> None:
     parser.add_argument("results", type=Path, nargs="+")
     parser.add_argument("--last", type=int, default=8, help="steps before the end that count as late")
     args = parser.parse_args()
-    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
-    for path in args.results:
-        for row in load_results(results_file(path)):
-            if row["success"]:
-                groups[(row["scene"], row["method"])].append(row)
+    rows = [row for path in args.results for row in load_results(results_file(path)) if row["success"]]
+    groups = by_method(rows)
     print(
         f"| scene | method | successes | replans | in the last {args.last} steps | per success | of those unneeded "
         "| mean need |"
