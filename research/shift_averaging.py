@@ -1,11 +1,14 @@
-"""Does averaging a planner's chunks over shifted views (test-time augmentation) lengthen chunk life?
+"""Does averaging a planner's chunks over shifted views (test-time augmentation), or over planners, lengthen chunk life?
 
 Each plan is the mean of the planner's chunks for the images shifted by the given pixel offsets (edge-padded, as
 the trainer's `--augment-shift` shifts them), so the chunk and every later fresh plan are averaged alike. Prints
 `svvla.train.chunk_life` on the demonstrations for the plain planner and for each set of shifts, at each tau, and how
-far the averaging moves a chunk (`mean_change`, beside the mean size of an action value, `mean_action`).
+far the averaging moves a chunk (`mean_change`, beside the mean size of an action value, `mean_action`). With
+`--ensemble P ...` it also gives each of those planners alone and the mean of all their chunks with `--planner`'s
+(an ensemble: each plan then costs one pass of every member).
 
-    python research/shift_averaging.py --planner checkpoints/planner --data data/spatial data/object data/goal
+    python research/shift_averaging.py --planner checkpoints/planner --data data/spatial data/object data/goal \\
+        [--ensemble runs/planner25/planner runs/planner27/planner]
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ def main() -> None:
     parser.add_argument("--planner", type=Path, required=True)
     parser.add_argument("--data", type=Path, nargs="+", required=True)
     parser.add_argument("--taus", type=float, nargs="+", default=[0.1, 0.2])
+    parser.add_argument("--ensemble", type=Path, nargs="*", default=[], help="more planners to average with")
     args = parser.parse_args()
     torch.set_num_threads(2)
     planner = OFTPlanner.load(args.planner)
@@ -67,12 +71,19 @@ def main() -> None:
     low, high = np.asarray(planner.norm.action_low), np.asarray(planner.norm.action_high)
     print(f"{len(demos)} demonstrations, {sum(map(len, episodes))} states", flush=True)
     flat = [obs for episode in episodes for obs in episode]
-    plain: np.ndarray | None = None
-    for name, shifts in SHIFTS.items():
-        plan = averaged(planner, shifts)
-        chunks = np.concatenate([plan(flat[i : i + 32]) for i in range(0, len(flat), 32)])  # once per view set
-        if plain is None:
-            plain = chunks
+
+    def chunks_of(plan: Callable[[Sequence[Observation]], np.ndarray]) -> np.ndarray:
+        return np.concatenate([plan(flat[i : i + 32]) for i in range(0, len(flat), 32)])
+
+    sets = {name: chunks_of(averaged(planner, shifts)) for name, shifts in SHIFTS.items()}
+    if args.ensemble:
+        members = [sets["plain"]]
+        for path in args.ensemble:
+            members.append(chunks_of(averaged(OFTPlanner.load(path), SHIFTS["plain"])))
+            sets[f"planner {path}"] = members[-1]
+        sets[f"ensemble of {len(members)}"] = np.mean(members, axis=0)
+    plain = sets["plain"]
+    for name, chunks in sets.items():
         # how much the averaging moves a chunk, against the size of its actions (both in the action's units)
         change = {"mean_change": float(np.abs(chunks - plain).mean()), "mean_action": float(np.abs(plain).mean())}
         row = {id(obs): chunk for obs, chunk in zip(flat, chunks, strict=True)}
