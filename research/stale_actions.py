@@ -4,14 +4,15 @@ In real time a deviation replan takes the planner's latency (the paper's 1.373 s
 that keeps moving meanwhile runs on with the chunk the check has just rejected. This probe gives such a robot
 the best late chunk there could be: the edge runs its method as usual (paused, through a real planner server),
 but a deviation replan keeps the rejected chunk running (unchecked; corrected, with a correcting gate) for
-`--delay` D more actions, and then gets a plan made from the observation of that moment at once, as if the
+`--delays` D more actions, and then gets a plan made from the observation of that moment at once, as if the
 planner had known where those D actions would leave the robot (what a planner that plans the rest of a chunk
 given the actions being executed could at best deliver). A chunk used up meanwhile holds the robot still until
-then. D 0 is the method itself. Writes one results row per episode (with `delay`) and prints success, planner
-calls and steps per D, successes apart.
+then. D 0 is the method itself. With `--estimate` the robot executes the correcting gate's estimate of a fresh
+plan's action at every waiting step instead (the verifier's correction alone, as the edge's policy). Writes one
+results row per episode (with `delay`) and prints success, planner calls and steps per D, successes apart.
 
     python research/stale_actions.py --method sv-gate-correct-tau0.1-confirm0.2 --delays 0 13 27 \\
-        --first-seed 21410 --episodes 20 --out runs/stale [--dynamic]
+        --first-seed 21410 --episodes 20 --out runs/stale [--dynamic] [--estimate]
 """
 
 from __future__ import annotations
@@ -33,9 +34,10 @@ from svvla.sim.simulators import make_environment
 class DelayedReplan(EdgeRuntime):
     """`EdgeRuntime` whose deviation replans take effect `delay` actions late, with a plan made then."""
 
-    def __init__(self, *args: Any, delay: int, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, delay: int, estimate: bool = False, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.delay = delay
+        self.estimate = estimate  # while waiting, execute the gate's estimate of a fresh plan's action every step
         self._due: int | None = None  # the step the replan asked for takes effect
 
     def start_episode(self, seed: int) -> Episode:
@@ -45,6 +47,9 @@ class DelayedReplan(EdgeRuntime):
     def _check(self, ep: Episode) -> tuple[np.ndarray | None, str | None]:
         if self._due is not None:  # the replan is "computing": run on, unchecked (corrected)
             fresh = self._gate_assess(ep)[1] if self.config.gate_correct else None
+            if self.estimate and fresh is not None:
+                ep.stats.corrections += 1
+                return self.to_action(fresh), None
             return self._corrected(ep, fresh), None
         chunk, context, idx = ep.chunk, ep.context, ep.idx
         override, reason = super()._check(ep)
@@ -70,6 +75,12 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=21410)
     ap.add_argument("--episodes", type=int, default=20, help="per suite and delay")
     ap.add_argument("--dynamic", action="store_true")
+    ap.add_argument(
+        "--estimate",
+        action="store_true",
+        help="while a replan waits, execute the correcting gate's estimate of a fresh plan's action at every step "
+        "(the verifier's correction alone), not the chunk's action corrected only past the method's deadband",
+    )
     ap.add_argument("--planner", type=Path, default=None, help="checkpoint folder (default: the shipped planner)")
     ap.add_argument("--gate", type=Path, default=None, help="checker folder (default: the method's shipped one)")
     ap.add_argument("--out", type=Path, required=True)
@@ -93,7 +104,7 @@ def main() -> None:
             for suite in args.suites:
                 env = make_environment(suite, dynamic=args.dynamic)
                 for delay in args.delays:
-                    runtime = DelayedReplan(env, client, checker, edge, info, delay=delay)
+                    runtime = DelayedReplan(env, client, checker, edge, info, delay=delay, estimate=args.estimate)
                     for seed in range(args.first_seed, args.first_seed + args.episodes):
                         stats = runtime.run_episode(seed)
                         row = {"suite": suite, "delay": delay, **stats.to_json(), "seed": seed}
