@@ -1,32 +1,42 @@
-"""What does moving on a rejected chunk cost? An oracle of real-time chunking after a deviation.
+"""What does moving while a replan computes cost? Two oracles of real-time chunking, paused.
 
-In real time a deviation replan takes the planner's latency (the paper's 1.373 s: 27 steps at 20 Hz). A robot
-that keeps moving meanwhile runs on with the chunk the check has just rejected. This probe gives such a robot
-the best late chunk there could be: the edge runs its method as usual (paused, through a real planner server),
-but a deviation replan keeps the rejected chunk running (unchecked; corrected, with a correcting gate) for
-`--delays` D more actions, and then gets a plan made from the observation of that moment at once, as if the
-planner had known where those D actions would leave the robot (what a planner that plans the rest of a chunk
-given the actions being executed could at best deliver). A chunk used up meanwhile holds the robot still until
-then. D 0 is the method itself. With `--estimate` the robot executes the correcting gate's estimate of a fresh
-plan's action at every waiting step instead (the verifier's correction alone, as the edge's policy). Writes one
-results row per episode (with `delay`) and prints success, planner calls and steps per D, successes apart.
+In real time a plan takes the planner's latency (the paper's 1.373 s: 27 steps at 20 Hz), and a robot that keeps
+moving meanwhile runs on with the chunk it holds. The edge runs its method as usual (paused, through a real planner
+server), with one of two changes (`--mode`); D 0 is the method itself:
+
+- `late`: a deviation replan keeps the rejected chunk running (unchecked; corrected, with a correcting gate) for D
+  more actions, and then gets a plan made from the observation of that moment at once, as if the planner had known
+  where those D actions would leave the robot: the best late chunk there could be (what a planner that plans the
+  rest of a chunk given the actions being executed could at best deliver). A chunk used up meanwhile holds the robot
+  still until then. With `--estimate` the robot executes the correcting gate's estimate of a fresh plan's action at
+  every waiting step instead (the verifier's correction alone, as the edge's policy).
+- `early`: every plan after the first was asked D actions before it was needed, from the observation then, while
+  the chunk held ran on unrejected, and starts at the index of the actions executed since: a trigger that foresaw
+  each replan (and each chunk's end) by the latency, with the latency hidden.
+
+Writes one results row per episode (with `delay` and `mode`) and prints success, planner calls and steps per D,
+successes apart.
 
     python research/stale_actions.py --method sv-gate-correct-tau0.1-confirm0.2 --delays 0 13 27 \\
-        --first-seed 21410 --episodes 20 --out runs/stale [--dynamic] [--estimate]
+        --first-seed 21410 --episodes 20 --out runs/stale [--dynamic] [--estimate | --mode early]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
+from collections import deque
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from svvla.client import PlannerClient
 from svvla.client.checkers import load_checker
+from svvla.client.errors import PlannerException
 from svvla.client.local_planner import LocalPlanner
-from svvla.client.runtime import EdgeRuntime, Episode
+from svvla.client.runtime import EdgeRuntime, Episode, _Request
 from svvla.evaluation.methods import method_named
 from svvla.sim.simulators import make_environment
 
@@ -67,6 +77,36 @@ class DelayedReplan(EdgeRuntime):
         super()._ask(ep, reason)
 
 
+class EarlyReplan(EdgeRuntime):
+    """`EdgeRuntime` whose every plan after the first was asked `delay` actions earlier: from the observation then,
+    while the chunk held ran on, and started at the index of the actions executed since (a prefetch, or a trigger
+    that foresaw the replan by the planner's latency, with the plan's latency hidden)."""
+
+    def __init__(self, *args: Any, delay: int, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.delay = delay
+        self._history: deque[tuple[Any, int, int]] = deque(maxlen=delay + 1)  # (observation, step, moves)
+
+    def start_episode(self, seed: int) -> Episode:
+        self._history.clear()
+        return super().start_episode(seed)
+
+    def _ask(self, ep: Episode, reason: str | None) -> None:
+        self._history.append((ep.obs, ep.t, ep.moves))
+        asks = ep.pending is None and (ep.chunk is None or reason == "deviation")
+        if not asks or not self.delay or ep.stats.planner_calls == 0 or len(self._history) <= self.delay:
+            super()._ask(ep, reason)
+            return
+        obs, step, moves = self._history[0]  # what the robot saw `delay` steps ago
+        future: Future = Future()
+        try:
+            future.set_result(self.planner.plan(obs, timeout=self.config.plan_timeout))
+        except PlannerException as exc:
+            future.set_exception(exc)
+        ep.pending = _Request(future, step, moves, None, reason or "exhausted", time.perf_counter())
+        self._receive(ep)  # starts at the index of the actions executed since that observation
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--method", default="sv-gate-correct-tau0.1-confirm0.2")
@@ -75,6 +115,13 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=21410)
     ap.add_argument("--episodes", type=int, default=20, help="per suite and delay")
     ap.add_argument("--dynamic", action="store_true")
+    ap.add_argument(
+        "--mode",
+        choices=("late", "early"),
+        default="late",
+        help="late: the rejected chunk runs on D actions, then a plan of that moment; early: every plan after the "
+        "first was asked D actions before it was needed, from the observation then",
+    )
     ap.add_argument(
         "--estimate",
         action="store_true",
@@ -85,6 +132,8 @@ def main() -> None:
     ap.add_argument("--gate", type=Path, default=None, help="checker folder (default: the method's shipped one)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
+    if args.estimate and args.mode == "early":
+        ap.error("--estimate is what a late plan's wait executes: it belongs to --mode late")
 
     import torch
 
@@ -104,10 +153,14 @@ def main() -> None:
             for suite in args.suites:
                 env = make_environment(suite, dynamic=args.dynamic)
                 for delay in args.delays:
-                    runtime = DelayedReplan(env, client, checker, edge, info, delay=delay, estimate=args.estimate)
+                    runtime = (
+                        EarlyReplan(env, client, checker, edge, info, delay=delay)
+                        if args.mode == "early"
+                        else DelayedReplan(env, client, checker, edge, info, delay=delay, estimate=args.estimate)
+                    )
                     for seed in range(args.first_seed, args.first_seed + args.episodes):
                         stats = runtime.run_episode(seed)
-                        row = {"suite": suite, "delay": delay, **stats.to_json(), "seed": seed}
+                        row = {"suite": suite, "delay": delay, "mode": args.mode, **stats.to_json(), "seed": seed}
                         rows.append(row)
                         f.write(json.dumps(row) + "\n")
                         f.flush()
@@ -122,7 +175,8 @@ def main() -> None:
         client.close()
         server.stop()
     scene = "dynamic" if args.dynamic else "static"
-    print(f"{args.method}, {scene} scenes, seeds {args.first_seed}-{args.first_seed + args.episodes - 1} per suite")
+    seeds = f"{args.first_seed}-{args.first_seed + args.episodes - 1}"
+    print(f"{args.method}, {args.mode} plans, {scene} scenes, seeds {seeds} per suite")
     print("| delay | episodes | success | planner calls | of successes | steps | of successes |")
     print("|---|---|---|---|---|---|---|")
     for delay in args.delays:
