@@ -42,7 +42,8 @@ from svvla.sim.simulators import make_environment
 
 
 class DelayedReplan(EdgeRuntime):
-    """`EdgeRuntime` whose deviation replans take effect `delay` actions late, with a plan made then."""
+    """`EdgeRuntime` whose deviation replans take effect `delay` actions late, with a plan made then (it overrides
+    the loop's own steps, so it follows them)."""
 
     def __init__(self, *args: Any, delay: int, estimate: bool = False, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -86,6 +87,7 @@ class EarlyReplan(EdgeRuntime):
         super().__init__(*args, **kwargs)
         self.delay = delay
         self._history: deque[tuple[Any, int, int]] = deque(maxlen=delay + 1)  # (observation, step, moves)
+        self._now: np.ndarray | None = None  # the action an early plan runs now, while it is received
 
     def start_episode(self, seed: int) -> Episode:
         self._history.clear()
@@ -100,11 +102,19 @@ class EarlyReplan(EdgeRuntime):
         obs, step, moves = self._history[0]  # what the robot saw `delay` steps ago
         future: Future = Future()
         try:
-            future.set_result(self.planner.plan(obs, timeout=self.config.plan_timeout))
+            plan = self.planner.plan(obs, timeout=self.config.plan_timeout)
+            future.set_result(plan)
+            # a deviation replan's own verdict (`confirm_tau`) compares the action the late chunk runs now, not
+            # its first one (planned for `delay` steps ago), with the a_t it replaced
+            self._now = plan.actions[min(ep.moves - moves, len(plan.actions) - 1)]
         except PlannerException as exc:
             future.set_exception(exc)
         ep.pending = _Request(future, step, moves, None, reason or "exhausted", time.perf_counter())
         self._receive(ep)  # starts at the index of the actions executed since that observation
+        self._now = None
+
+    def _confirm(self, ep: Episode, fresh_first: np.ndarray) -> None:
+        super()._confirm(ep, fresh_first if self._now is None else self._now)
 
 
 def main() -> None:
