@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from svvla.protocol import Observation
 from svvla.server.oft import OFTPlanner
-from svvla.train.chunk_life import chunk_life
+from svvla.train.chunk_life import life_of_chunks, plan_states
 from svvla.train.data import load_demos, observation
 
 SHIFTS = {
@@ -70,29 +70,20 @@ def main() -> None:
     episodes = [[observation(d, t) for t in range(len(d.actions))] for d in demos]
     low, high = np.asarray(planner.norm.action_low), np.asarray(planner.norm.action_high)
     print(f"{len(demos)} demonstrations, {sum(map(len, episodes))} states", flush=True)
-    flat = [obs for episode in episodes for obs in episode]
-
-    def chunks_of(plan: Callable[[Sequence[Observation]], np.ndarray]) -> np.ndarray:
-        return np.concatenate([plan(flat[i : i + 32]) for i in range(0, len(flat), 32)])
-
-    sets = {name: chunks_of(averaged(planner, shifts)) for name, shifts in SHIFTS.items()}
+    lengths = [len(e) for e in episodes]
+    sets = {name: plan_states(averaged(planner, shifts), episodes) for name, shifts in SHIFTS.items()}
     if args.ensemble:
         members = [sets["plain"]]
         for path in args.ensemble:
-            members.append(chunks_of(averaged(OFTPlanner.load(path), SHIFTS["plain"])))
+            members.append(plan_states(averaged(OFTPlanner.load(path), SHIFTS["plain"]), episodes))
             sets[f"planner {path}"] = members[-1]
         sets[f"ensemble of {len(members)}"] = np.mean(members, axis=0)
     plain = sets["plain"]
     for name, chunks in sets.items():
         # how much the averaging moves a chunk, against the size of its actions (both in the action's units)
         change = {"mean_change": float(np.abs(chunks - plain).mean()), "mean_action": float(np.abs(plain).mean())}
-        row = {id(obs): chunk for obs, chunk in zip(flat, chunks, strict=True)}
-
-        def lookup(batch: Sequence[Observation], row: dict[int, np.ndarray] = row) -> np.ndarray:
-            return np.stack([row[id(o)] for o in batch])
-
         for tau in args.taus:
-            life = chunk_life(lookup, episodes, low, high, tau=tau)
+            life = life_of_chunks(chunks, lengths, low, high, tau=tau)
             print(json.dumps({"views": name, **{k: round(v, 4) for k, v in {**change, **life}.items()}}), flush=True)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from svvla.train.chunk_life import chunk_life
+from svvla.train.chunk_life import chunk_life, life_of_chunks, plan_states
 
 K, A = 8, 7
 LOW, HIGH = -np.ones(A), np.ones(A)
@@ -43,3 +43,19 @@ def test_a_small_difference_is_no_disagreement_and_states_are_required() -> None
     assert stats["one_step_deviation"] == pytest.approx(0.01 * A / (2 * A))  # 0.01 in every dimension, E's units
     with pytest.raises(ValueError):
         chunk_life(plan_from(chunks), [], LOW, HIGH)
+
+
+def test_chunks_planned_once_are_measured_at_any_tau_and_must_match_the_episodes() -> None:
+    # one episode of 12 states: the chunk at state 0 closes the gripper from index 5 (E = 2/14), the one at state
+    # 6 moves x by 0.6 from index 2 (E = 0.6/14): tau 0.1 sees only the first, tau 0.03 both
+    chunks = {s: np.zeros((K, A)) for s in range(12)}
+    for c in chunks.values():
+        c[:, 6] = -1.0
+    chunks[0][5:, 6] = 1.0
+    chunks[6][2:, 0] = 0.6
+    planned = plan_states(plan_from(chunks), [list(range(12))], batch=5)  # in state order across batches
+    assert np.array_equal(planned, np.stack([chunks[s] for s in range(12)]))
+    assert life_of_chunks(planned, [12], LOW, HIGH, tau=0.1)["chunk_life_censored"] == pytest.approx(10 / 11)
+    assert life_of_chunks(planned, [12], LOW, HIGH, tau=0.03)["chunk_life_censored"] == pytest.approx(9 / 11)
+    with pytest.raises(ValueError, match="11 chunks for episodes of 12 states"):
+        life_of_chunks(planned[:11], [12], LOW, HIGH)

@@ -33,15 +33,28 @@ def chunk_life(
 ) -> dict[str, float]:
     """Mean chunk life over every start state of `episodes` (lists of observations), and for each of
     `HORIZONS` the share of chunks still alive at that many actions among those with that many left."""
+    return life_of_chunks(plan_states(plan, episodes, batch), [len(e) for e in episodes], low, high, tau)
+
+
+def plan_states(plan: PlanChunks, episodes: Sequence[Sequence[Any]], batch: int = 32) -> np.ndarray:
+    """The chunk planned at every state of `episodes`, in order: (S, K, action_dim), `batch` states a pass."""
     flat = [obs for episode in episodes for obs in episode]
     if not flat:
         raise ValueError("chunk life needs at least one state")
-    chunks = np.concatenate([plan(flat[i : i + batch]) for i in range(0, len(flat), batch)])
+    return np.concatenate([plan(flat[i : i + batch]) for i in range(0, len(flat), batch)])
+
+
+def life_of_chunks(
+    chunks: np.ndarray, lengths: Sequence[int], low: np.ndarray, high: np.ndarray, tau: float = 0.2
+) -> dict[str, float]:
+    """`chunk_life` from chunks already planned (`plan_states`) for episodes of these lengths: one set of
+    plans measured at several taus, or averaged over views or planners, costs no passes again."""
+    if len(chunks) != sum(lengths) or not len(chunks):
+        raise ValueError(f"{len(chunks)} chunks for episodes of {sum(lengths)} states in all")
     norm = normalize(chunks.astype(np.float64), low, high)  # (S, K, A)
     lives, censored, first = [], [], []
     start = 0
-    for episode in episodes:
-        n = len(episode)
+    for n in lengths:
         for t0 in range(n - 1):
             span = min(norm.shape[1], n - t0)  # chunk actions that still have a state to compare with
             stale = norm[start + t0, 1:span]  # actions t = 1 .. span-1 of the chunk planned at t0
