@@ -30,7 +30,8 @@ def camera_quat(pitch_deg: float) -> np.ndarray:
 
 def main() -> None:
     from PIL import Image
-    from svvla.sim.env import _RETIRED_RENDERERS, TabletopEnv
+    from svvla.sim.env import TabletopEnv
+    from svvla.sim.renderers import keep
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suite", default="object")
@@ -46,7 +47,7 @@ def main() -> None:
     current = (model.cam_pos[cam].copy(), model.cam_quat[cam].copy(), float(model.cam_fovy[cam]))
     candidate = (np.array(args.pos), camera_quat(args.pitch), args.fovy)
     movable = [o.name for o in env.suite.objects() if o.movable]
-    seg = mujoco.Renderer(model, env.image_size, env.image_size)
+    seg = keep(mujoco.Renderer(model, env.image_size, env.image_size))
     seg.enable_segmentation_rendering()
     areas: dict[str, list[int]] = {"current": [], "candidate": []}
     views = []
@@ -64,7 +65,6 @@ def main() -> None:
                 row.append(env._render("agentview"))
         if row:
             views.append(np.concatenate(row, 1))
-    _RETIRED_RENDERERS.append(seg)  # freeing an EGL context breaks the process's other renderers
     env.close()
     for name, pos in (("current", current), ("candidate", candidate)):
         a = np.array(areas[name])

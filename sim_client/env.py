@@ -16,6 +16,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
+from svvla.sim.renderers import keep
 from svvla.sim.rotations import axis_angle_to_quat, quat_mul, quat_to_axis_angle, yaw_quat
 from svvla.sim.scene import FINGER_TRAVEL, PLATE_HALF_HEIGHT, build_mjcf, half_height
 from svvla.sim.tasks import Episode, make_suite
@@ -27,18 +28,6 @@ CAMERAS = ("agentview", "wrist")
 WORKSPACE = np.array([[-0.32, 0.32], [-0.4, 0.4], [0.005, 0.45]])
 MAX_LEAD = 0.08  # how far the pose target may run ahead of the real gripper (no wind-up against contacts)
 START_Z = 0.25
-
-
-# Freeing a MuJoCo EGL context (Renderer.close, or its __del__) calls eglReleaseThread, after which
-# every other live renderer in the process returns wrong images (measured: mean abs error 35/255
-# against a fresh process). So renderers of closed environments are kept, not freed; each holds
-# only a 128x128 offscreen buffer.
-_RETIRED_RENDERERS: list[Any] = []  # MuJoCo renderers, and LIBERO environments (their renderers inside)
-
-
-def retire(renderer: Any) -> None:
-    """Keep a closed environment's renderer (or a whole LIBERO environment) alive instead of freeing it."""
-    _RETIRED_RENDERERS.append(renderer)
 
 
 class SceneHook(Protocol):
@@ -185,12 +174,8 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
             self.steps, self._gripper_cmd, self.render_images, self.perturber, self.max_steps = kept
 
     def close(self) -> None:
-        if getattr(self, "_renderer", None) is not None:  # (__init__ may have failed before it was set)
-            retire(self._renderer)  # see _RETIRED_RENDERERS: never freed
-            self._renderer = None
-
-    def __del__(self) -> None:
-        self.close()
+        """Let the renderer go; it is freed at exit, not now (`svvla.sim.renderers`)."""
+        self._renderer = None
 
     def render(self) -> np.ndarray:
         return self._render("agentview")
@@ -269,7 +254,7 @@ class TabletopEnv(gym.Env[dict[str, Any], np.ndarray]):
 
     def _render(self, camera: str) -> np.ndarray:
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+            self._renderer = keep(mujoco.Renderer(self.model, self.image_size, self.image_size))
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         self._renderer.update_scene(self.data, camera=camera)

@@ -28,6 +28,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from svvla.sim.dynamic import directions
+from svvla.sim.renderers import keep
 from svvla.sim.simulators import LIBERO_SUITES, SUITE_MAX_STEPS
 
 SETTLE_STEPS = 10  # no-op steps before the policy acts: objects dropped into the scene come to rest
@@ -105,8 +106,10 @@ class LiberoEnv(gym.Env[dict[str, Any], np.ndarray]):
         self.close()
         spec = self.benchmark.get_task(task)
         bddl = os.path.join(self._lib.get_libero_path("bddl_files"), spec.problem_folder, spec.bddl_file)
-        self._env = self._lib.OffScreenRenderEnv(
-            bddl_file_name=bddl, camera_heights=self.image_size, camera_widths=self.image_size
+        self._env = keep(  # its renderer is freed at exit, when robosuite's EGL display ends
+            self._lib.OffScreenRenderEnv(
+                bddl_file_name=bddl, camera_heights=self.image_size, camera_widths=self.image_size
+            )
         )
         self._env_task, self.instruction = task, str(spec.language)
         return self._env
@@ -226,10 +229,6 @@ class LiberoEnv(gym.Env[dict[str, Any], np.ndarray]):
         raise NotImplementedError("LiberoEnv renders through its observations (obs['images'])")
 
     def close(self) -> None:
-        """Let the environment go without freeing its renderer: freeing an EGL context breaks every other
-        renderer of the process (`svvla.sim.env.retire`), the tabletop's included."""
-        if self._env is not None:
-            from svvla.sim.env import retire
-
-            retire(self._env)
-            self._env, self._env_task = None, None
+        """Let the environment go; it is closed at exit, not now: freeing an EGL context breaks every other
+        renderer of the process (`svvla.sim.renderers`), the tabletop's included."""
+        self._env, self._env_task = None, None

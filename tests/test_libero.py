@@ -157,3 +157,24 @@ def test_eval_on_libero_takes_libero_suites_only(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "unknown suites ['spatial'] for --sim libero" in bad.stderr
     assert "libero_spatial" in bad.stderr
     assert not (tmp_path / "results.jsonl").exists()  # refused before anything ran
+
+
+def test_a_process_with_both_simulators_exits_without_egl_errors() -> None:
+    # MuJoCo and robosuite each end the EGL display at exit; renderers freed after that (the tabletop's
+    # retired one, an open one, LIBERO's) would print EGL tracebacks from their __del__
+    script = """
+from svvla.sim.env import TabletopEnv
+from svvla.sim.libero import LiberoEnv
+closed = TabletopEnv("spatial", max_steps=2)
+closed.reset(seed=0)
+closed.close()
+libero = LiberoEnv("libero_spatial", max_steps=2)
+libero.reset(seed=0)
+libero.close()
+still_open = TabletopEnv("object", max_steps=2)
+still_open.reset(seed=0)
+print("episodes ran")
+"""
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and "episodes ran" in run.stdout, run.stderr[-2000:]
+    assert "Exception ignored" not in run.stderr and "EGLError" not in run.stderr, run.stderr[-2000:]
