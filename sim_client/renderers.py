@@ -16,6 +16,8 @@ from typing import Protocol, TypeVar
 
 
 class Closable(Protocol):
+    """Anything that frees its renderer on `close()`: a MuJoCo renderer, a LIBERO environment."""
+
     def close(self) -> None: ...
 
 
