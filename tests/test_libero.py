@@ -161,7 +161,7 @@ def test_eval_on_libero_takes_libero_suites_only(tmp_path: Path) -> None:
 
 def test_a_process_with_both_simulators_exits_without_egl_errors() -> None:
     # MuJoCo and robosuite each end the EGL display at exit; renderers freed after that (the tabletop's
-    # retired one, an open one, LIBERO's) would print EGL tracebacks from their __del__
+    # closed one, an open one, LIBERO's) would print EGL tracebacks from their __del__
     script = """
 from svvla.sim.env import TabletopEnv
 from svvla.sim.libero import LiberoEnv
