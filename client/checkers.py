@@ -14,7 +14,7 @@ from svvla.client.verifier import VARIANTS, TorchVerifier, Verifier, VerifierCon
 from svvla.server.defaults import default_verifier_checkpoint
 
 
-def load_checker(path: Path | None, context_dim: int, variant: str | None = None) -> tuple[Verifier, str]:
+def load_checker(path: Path | None, context_dim: int, variant: str | None = None) -> tuple[Verifier | TorchGate, str]:
     """The checker and a line saying what it is. `variant` None: what `path` holds, else the shipped
     gate, else the shipped verifier; a variant name ("gate", "full", "no-context", ...): that one."""
     if variant is None:

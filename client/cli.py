@@ -19,11 +19,12 @@ from typing import Any
 
 import zenoh
 from svvla.client.checkers import load_checker
-from svvla.client.config import parse_settings
+from svvla.client.checks import check_images
+from svvla.client.config import RealtimeConfig, parse_settings
 from svvla.client.errors import PlannerUnavailable
+from svvla.client.gate import GATE_BACKOFF, GATE_CORRECT_MIN, TorchGate
 from svvla.client.local_planner import LocalPlanner
 from svvla.client.planner_client import PlannerClient
-from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
 from svvla.client.runtime import EdgeConfig, EdgeRuntime, EpisodeStats, episode_means
 from svvla.client.verifier import Verifier
 from svvla.protocol.session import DEFAULT_ENDPOINT, add_session_args, session_config_from_args
@@ -300,7 +301,7 @@ def _planner_image_size(info: Any) -> int:
     return next(iter(sizes))[0]
 
 
-def _check_planner(checker: Verifier, what: str, info: Any, allow_any: bool) -> None:
+def _check_planner(checker: Verifier | TorchGate, what: str, info: Any, allow_any: bool) -> None:
     """Refuse a checker trained for another planner than the server serves (its F0 and chunks mean
     nothing to it), unless `allow_any`; a checker whose record predates the planner's identity is not checked."""
     from svvla.protocol.identity import PlannerIdentity
@@ -321,8 +322,8 @@ def _check_planner(checker: Verifier, what: str, info: Any, allow_any: bool) -> 
     raise SystemExit(2)
 
 
-def _check_compatible(env: Any, info: Any, verifier: Any) -> None:
-    """Refuse to start when the planner or verifier cannot consume what the environment renders."""
+def _check_compatible(env: Any, info: Any, checker: Verifier | TorchGate | None) -> None:
+    """Refuse to start when the planner or checker cannot consume what the environment renders."""
     rendered = {cam: space.shape for cam, space in env.observation_space["images"].spaces.items()}
     for cam, shape in info.image_shapes.items():
         if rendered.get(cam) != tuple(shape):
@@ -330,21 +331,11 @@ def _check_compatible(env: Any, info: Any, verifier: Any) -> None:
                 f"svvla-edge: planner {info.server_id} expects {cam} images of {tuple(shape)}, "
                 f"the environment renders {rendered.get(cam)} (see --image-size)"
             )
-    if getattr(verifier, "is_gate", False):
-        for cam in verifier.cfg.cameras:
-            shape = rendered.get(cam)
-            if shape is None or shape[0] % verifier.cfg.image_size:
-                raise SystemExit(
-                    f"svvla-edge: the replan gate reads {cam} images reduced to {verifier.cfg.image_size} px, "
-                    f"the environment renders {shape}"
-                )
-    elif verifier is not None:
-        shape = rendered.get(verifier.camera)
-        if shape is None or shape[0] != verifier.cfg.image_size:
-            raise SystemExit(
-                f"svvla-edge: the verifier expects {verifier.camera} images of "
-                f"{verifier.cfg.image_size}x{verifier.cfg.image_size}, the environment renders {shape}"
-            )
+    if checker is not None:
+        try:
+            check_images(checker, rendered)
+        except ValueError as exc:
+            raise SystemExit(f"svvla-edge: {exc}") from None
 
 
 def _write_report(path: Path, config: dict[str, Any], episodes: list[EpisodeStats]) -> None:
@@ -502,13 +493,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.policy != "open-loop":
             _check_planner(verifier, verifier_what, info, args.any_planner)
         try:  # the checker's defaults, --set and the flags must go together: one line and status 2 if not
-            if args.replan_backoff is None and getattr(verifier, "is_gate", False):
-                from svvla.client.gate import GATE_BACKOFF
-
+            if args.replan_backoff is None and isinstance(verifier, TorchGate):
                 edge_config = dataclasses.replace(edge_config, replan_backoff=GATE_BACKOFF)
-            if args.policy == "sv" and not args.no_correct and getattr(verifier, "corrects", False):
-                from svvla.client.gate import GATE_CORRECT_MIN
-
+            if args.policy == "sv" and not args.no_correct and isinstance(verifier, TorchGate) and verifier.corrects:
                 point = verifier.operating_point.edge_settings()  # the gate's own: head, miss rate, backoff, budget
                 flags = {"tau": args.tau, "gate_miss": args.miss_rate, "replan_backoff": args.replan_backoff}
                 point.update({k: v for k, v in flags.items() if v is not None})  # the flags given win
@@ -532,7 +519,7 @@ def main(argv: list[str] | None = None) -> int:
                 publisher = client.session.declare_publisher(keys.edge_events_key(args.robot_id))
                 sinks.append(lambda e: publisher.put(json.dumps(e)))
             if args.realtime:
-                runtime: EdgeRuntime = RealtimeRuntime(
+                runtime: EdgeRuntime = EdgeRuntime(
                     env,
                     client,
                     verifier if uses_verifier else None,
@@ -562,21 +549,17 @@ def main(argv: list[str] | None = None) -> int:
             + (f", tau {edge_config.tau:g}" if args.policy == "sv" else "")
             + (
                 f", miss rate {edge_config.gate_miss:g}"
-                if args.policy == "sv" and getattr(verifier, "is_gate", False)
+                if args.policy == "sv" and isinstance(verifier, TorchGate)
                 else ""
             )
             + (f", replan backoff {edge_config.replan_backoff}" if edge_config.replan_backoff else "")
             + (
-                f" (a replan whose plan lies within {edge_config.confirm_tau:g} of the action it replaced doubles it"
-                + ("; a confirmed one resets it" if edge_config.confirm_reset else "")
-                + ")"
+                f" (a replan whose plan lies within {edge_config.confirm_tau:g} of the action it replaced doubles it)"
                 if edge_config.confirm_tau
                 else ""
             )
             + (
-                f", replan budget {edge_config.replan_budget} (one more every {edge_config.budget_refill} steps"
-                + (f", after {edge_config.budget_after} actions" if edge_config.budget_after else "")
-                + ")"
+                f", replan budget {edge_config.replan_budget} (one more every {edge_config.budget_refill} steps)"
                 if edge_config.replan_budget
                 else ""
             )

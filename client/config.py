@@ -23,32 +23,15 @@ class EdgeConfig:
     # sv: after a replan of a chunk no older than the current gap, double the gap (1, 2, 4, ... up to this
     # many actions; 0: off) and make no check of a chunk younger than it; a chunk that outlives it resets it
     replan_backoff: int = 0
-    # sv with replan_backoff: a replan also counts as quick (the gap doubles) when the chunk it drops executed at
-    # most this many actions, however small the gap was (0: only a replan made as soon as the gap allowed)
-    backoff_quick_age: int = 0
-    # sv with replan_backoff: a chunk that outlives the gap halves it instead of resetting it to 1, so one calm
-    # chunk does not send the edge back up the whole ladder of quick replans (1, 2, 4, ...)
-    backoff_halve: bool = False
     # sv with replan_backoff: a deviation replan's own plan says whether it was needed (its first action against
     # the a_t it replaced: E*_t, known when it arrives, at no extra call). One that lies within this of a_t was a
     # false alarm and doubles the gap as a quick replan does, whatever the chunk's age (0: off)
     confirm_tau: float = 0.0
-    # with confirm_tau: a replan its plan confirms (E*_t above confirm_tau) sets the gap back to 1, so the checks
-    # stay close where fresh plans really change (a grasp, a slip), and only false alarms back off
-    confirm_reset: bool = False
-    # with confirm_tau and a replan gate: a false alarm also moves the gate's replan head up by this much (tau 0.1 to
-    # 0.15, ..., up to its largest head calibrated at gate_miss), so the next replan needs stronger evidence; a
-    # confirmed replan brings it back to tau (0: off)
-    confirm_raise: float = 0.0
     # sv: a budget of deviation replans, a token bucket: at most this many in a burst (0: no budget), one more
     # earned every `budget_refill` steps; a replan it denies is deferred (the chunk runs on, corrected by a
     # correcting gate) and the next check may ask again. A used-up chunk is replanned whatever the budget.
     replan_budget: int = 0
     budget_refill: int = 24
-    # the budget holds once the episode has executed this many actions (0: from the start; holds while a plan
-    # computes do not count): the early replans that rescue an episode stay free, and only an episode still
-    # running by then (a stuck one, mostly) is paced
-    budget_after: int = 0
     verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
     gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
     relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
@@ -57,14 +40,6 @@ class EdgeConfig:
     # estimate of what a fresh plan would do now (the planned a_t plus a residual), replans as before
     gate_correct: bool = False
     correct_min: float = 0.0  # gate_correct: keep a_t as planned where the correction moves it by E_t <= this
-    # gate_correct: a replan the gate asks for goes out only where its correction head's estimate of the fresh plan
-    # differs from a_t by more than this (E_t); elsewhere the step executes the correction and the chunk runs on, a
-    # replan the gate's own estimate says would change little (0: off)
-    replan_min: float = 0.0
-    # sv: no deviation replan while the chunk holds the gripper closed at a_t and opens it within its next this
-    # many actions: the object is being set down where the chunk meant to, and a fresh plan would only move the
-    # release by millimetres (the step runs on, corrected with a correcting gate; 0: off)
-    release_hold: int = 0
     plan_timeout: float = 5.0
     max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
     gripper_index: int = 6
@@ -84,24 +59,12 @@ class EdgeConfig:
             raise ValueError("min_replan_gap must lie in [0, chunk]")
         if not 0 <= self.replan_backoff <= self.chunk:
             raise ValueError("replan_backoff must lie in [0, chunk]")
-        if not 0 <= self.backoff_quick_age <= self.chunk:
-            raise ValueError("backoff_quick_age must lie in [0, chunk]")
-        if self.backoff_halve and not self.replan_backoff:
-            raise ValueError("backoff_halve changes the replan backoff: it needs replan_backoff")
         if not 0.0 <= self.confirm_tau < 1.0:
             raise ValueError("confirm_tau must lie in [0, 1)")
         if self.confirm_tau and not self.replan_backoff:
             raise ValueError("confirm_tau moves the replan backoff: it needs replan_backoff")
-        if self.confirm_reset and not self.confirm_tau:
-            raise ValueError("confirm_reset acts on confirmed replans: it needs confirm_tau")
-        if not 0.0 <= self.confirm_raise < 1.0:
-            raise ValueError("confirm_raise must lie in [0, 1)")
-        if self.confirm_raise and not self.confirm_tau:
-            raise ValueError("confirm_raise acts on false alarms: it needs confirm_tau")
-        if self.replan_budget < 0 or self.budget_refill < 1 or self.budget_after < 0:
-            raise ValueError("replan_budget and budget_after must be >= 0 and budget_refill >= 1")
-        if self.budget_after and not self.replan_budget:
-            raise ValueError("budget_after says when the replan budget starts to hold: it needs replan_budget")
+        if self.replan_budget < 0 or self.budget_refill < 1:
+            raise ValueError("replan_budget must be >= 0 and budget_refill >= 1")
         if self.replan_budget and self.policy != "sv":
             raise ValueError("replan_budget limits deviation replans: it needs policy 'sv'")
         if self.relative_check and self.policy != "sv":
@@ -115,14 +78,6 @@ class EdgeConfig:
             )
         if not 0.0 <= self.correct_min < 1.0:
             raise ValueError("correct_min must lie in [0, 1)")
-        if not 0.0 <= self.replan_min < 1.0:
-            raise ValueError("replan_min must lie in [0, 1)")
-        if self.replan_min and not self.gate_correct:
-            raise ValueError("replan_min reads a correcting gate's estimate of the fresh plan: it needs gate_correct")
-        if self.release_hold < 0:
-            raise ValueError("release_hold must be >= 0")
-        if self.release_hold and self.policy != "sv":
-            raise ValueError("release_hold holds back deviation replans: it needs policy 'sv'")
         if self.gripper_check and self.verifier_gripper:
             raise ValueError("gripper_check compares the gripper alone; verifier_gripper leaves it out: pick one")
 

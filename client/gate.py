@@ -24,7 +24,8 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from safetensors.torch import load_file, save_file
 from svvla.client.config import EdgeConfig
-from svvla.client.verifier import TinyViT, Verifier, VerifierConfig, recorded_planner
+from svvla.client.verifier import TinyViT, VerifierConfig, recorded_planner
+from svvla.protocol.identity import PlannerIdentity
 from torch import nn
 
 GATE_CONFIG_FILE = "gate.json"
@@ -46,6 +47,15 @@ GATE_MISS = 0.1
 """The miss rate a gate's replan threshold is calibrated for when neither its operating point nor the user says."""
 
 
+RETIRED_KNOBS: dict[str, Any] = {
+    "budget_after": 0,
+    "confirm_reset": False,
+    "confirm_raise": 0.0,
+    "replan_min": 0.0,
+}
+"""Operating-point keys of knobs measured, found not to pay and taken out (docs/lab/), with their off values."""
+
+
 class OperatingPoint(BaseModel):
     """Where `svvla-edge` runs a correcting gate by default: the replan head's tau, the calibrated miss rate, the
     backoff and the replan budget. It is chosen on the selection seeds for one gate and stored in its folder
@@ -60,21 +70,32 @@ class OperatingPoint(BaseModel):
     replan_backoff: int = Field(default=GATE_BACKOFF, ge=1)  # (the method grid names no gate without one)
     replan_budget: int = Field(default=0, ge=0)
     budget_refill: int = Field(default=24, ge=1)
-    budget_after: int = Field(default=0, ge=0)
     confirm_tau: float = Field(default=0.0, ge=0, lt=1)  # a replan its own plan shows unneeded doubles the gap
-    confirm_reset: bool = False
-    confirm_raise: float = Field(default=0.0, ge=0, lt=1)
-    replan_min: float = Field(default=0.0, ge=0, lt=1)  # a replan goes out only where the correction moves a_t more
+
+    @model_validator(mode="before")
+    @classmethod
+    def _retired_knobs_off(cls, data: Any) -> Any:
+        """Gates saved while the screened knobs existed store them at their off values: dropped; a gate that
+        set one runs a configuration the edge no longer has, and is refused."""
+        if not isinstance(data, dict):
+            return data
+        data = dict(data)
+        for key, off in RETIRED_KNOBS.items():
+            if key in data:
+                if data[key] != off:
+                    raise ValueError(f"operating point sets {key}={data[key]!r}, a knob the edge no longer has")
+                del data[key]
+        return data
 
     @model_validator(mode="after")
     def _fields_go_together(self) -> OperatingPoint:
-        """What goes together is `EdgeConfig`'s to say (a budget_after needs a budget, ...), for a correcting gate."""
+        """What goes together is `EdgeConfig`'s to say (confirm_tau needs a backoff, ...), for a correcting gate."""
         EdgeConfig(policy="sv", gate_correct=True, **self.edge_settings())
         return self
 
     def method(self) -> str:
         """Its name in `svvla eval`'s grid
-        (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>[a<A>]][-confirm<C>[r][-raise<R>]][-rmin<X>]`)."""
+        (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>][-confirm<C>]`)."""
         name = f"sv-gate-correct-tau{self.tau:g}"
         if self.gate_miss != GATE_MISS:
             name += f"-miss{self.gate_miss:g}"
@@ -82,14 +103,8 @@ class OperatingPoint(BaseModel):
             name += f"-backoff{self.replan_backoff}"
         if self.replan_budget:
             name += f"-budget{self.replan_budget}r{self.budget_refill}"
-            if self.budget_after:
-                name += f"a{self.budget_after}"
         if self.confirm_tau:
-            name += f"-confirm{self.confirm_tau:g}" + ("r" if self.confirm_reset else "")
-            if self.confirm_raise:
-                name += f"-raise{self.confirm_raise:g}"
-        if self.replan_min:
-            name += f"-rmin{self.replan_min:g}"
+            name += f"-confirm{self.confirm_tau:g}"
         return name
 
     def edge_settings(self) -> dict[str, Any]:
@@ -210,11 +225,11 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float((below + 0.5 * tied).sum() / (len(pos) * len(neg)))
 
 
-class TorchGate(Verifier):
-    """`GateModel` on the edge CPU. `replan_probability` is what the runtime compares with the
-    calibrated threshold; the gate gives no reference action (it cannot stand in for the plan)."""
+class TorchGate:
+    """`GateModel` on the edge CPU. `assess` gives what the edge compares with the calibrated threshold
+    (`client/checks.py`'s `GateCheck`); the gate gives no reference action (it cannot stand in for the plan)."""
 
-    is_gate = True
+    trained_for: PlannerIdentity | None = None  # the planner its training record names (None: not recorded)
 
     def __init__(
         self,
@@ -225,7 +240,6 @@ class TorchGate(Verifier):
     ) -> None:
         self.model = model.eval()
         self.cfg = model.cfg
-        self.camera = model.cfg.cameras[0]
         self.calibration = calibration or {}  # f"{tau:g}" -> {f"{miss:g}": p}
         self.checkpoint = checkpoint
         self.trained = trained
@@ -288,9 +302,6 @@ class TorchGate(Verifier):
             for t in self.cfg.taus
             if f"{miss_rate:g}" in self.calibration.get(f"{t:g}", {})
         }
-
-    def reference_action(self, image: np.ndarray, context: np.ndarray, planned: np.ndarray | None = None) -> np.ndarray:
-        raise TypeError("a replan gate gives no reference action; it answers replan_probability")
 
     @property
     def corrects(self) -> bool:

@@ -39,9 +39,11 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from svvla.client.checks import Checker, Step, checker_for
 from svvla.client.config import EdgeConfig, Policy, RealtimeConfig
-from svvla.client.deviation import action_gap, deviation, normalize_action
+from svvla.client.deviation import deviation, normalize_action
 from svvla.client.errors import PlannerCancelled, PlannerException
+from svvla.client.gate import TorchGate
 from svvla.client.plan_source import PlanSource, ReceivedPlan
 from svvla.client.recording import StepFrame
 from svvla.client.step_rule import ChunkState, StepRule
@@ -73,7 +75,6 @@ class EpisodeStats:
     slow_steps: int = 0  # real time with a stretch: steps that ran part of an action while the next chunk computed
     faults: int = 0
     deferred: int = 0  # deviation replans the replan budget denied (the chunk ran on)
-    vetoed: int = 0  # replans held back (the chunk ran on): the correction moved a_t by <= replan_min, or releasing
     planner_ms: float = 0.0
     target_passes: int = 0  # decoder passes the planner reported (an autoregressive planner's; 0: none reported)
     draft_passes: int = 0  # draft-model passes it reported (speculative decoding)
@@ -148,36 +149,31 @@ class Episode:
     credit: int = 0  # the replan budget's credit in steps at step `credit_t` (`EdgeConfig.replan_budget`)
     credit_t: int = 0
     replaced: tuple[np.ndarray, int] | None = None  # a deviation replan's a_t and youngest checked age, until its plan
-    tau: float = 0.0  # the replan gate's head this step (`EdgeConfig.confirm_raise` moves it; else the config's tau)
 
     def state(self) -> ChunkState:
         return ChunkState(held=self.chunk is not None, idx=self.idx, first=self.first, gap=self.gap)
 
 
 class EdgeRuntime:
-    """Run episodes of `env` with chunks from `planner`, checked step by step by `verifier` (a reference-
-    action verifier or a replan gate); paused, or on the wall clock with `realtime`."""
+    """Run episodes of `env` with chunks from `planner`, checked step by step by `checker` (a reference-
+    action verifier or a replan gate, wrapped by `client/checks.py`); paused, or on the wall clock with
+    `realtime`."""
 
     def __init__(
         self,
         env: Any,
         planner: PlanSource,
-        verifier: Verifier | None,
+        checker: Verifier | TorchGate | Checker | None,
         config: EdgeConfig,
         info: ServerInfo | None = None,
         sinks: tuple[EventSink, ...] = (),
         realtime: RealtimeConfig | None = None,
         observer: EpisodeObserver | None = None,
     ) -> None:
-        if config.policy in ("sv", "verifier-action") and verifier is None:
-            raise ValueError(f"policy {config.policy!r} needs a verifier")
-        if config.verifier_gripper and verifier is None:
-            raise ValueError("verifier_gripper needs a verifier")
         if realtime is not None and config.policy == "verifier-action":
             raise ValueError("the real-time runtime runs policies 'sv' and 'open-loop'")
         self.env = env
         self.planner = planner
-        self.verifier = verifier
         self.config = config
         self.realtime = realtime
         self.info = info or planner.info()
@@ -185,33 +181,13 @@ class EdgeRuntime:
             raise ValueError(f"chunk {config.chunk} exceeds the planner's chunk size {self.info.chunk_size}")
         self._low = np.asarray(self.info.action_low, np.float64)
         self._high = np.asarray(self.info.action_high, np.float64)
-        self._gate_p: float | None = None  # a replan gate's calibrated threshold on P(E*_t > tau)
-        self._heads: dict[float, float] = {}  # a gate's heads confirm_raise climbs (tau alone without) -> thresholds
-        self._skip: int | None = None  # the dimension a replan's E*_t leaves out (an arm gate's: the gripper)
-        if getattr(verifier, "is_gate", False):
-            if config.policy != "sv" or config.verifier_gripper or config.gripper_check:
-                raise ValueError("a replan gate decides replans only: policy 'sv' without -vgrip or -gripcheck")
-            if config.relative_check:
-                raise ValueError("a replan gate has no reference action for relative_check")
-            # a replan's own E*_t is measured as the gate's heads learned it: over the arm alone for an arm gate
-            if verifier.cfg.measure == "arm":  # type: ignore[union-attr]
-                self._skip = config.gripper_index
-            self._heads = self._raised_heads(verifier)
-            self._gate_p = self._heads[config.tau]
-            if config.gate_correct and not verifier.corrects:  # type: ignore[union-attr]
-                raise ValueError("gate_correct needs a replan gate with a correction head (svvla train gate --correct)")
-        elif config.gate_correct:
-            raise ValueError("gate_correct needs a replan gate as the checker")
-        elif config.confirm_raise:
-            raise ValueError("confirm_raise moves a replan gate's head: it needs a replan gate as the checker")
-        self.rule = StepRule(config, corrects=self._gate_p is None, adjusts=config.gate_correct)
-        self._chunk_norm: tuple[np.ndarray, np.ndarray] | None = None  # (chunk, normalised), for the gate
+        self.checker = checker_for(checker, config, self.info)
+        stands_in = self.checker is None or self.checker.stands_in
+        self.rule = StepRule(config, stands_in=stands_in, adjusts=self.checker is not None and self.checker.corrects)
         self.sinks = sinks
         self.observer = observer
         self.events: list[dict[str, Any]] = []
         self._t0 = time.perf_counter()  # events carry seconds since the episode began
-        self._reference: tuple[int, np.ndarray, np.ndarray] | None = None  # (step, F0, a'_t): one call per step
-        self._bias: np.ndarray | None = None  # relative_check: a'_t - a_t at the current chunk's first action
 
     def emit(self, kind: str, step: int, **fields: Any) -> None:
         event = {"kind": kind, "step": step, "t_s": round(time.perf_counter() - self._t0, 4), **fields}
@@ -239,11 +215,11 @@ class EdgeRuntime:
                 if self.rule.exhausted(state):
                     ep.chunk, reason = None, "exhausted"
                 elif use == "reference":  # ablation: the verifier's own action, never a replan
-                    override = self.to_action(self.reference(ep, ep.chunk[ep.idx]))  # type: ignore[index]
+                    override = self._checker_action(ep)
                 elif use == "check":
                     override, reason = self._check(ep)
                 elif use == "adjust":
-                    override = self._corrected(ep, self._gate_assess(ep)[1])
+                    override = self._corrected(ep, self._checker().action(self._step(ep)))
                 self._ask(ep, reason)
                 if ep.chunk is None:  # no valid action: hold still, keep the gripper as it was
                     if ep.faults_in_row >= cfg.max_consecutive_faults:
@@ -290,8 +266,9 @@ class EdgeRuntime:
             planned = ep.chunk[ep.idx - 1]  # (the index has moved on past the action executed)
             if ep.idx - 1 == ep.first:
                 new_chunk = ep.chunk[ep.first : self.config.horizon]
-        if self._reference is not None and self._reference[0] == ep.t:
-            reference = self.to_action(self._reference[2])
+        shown = self.checker.shown(ep.t) if self.checker is not None else None
+        if shown is not None:
+            reference = self.to_action(shown)
         score = threshold = None
         if ep.stats.verify_steps and ep.stats.verify_steps[-1] == ep.t:
             score = ep.stats.deviations[-1]
@@ -311,122 +288,75 @@ class EdgeRuntime:
             new_chunk=new_chunk,
         )
 
-    def _raised_heads(self, gate: Any) -> dict[float, float]:
-        """The gate's heads from tau up that are calibrated at the miss rate, with their thresholds: the ladder
-        `confirm_raise` climbs (tau alone without it)."""
-        cfg = self.config
-        heads = {cfg.tau: gate.threshold(cfg.tau, cfg.gate_miss)}  # (refused here when the gate lacks it)
-        if cfg.confirm_raise:
-            heads.update({t: p for t, p in gate.calibrated_heads(cfg.gate_miss).items() if t > cfg.tau})
-        return dict(sorted(heads.items()))
-
-    def _raised(self, tau: float) -> float:
-        """The head a false alarm moves to from `tau`: the lowest at least `confirm_raise` above it (the top one
-        past the last)."""
-        above = [t for t in self._heads if t >= tau + self.config.confirm_raise - 1e-9]
-        return above[0] if above else max(self._heads)
-
     def _score_name(self) -> str:
         """What a check's score is: the deviation E_t, or a replan gate's replan probability."""
-        return "E_t" if self._gate_p is None else "replan_probability"
+        return "E_t" if self.checker is None else self.checker.score_name
 
     def _score_threshold(self) -> float:
         """What a check's score is compared with: tau, or the gate's calibrated threshold."""
-        return self._gate_p if self._gate_p is not None else self.config.tau
+        return self.config.tau if self.checker is None else self.checker.threshold
+
+    def _checker(self) -> Checker:
+        assert self.checker is not None  # (the rule checks, adjusts and asks for references only with one)
+        return self.checker
+
+    def _step(self, ep: Episode) -> Step:
+        assert ep.chunk is not None and ep.context is not None
+        return Step(t=ep.t, obs=ep.obs, context=ep.context, chunk=ep.chunk, idx=ep.idx)
+
+    def _checker_action(self, ep: Episode) -> np.ndarray:
+        """The checker's own action for this step, in env units (the verifier's a'_t)."""
+        action = self._checker().action(self._step(ep))
+        assert action is not None
+        return self.to_action(action)
 
     def _check(self, ep: Episode) -> tuple[np.ndarray | None, str | None]:
         """This step's check: (the action to execute instead of the planned one, the reason to ask for a
         plan). A replan drops the chunk, or with `keep_moving` goes on with it while the new one comes."""
-        assert ep.chunk is not None and ep.context is not None
+        checker, step = self._checker(), self._step(ep)
         if self.realtime is not None and self.realtime.keep_moving and ep.pending is not None:
             if ep.pending.reason == "deviation":  # the replan is on its way: go on unchecked (corrected)
-                return (self._corrected(ep, self._gate_assess(ep)[1]) if self.config.gate_correct else None), None
+                return (self._corrected(ep, checker.action(step)) if checker.corrects else None), None
         state = ep.state()
-        planned = ep.chunk[ep.idx]
-        corrected: np.ndarray | None = None
-        if self._gate_p is not None:
-            (score, corrected), threshold, ref = self._gate_assess(ep), self._heads[ep.tau], None
-        else:
-            ref = self.reference(ep, planned)
-            skip = self.config.gripper_index if self.config.verifier_gripper else None
-            only = self.config.gripper_index if self.config.gripper_check else None
-            score = deviation(ref, planned, self._low, self._high, skip=skip, only=only, offset=self._bias)
-            threshold = self.config.tau
-        ep.stats.deviations.append(score)
+        found = checker.assess(step)
+        ep.stats.deviations.append(found.score)
         ep.stats.verify_steps.append(ep.t)
-        verdict = self.rule.judge(score, threshold, state)
+        verdict = self.rule.judge(found.score, found.threshold, state)
         if verdict == "accept":
-            self.emit("step_accepted", ep.t, index=ep.idx, deviation=score)
-            return self._corrected(ep, corrected), None
+            self.emit("step_accepted", ep.t, index=ep.idx, deviation=found.score)
+            return self._corrected(ep, found.action), None
         if verdict == "correct":
-            assert ref is not None
+            assert found.action is not None
             ep.stats.fallbacks += 1
-            self.emit("verifier_fallback", ep.t, index=ep.idx, deviation=score, tau=threshold)
-            return self.to_action(ref), None
-        veto = self._veto(ep, planned, corrected)
-        if veto is not None:  # the replan is held back: the chunk runs on (corrected)
-            ep.stats.vetoed += 1
-            self.emit("replan_vetoed", ep.t, index=ep.idx, deviation=score, **veto)
-            return self._corrected(ep, corrected), None
-        # the budget holds once `budget_after` actions have executed (full until then: nothing spent); counted in
-        # actions, not steps, so the still steps of real-time replans do not bring it forward
-        if self.config.replan_budget and ep.moves >= self.config.budget_after:
-            ep.credit, ep.credit_t = self.rule.budget_credit(ep.credit, ep.t - ep.credit_t), ep.t
-            if not self.rule.budget_allows(ep.credit):  # over budget: run on with the chunk, ask again later
+            self.emit("verifier_fallback", ep.t, index=ep.idx, deviation=found.score, tau=found.threshold)
+            return self.to_action(found.action), None
+        if self.config.replan_budget:
+            allowed, ep.credit = self.rule.budget_spend(ep.credit, ep.t - ep.credit_t)
+            ep.credit_t = ep.t
+            if not allowed:  # over budget: run on with the chunk, ask again later
                 ep.stats.deferred += 1
-                self.emit("replan_deferred", ep.t, index=ep.idx, deviation=score, credit=ep.credit)
-                return self._corrected(ep, corrected), None
-            ep.credit -= self.config.budget_refill
+                self.emit("replan_deferred", ep.t, index=ep.idx, deviation=found.score, credit=ep.credit)
+                return self._corrected(ep, found.action), None
         ep.stats.replans += 1
         ep.stats.replan_steps.append(ep.t)
         ep.gap = self.rule.gap_after_replan(state)
-        ep.replaced = (np.asarray(planned, np.float64), self.rule.youngest_checked(state))
-        self.emit("deviation_replan", ep.t, index=ep.idx, deviation=score, tau=threshold)
+        ep.replaced = (np.asarray(step.planned, np.float64), self.rule.youngest_checked(state))
+        self.emit("deviation_replan", ep.t, index=ep.idx, deviation=found.score, tau=found.threshold)
         if ep.pending is not None:  # asked from an older observation than this one
             self.planner.cancel(ep.pending.future)
             ep.pending = None
         if self.realtime is not None and self.realtime.keep_moving:
-            moved = self._corrected(ep, corrected)
-            return (planned if moved is None else moved), "deviation"
+            moved = self._corrected(ep, found.action)
+            return (step.planned if moved is None else moved), "deviation"
         ep.chunk = None
         return None, "deviation"
 
-    def _veto(self, ep: Episode, planned: np.ndarray, corrected: np.ndarray | None) -> dict[str, Any] | None:
-        """Why a replan the check asked for is held back (the event's fields), or None to let it go out:
-        `replan_min` (the gate's own estimate says a fresh plan would change little) or `release_hold` (the chunk
-        keeps the gripper closed at a_t and opens it within that many actions)."""
-        cfg = self.config
-        if cfg.replan_min and corrected is not None:
-            estimate = deviation(corrected, planned, self._low, self._high)
-            if estimate <= cfg.replan_min:
-                return {"estimate": estimate}
-        if cfg.release_hold:
-            assert ep.chunk is not None
-            grip = ep.chunk[ep.idx : ep.idx + 1 + cfg.release_hold, cfg.gripper_index]
-            if grip[0] > 0 and np.any(grip[1:] < 0):
-                return {"releasing": True}
-        return None
-
-    def _gate_assess(self, ep: Episode) -> tuple[float, np.ndarray | None]:
-        """The replan gate's P(a fresh plan now differs from chunk[idx] by more than tau) and, with a
-        correction head, its normalised estimate of what that fresh plan would do (one pass)."""
-        assert self.verifier is not None and ep.chunk is not None
-        if self._chunk_norm is None or self._chunk_norm[0] is not ep.chunk:
-            self._chunk_norm = (ep.chunk, normalize_action(ep.chunk, self._low, self._high))
-        v0 = time.perf_counter()
-        p, fresh = self.verifier.assess(ep.obs, ep.context, self._chunk_norm[1], ep.idx, ep.tau)  # type: ignore[attr-defined]
-        ep.stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
-        ep.stats.verifier_calls += 1
-        if fresh is not None:
-            self._reference = (ep.t, ep.context, fresh)  # what the recording shows as this step's a'_t
-        return p, fresh
-
     def _corrected(self, ep: Episode, fresh: np.ndarray | None) -> np.ndarray | None:
-        """With `gate_correct`, the action to execute for the chunk's a_t in its place: the gate's estimate
+        """With a correcting gate, the action to execute for the chunk's a_t in its place: the gate's estimate
         of a fresh plan's (normalised `fresh`), where it differs from a_t by more than `correct_min`
         (None: execute a_t as planned). Only ever a_t of the chunk held, never one past its end."""
         cfg = self.config
-        if not cfg.gate_correct or fresh is None:
+        if self.checker is None or not self.checker.corrects or fresh is None:
             return None
         assert ep.chunk is not None and ep.idx < cfg.horizon
         if cfg.correct_min > 0 and deviation(fresh, ep.chunk[ep.idx], self._low, self._high) <= cfg.correct_min:
@@ -501,7 +431,8 @@ class EdgeRuntime:
             offset = self.nearest_index(plan.actions, done.proprio_at_ask, ep.obs.get("proprio"))
         ep.chunk, ep.context, ep.idx, ep.first = plan.actions[: self.config.chunk], plan.context, offset, offset
         ep.part = 0
-        self.start_chunk(ep)
+        if self.checker is not None:
+            self.checker.start_chunk(self._step(ep))
         fields = {"asked_at": done.asked_at, "start_index": offset} if self.realtime is not None else {}
         self.emit(
             "chunk_received",
@@ -521,13 +452,12 @@ class EdgeRuntime:
         assert ep.replaced is not None
         planned, youngest = ep.replaced
         ep.replaced = None
+        skip = None if self.checker is None else self.checker.replan_skip
         needed = deviation(
-            normalize_action(fresh_first, self._low, self._high), planned, self._low, self._high, skip=self._skip
+            normalize_action(fresh_first, self._low, self._high), planned, self._low, self._high, skip=skip
         )
         ep.stats.replan_needs.append(needed)
         ep.gap = self.rule.gap_after_plan(ep.gap, youngest, needed)
-        if self.config.confirm_raise:
-            ep.tau = self._raised(ep.tau) if needed <= self.config.confirm_tau else self.config.tau
 
     # ---- pieces --------------------------------------------------------------------------------
 
@@ -559,40 +489,15 @@ class EdgeRuntime:
         out[self.config.gripper_index] = action[self.config.gripper_index]
         return out
 
-    def start_chunk(self, ep: Episode) -> None:
-        """A chunk starts executing at step t with action `first`. With `relative_check`, remember how far
-        the verifier is from it now: nothing is stale yet, so that gap is the verifier's own disagreement
-        with the planner in this state, which later checks subtract (one verifier call per chunk)."""
-        self._bias = None
-        if self.config.relative_check:
-            assert ep.chunk is not None
-            first = ep.chunk[ep.idx]
-            self._bias = action_gap(self.reference(ep, first), first, self._low, self._high)
-
-    def reference(self, ep: Episode, planned: np.ndarray) -> np.ndarray:
-        """The verifier's normalised a'_t for step t, this F0 and the planned a_t (env units; a plan-aware
-        verifier sees it): one call however many uses it has."""
-        assert self.verifier is not None and ep.context is not None
-        obs, context, t, stats = ep.obs, ep.context, ep.t, ep.stats
-        if self._reference is not None and self._reference[0] == t and self._reference[1] is context:
-            return self._reference[2]
-        v0 = time.perf_counter()
-        plan = normalize_action(planned, self._low, self._high) if self.verifier.uses_plan else None
-        ref = self.verifier.reference_action(obs["images"][self.verifier.camera], context, plan)
-        stats.verifier_ms += (time.perf_counter() - v0) * 1000.0
-        stats.verifier_calls += 1
-        self._reference = (t, context, ref)
-        return ref
-
     def with_verifier_gripper(self, action: np.ndarray, ep: Episode) -> np.ndarray:
         """`action` with the gripper command the verifier gives for step t."""
         g = self.config.gripper_index
         out = np.array(action, np.float32)
-        out[g] = self.to_action(self.reference(ep, action))[g]
+        out[g] = self._checker_action(ep)[g]
         return out
 
     def to_action(self, reference: np.ndarray) -> np.ndarray:
-        """The verifier's normalised a'_t in the environment's action units."""
+        """A checker's normalised action in the environment's action units."""
         return unnormalize(reference, self._low, self._high)
 
     def count_plan(self, plan: ReceivedPlan, t: int, stats: EpisodeStats, used: bool = True) -> None:
@@ -617,9 +522,8 @@ class EdgeRuntime:
         """Reset the environment and the event log; the episode's starting state."""
         self.events = []
         self._t0 = time.perf_counter()
-        self._reference = None
-        self._bias = None
-        self._chunk_norm = None
+        if self.checker is not None:
+            self.checker.start_episode()
         obs, info = self.env.reset(seed=seed)
         stats = EpisodeStats(
             seed=seed,
@@ -640,11 +544,13 @@ class EdgeRuntime:
                     "tau": self.config.tau,
                 }
             )
-        return Episode(obs=obs, stats=stats, credit=self.rule.budget_full, tau=self.config.tau)
+        return Episode(obs=obs, stats=stats, credit=self.rule.budget_full)
 
     def finish_episode(self, stats: EpisodeStats, t: int, start: float) -> EpisodeStats:
         stats.steps = t
         stats.wall_s = time.perf_counter() - start
+        if self.checker is not None:
+            stats.verifier_calls, stats.verifier_ms = self.checker.calls, self.checker.ms
         self.emit("episode_end", t, success=stats.success, aborted=stats.aborted)
         if self.observer is not None:
             self.observer.end(stats.to_json())

@@ -1,10 +1,10 @@
 """The edge's per-step decision, as one pure object: what to do with the chunk held this step.
 
-`StepRule` knows nothing of planners, verifiers, clocks or environments: given where the episode
+`StepRule` knows nothing of planners, checkers, clocks or environments: given where the episode
 stands (`ChunkState`) it says whether the chunk is used up, whether this step's action is checked,
-how a check's score is judged (accept, correct with the verifier's a'_t, replan), and how the
-replan backoff and the replan budget move. `EdgeRuntime` runs the same rule under any pacing (paused
-or wall clock).
+how a check's score is judged (accept, correct with the verifier's a'_t, replan), how the replan
+backoff moves (after a replan, and once its plan confirms or refutes it), and whether the replan
+budget lets a replan go out. `EdgeRuntime` runs the same rule under any pacing (paused or wall clock).
 """
 
 from __future__ import annotations
@@ -41,13 +41,13 @@ class ChunkState:
 class StepRule:
     """Algorithm 1's decisions, and the options beyond it, for one `EdgeConfig`."""
 
-    def __init__(self, config: EdgeConfig, corrects: bool = True, adjusts: bool = False) -> None:
-        """`corrects`: the checker gives a reference action a young chunk's rejected step can execute
+    def __init__(self, config: EdgeConfig, stands_in: bool = True, adjusts: bool = False) -> None:
+        """`stands_in`: the checker gives a reference action a young chunk's rejected step can execute
         (the paper's verifier); a replan gate gives none, so it leaves chunks younger than the gap unchecked.
         `adjusts`: the checker corrects every planned action past a chunk's first (a gate's correction
         head), so a step the schedule leaves unchecked is adjusted rather than executed as planned."""
         self.config = config
-        self.corrects = corrects
+        self.stands_in = stands_in
         self.adjusts = adjusts
 
     def exhausted(self, s: ChunkState) -> bool:
@@ -74,7 +74,7 @@ class StepRule:
         the replan gap executes the reference action instead, where the checker gives one."""
         if score <= threshold:
             return "accept"
-        if self.corrects and s.age < self.config.min_replan_gap:
+        if self.stands_in and s.age < self.config.min_replan_gap:
             return "correct"
         return "replan"
 
@@ -82,23 +82,18 @@ class StepRule:
         """The youngest age of the chunk held that is checked: the backoff's gap, and for a checker
         without a reference action (a replan gate) `min_replan_gap` too."""
         cfg = self.config
-        floor = 0 if self.corrects else cfg.min_replan_gap
+        floor = 0 if self.stands_in else cfg.min_replan_gap
         return max(s.gap if cfg.replan_backoff else 0, floor)
 
     def gap_after_replan(self, s: ChunkState) -> int:
         """The replan backoff's next gap: doubled (up to `replan_backoff`) after a quick replan (one made as
-        soon as checks allowed, or of a chunk no older than `backoff_quick_age`), back to 1 after a chunk
-        that outlived both (halved with `backoff_halve`). Without the age rule a checker that never fires on
-        the first few actions of a chunk (a replan gate) replans every few steps forever at gap 1. A gate's
+        soon as checks allowed), back to 1 after a chunk that outlived it. Without it a checker that never fires
+        on the first few actions of a chunk (a replan gate) replans every few steps forever at gap 1. A gate's
         `min_replan_gap` is where the doubling starts (the checks begin there, so a replan there is quick)."""
-        cfg = self.config
-        if not cfg.replan_backoff:
+        if not self.config.replan_backoff:
             return 1
         youngest = self.youngest_checked(s)
-        quick = s.age <= max(youngest, cfg.backoff_quick_age)
-        if quick:
-            return self._doubled(youngest)
-        return max(s.gap // 2, 1) if cfg.backoff_halve else 1
+        return self._doubled(youngest) if s.age <= youngest else 1
 
     def _doubled(self, youngest: int) -> int:
         """The gap after a quick replan (or a false alarm) made when `youngest` was the youngest checked age."""
@@ -107,14 +102,11 @@ class StepRule:
     def gap_after_plan(self, gap: int, youngest: int, needed: float) -> int:
         """The gap once a deviation replan's plan has arrived (`confirm_tau`): `needed` is its E*_t, the plan's
         first action against the a_t it replaced, and `youngest` the youngest checked age when it was asked. A
-        false alarm (E*_t within `confirm_tau`) doubles the gap as a quick replan does; with `confirm_reset` a
-        confirmed one sets it back to 1; otherwise the age rule's `gap` stands."""
-        cfg = self.config
-        if not cfg.confirm_tau:
-            return gap
-        if needed <= cfg.confirm_tau:
+        false alarm (E*_t within `confirm_tau`) doubles the gap as a quick replan does; otherwise the age rule's
+        `gap` stands."""
+        if self.config.confirm_tau and needed <= self.config.confirm_tau:
             return max(gap, self._doubled(youngest))
-        return 1 if cfg.confirm_reset else gap
+        return gap
 
     @property
     def budget_full(self) -> int:
@@ -129,3 +121,11 @@ class StepRule:
     def budget_allows(self, credit: int) -> bool:
         """Whether a deviation replan may go out now (always, without a budget)."""
         return not self.config.replan_budget or credit >= self.config.budget_refill
+
+    def budget_spend(self, credit: int, elapsed: int) -> tuple[bool, int]:
+        """A deviation replan asked `elapsed` steps after the budget held `credit`: whether it may go out, and
+        the credit after it (spent if it goes, earned either way)."""
+        credit = self.budget_credit(credit, elapsed)
+        if not self.budget_allows(credit):
+            return False, credit
+        return True, credit - (self.config.budget_refill if self.config.replan_budget else 0)

@@ -33,14 +33,9 @@ class Method:
     align_position: bool = False  # real time: a late chunk starts where its planned path is nearest the robot
     gate_miss: float = 0.1  # verifier "gate": the miss rate of its calibrated replan threshold
     replan_backoff: int = 0  # sv: double the replan gap after each quick replan, up to this many actions
-    backoff_quick_age: int = 0  # sv with a backoff: a replan of a chunk no older than this also counts as quick
     replan_budget: int = 0  # sv: a token bucket of deviation replans, this many in a burst (0: none) ...
     budget_refill: int = 24  # ... one more earned every this many steps
-    budget_after: int = 0  # ... holding once the episode has executed this many actions
     confirm_tau: float = 0.0  # sv with a backoff: a replan its own plan shows unneeded (E*_t <= this) doubles the gap
-    confirm_reset: bool = False  # ... and one it confirms sets the gap back to 1
-    confirm_raise: float = 0.0  # ... and a false alarm moves the gate's head up by this (a confirmed one back)
-    replan_min: float = 0.0  # gate_correct: a replan goes out only where the correction moves a_t by more than this
     gate_correct: bool = False  # verifier "gate": execute its correction head's action between replans
     correct_min: float = 0.0  # gate_correct: a correction moving a_t by E_t <= this keeps a_t
     verifier: str | None = None  # "full", "no-context", "no-image", "plan", "gate"; "self": a fresh plan (a bound)
@@ -64,14 +59,9 @@ class Method:
             relative_check=self.relative_check,
             gate_miss=self.gate_miss,
             replan_backoff=self.replan_backoff,
-            backoff_quick_age=self.backoff_quick_age,
             replan_budget=self.replan_budget,
             budget_refill=self.budget_refill,
-            budget_after=self.budget_after,
             confirm_tau=self.confirm_tau,
-            confirm_reset=self.confirm_reset,
-            confirm_raise=self.confirm_raise,
-            replan_min=self.replan_min,
             gate_correct=self.gate_correct,
             correct_min=self.correct_min,
             plan_timeout=plan_timeout,
@@ -142,16 +132,14 @@ EDGE_DEFAULT = shipped_operating_point().method()
 # replan gate at that tau with its threshold calibrated for that miss rate (-miss: the gate only); sv-gate-correct-...
 # the same executing the gate's corrections between replans (a gate with a correction head); -backoff8 doubles
 # the replan gap after each quick replan, up to 8 actions (replans that keep coming back cost no more than base-k8);
-# -quick2 also counts a replan of a chunk no older than 2 actions as quick (the backoff doubles after it);
 # -budget6r24 a replan budget: at most 6 deviation replans in a burst, one more earned every 24 steps;
-# -budget2r48a100 the same holding only once the episode has executed 100 actions.
+# -confirm0.2 a replan its own plan shows unneeded (its first action within 0.2 of the a_t it replaced) doubles the gap.
 _SV_GRID = re.compile(
     r"sv(?P<variant>-plan|-no-image|-no-context|-self|-gate-correct|-gate)?(?P<grip>-gripcheck)?(?P<rel>-rel)?"
     r"(?:-tau(?P<tau>0?\.\d+))?(?:-miss(?P<miss>0?\.\d+))?(?:-every(?P<every>[1-9]\d*))?"
-    r"(?:-gap(?P<gap>\d+))?(?:-backoff(?P<backoff>[1-9]\d*))?(?:-quick(?P<quick>\d+))?"
-    r"(?:-budget(?P<budget>[1-9]\d*)r(?P<refill>[1-9]\d*)(?:a(?P<after>[1-9]\d*))?)?"
-    r"(?:-confirm(?P<confirm>0?\.\d+)(?P<reset>r)?(?:-raise(?P<raise>0?\.\d+))?)?"
-    r"(?:-rmin(?P<rmin>0?\.\d+))?"
+    r"(?:-gap(?P<gap>\d+))?(?:-backoff(?P<backoff>[1-9]\d*))?"
+    r"(?:-budget(?P<budget>[1-9]\d*)r(?P<refill>[1-9]\d*))?"
+    r"(?:-confirm(?P<confirm>0?\.\d+))?"
     r"(?:-k(?P<k>[1-9]\d*))?"
 )
 
@@ -228,7 +216,7 @@ def method_named(name: str) -> Method:
             f"unknown method {name!r}; known: {known}, base-k<N>, or "
             "sv[-plan|-no-image|-no-context|-self|-gate|-gate-correct][-gripcheck][-rel]-tau<X>[-miss<A>]-every<N>"
             "-gap<G>"
-            "-backoff<B>-quick<A>-budget<C>r<R>[a<A>]-confirm<C>[r][-raise<R>]-rmin<X>-k<K> (any of the parts), "
+            "-backoff<B>-budget<C>r<R>-confirm<C>-k<K> (any of the parts), "
             "any of them with -vgrip and then +prefetch, +moving or +creep<N>, and then +align; "
             "spec-decoding[-gamma<G>][-relax<R>]"
         )
@@ -241,8 +229,8 @@ def method_named(name: str) -> Method:
         raise ValueError(f"method {name!r}: -miss sets the replan gate's miss rate (sv-gate-...)")
     if not 0.0 < tau < 1.0:
         raise ValueError(f"method {name!r}: tau must lie in (0, 1)")
-    if max(gap, every, k or 0, int(grid["backoff"] or 0), int(grid["quick"] or 0)) > 64:
-        raise ValueError(f"method {name!r}: verify-every, gap, backoff, quick and k must not exceed the chunk (64)")
+    if max(gap, every, k or 0, int(grid["backoff"] or 0)) > 64:
+        raise ValueError(f"method {name!r}: verify-every, gap, backoff and k must not exceed the chunk (64)")
     base = METHODS["sv" + (grid["variant"] or "")]
     return replace(
         base,
@@ -255,14 +243,9 @@ def method_named(name: str) -> Method:
         relative_check=bool(grid["rel"]),
         gate_miss=miss,
         replan_backoff=int(grid["backoff"]) if grid["backoff"] else base.replan_backoff,
-        backoff_quick_age=int(grid["quick"]) if grid["quick"] else base.backoff_quick_age,
         replan_budget=int(grid["budget"]) if grid["budget"] else base.replan_budget,
         budget_refill=int(grid["refill"]) if grid["refill"] else base.budget_refill,
-        budget_after=int(grid["after"]) if grid["after"] else base.budget_after,
         confirm_tau=float(grid["confirm"]) if grid["confirm"] else base.confirm_tau,
-        confirm_reset=bool(grid["reset"]) or base.confirm_reset,
-        confirm_raise=float(grid["raise"]) if grid["raise"] else base.confirm_raise,
-        replan_min=float(grid["rmin"]) if grid["rmin"] else base.replan_min,
     )
 
 

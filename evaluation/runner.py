@@ -125,7 +125,7 @@ class _Bench:
         record: Path | None = None,
     ) -> dict[str, Any]:
         """One episode through the real server; its results row. `record`: its Rerun recording goes here."""
-        from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
+        from svvla.client.config import RealtimeConfig
         from svvla.client.runtime import EdgeRuntime
         from svvla.sim.simulators import make_environment
 
@@ -150,6 +150,7 @@ class _Bench:
         if record is not None:
             recorder = self._recorder()
             recorder.record_next_to(record)
+        realtime = None
         if cfg.realtime:
             realtime = RealtimeConfig(
                 prefetch=method.prefetch,
@@ -157,11 +158,7 @@ class _Bench:
                 stretch=method.stretch,
                 align="position" if method.align_position else "time",
             )
-            runtime: EdgeRuntime = RealtimeRuntime(
-                env, served.client, verifier, edge, served.info, realtime=realtime, observer=recorder
-            )
-        else:
-            runtime = EdgeRuntime(env, served.client, verifier, edge, served.info, observer=recorder)
+        runtime = EdgeRuntime(env, served.client, verifier, edge, served.info, realtime=realtime, observer=recorder)
         stats = runtime.run_episode(seed, on_frame=on_frame)
         row = {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json(), "seed": seed}
         return {**row, "config": asdict(edge)}  # what it ran with: tables read it, not a re-parsed name

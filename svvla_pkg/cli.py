@@ -533,7 +533,7 @@ def build_parser() -> argparse.ArgumentParser:
                 metavar="KEY=VALUE",
                 default=None,
                 help="where svvla-edge runs it by default (tau, gate_miss, replan_backoff, replan_budget, "
-                "budget_refill, budget_after, confirm_tau, confirm_reset, confirm_raise, replan_min; the rest as "
+                "budget_refill, confirm_tau; the rest as "
                 "without), chosen on the selection seeds",
             )
         if action == "add-ar":

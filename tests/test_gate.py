@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +12,7 @@ from svvla.client.gate import GateConfig, GateModel, TorchGate, calibrate, looka
 from svvla.client.runtime import EdgeConfig, EdgeRuntime
 from svvla.evaluation.methods import method_named
 
-from tests.fakes import TINY_GATE, ScriptedGate, ScriptedPlanner, ScriptedVerifier, StepEnv, tags
+from tests.fakes import TINY_GATE, ScriptedGate, ScriptedPlanner, StepEnv, tags
 
 
 def test_calibrated_threshold_misses_about_the_stated_share_of_needed_replans_on_new_data() -> None:
@@ -162,13 +161,11 @@ def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> 
     budget = method_named("sv-gate-correct-tau0.1-miss0.3-budget6r24").edge_config(5.0)
     assert (budget.tau, budget.gate_miss, budget.replan_budget, budget.budget_refill) == (0.1, 0.3, 6, 24)
     assert method_named("sv-gate-correct").edge_config(5.0).replan_budget == 0  # no budget unless named
-    late = method_named("sv-gate-correct-tau0.1-budget2r48a100").edge_config(5.0)
-    assert (late.replan_budget, late.budget_refill, late.budget_after) == (2, 48, 100) and budget.budget_after == 0
-    quick = method_named("sv-gate-correct-tau0.1-miss0.3-quick2")
-    assert quick.edge_config(5.0) == method_named("sv-gate-correct-tau0.1-miss0.3[backoff_quick_age=2]").edge_config(
-        5.0
-    )
-    assert quick.edge_config(5.0).backoff_quick_age == 2 and method_named("sv-gate").backoff_quick_age == 0
+    confirm = method_named("sv-gate-correct-tau0.1-budget2r48-confirm0.2").edge_config(5.0)
+    assert (confirm.replan_budget, confirm.budget_refill, confirm.confirm_tau) == (2, 48, 0.2)
+    for screened in ("-quick2", "-budget2r48a100", "-confirm0.2r", "-confirm0.1-raise0.05", "-rmin0.12"):
+        with pytest.raises(ValueError, match="unknown method"):  # knobs measured and taken out
+            method_named("sv-gate-correct-tau0.1" + screened)
     with pytest.raises(ValueError, match="unknown method"):
         method_named("base-k8-budget6r24")  # the budget limits deviation replans: sv only
 
@@ -180,10 +177,8 @@ def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> 
         {"tau": 0.6, "gate_miss": 0.3, "replan_budget": 8, "budget_refill": 32},
         {"tau": 0.25, "replan_backoff": 32},
         {"tau": 0.2, "gate_miss": 0.05, "replan_budget": 4},
-        {"tau": 0.6, "gate_miss": 0.3, "replan_budget": 2, "budget_refill": 48, "budget_after": 100},
         {"tau": 0.1, "confirm_tau": 0.15},
-        {"tau": 0.1, "confirm_tau": 0.1, "confirm_reset": True, "replan_budget": 4},
-        {"tau": 0.1, "confirm_tau": 0.2, "replan_min": 0.12},
+        {"tau": 0.1, "confirm_tau": 0.1, "replan_budget": 4},
     ],
 )
 def test_an_operating_points_method_name_runs_exactly_that_point(point: dict[str, Any]) -> None:
@@ -191,8 +186,6 @@ def test_an_operating_points_method_name_runs_exactly_that_point(point: dict[str
 
     op = OperatingPoint(**point)
     config = method_named(op.method()).edge_config(5.0)
-    with pytest.raises(ValueError, match="needs replan_budget"):
-        OperatingPoint(**{**point, "replan_budget": 0, "budget_after": 50})
     with pytest.raises(ValueError, match="replan_backoff"):  # refused when made, not when EDGE_DEFAULT is named
         OperatingPoint(**{**point, "replan_backoff": 0})
     assert config.gate_correct and {k: getattr(config, k) for k in op.edge_settings()} == op.edge_settings()
@@ -541,21 +534,6 @@ def test_backoff_doubles_the_gap_after_quick_replans_and_resets_when_a_chunk_out
     assert method_named("sv-gate-miss0.2-backoff8").edge_config(5.0).replan_backoff == 8
 
 
-def test_with_halving_a_calm_chunk_does_not_send_the_backoff_back_to_one() -> None:
-    # as above, and the gate wants replans again from step 40 to 44
-    high = set(range(21)) | set(range(40, 45))
-    seen = {}
-    for halve in (False, True):
-        planner = ScriptedPlanner()
-        config = EdgeConfig(policy="sv", tau=0.2, replan_backoff=8, backoff_halve=halve)
-        EdgeRuntime(StepEnv(length=50), planner, ScriptedGate(high_at=high), config).run_episode(seed=0)
-        seen[halve] = planner.seen_steps
-    # the replan at 40 drops a chunk that outlived gap 8: reset, the new chunk is checked at 41, then 43 (gap 2)
-    assert seen[False] == [0, 1, 3, 7, 15, 40, 41, 43]
-    # halved: gap 4, so the next check (and replan) is at 44, which doubles it to 8 again
-    assert seen[True] == [0, 1, 3, 7, 15, 40, 44]
-
-
 def test_rollouts_refuse_seeds_outside_the_training_ranges_and_a_correction_without_a_gate(tmp_path: Path) -> None:
     from svvla.train.rollouts import RolloutConfig
 
@@ -652,10 +630,8 @@ class _ShiftPlanner(ScriptedPlanner):
         # each fresh plan agrees with the chunk it replaces: the replan at 10 was a false alarm, so the gap doubles
         # to 2 although the chunk was old, and the ladder starts a rung higher
         (0.0, {"confirm_tau": 0.05}, [10, 12, 16, 24]),
-        # each fresh plan confirms its replan (E*_t = 1 / 14 > 0.05): the age rule stands ...
+        # each fresh plan confirms its replan (E*_t = 1 / 14 > 0.05): the age rule stands
         (1.0, {"confirm_tau": 0.05}, [10, 11, 13, 17, 25]),
-        # ... or, with confirm_reset, the gap goes back to 1 and the edge replans at every check the gate flags
-        (1.0, {"confirm_tau": 0.05, "confirm_reset": True}, list(range(10, 31))),
     ],
 )
 def test_a_replans_own_plan_says_whether_it_was_needed_and_moves_the_backoff(
@@ -712,96 +688,8 @@ def test_an_arm_label_leaves_the_gripper_out_of_each_states_need() -> None:
     assert arm_deviation(data).tolist() == pytest.approx([0.0, 1.2 / 12])  # the stale E*_t: 2/14 and 3.2/14
 
 
-class _PlacingPlanner(ScriptedPlanner):
-    """Chunks that hold the gripper closed for 20 actions and open it from index 20 on (set the object down)."""
-
-    def plan(self, obs: Any, *, timeout: float | None = None) -> Any:
-        plan = super().plan(obs, timeout=timeout)
-        plan.actions[:, 6] = np.where(np.arange(len(plan.actions)) < 20, 1.0, -1.0)
-        return plan
-
-
-@pytest.mark.parametrize(
-    ("hold", "replans_at", "vetoed"),
-    [
-        (0, [5, 22], 0),  # every flagged step replans
-        # at step 22 the chunk asked at step 5 is at index 17 and opens the gripper at index 20, 3 actions on:
-        # within a hold of 4 the replan is held back, and the chunk runs on (corrected) into its release
-        (4, [5], 1),
-        (2, [5, 22], 0),  # a hold of 2 does not reach the release
-    ],
-)
-def test_a_chunk_about_to_release_is_not_replanned_within_the_release_hold(
-    hold: int, replans_at: list[int], vetoed: int
-) -> None:
-    env, planner = StepEnv(length=40), _PlacingPlanner()
-    config = EdgeConfig(policy="sv", tau=0.2, gate_correct=True, release_hold=hold)
-    stats = EdgeRuntime(env, planner, ScriptedGate(high_at={5, 22}, correct=True), config).run_episode(0)
-    assert stats.replan_steps == replans_at and stats.vetoed == vetoed
-    assert planner.seen_steps == [0, *replans_at]
-    # the last chunk ran on from where it was asked, corrected past its first action, never past its end
-    last = replans_at[-1]
-    assert [tag for tag in tags(env)[last:]] == [(len(replans_at) + 1, i) for i in range(40 - last)]
-    with pytest.raises(ValueError, match="release_hold"):
-        EdgeConfig(policy="open-loop", release_hold=4)
-
-
 def test_confirming_replans_needs_a_backoff_and_names_its_method() -> None:
     with pytest.raises(ValueError, match="confirm_tau"):
         EdgeConfig(policy="sv", confirm_tau=0.1)  # nothing to move without a backoff
-    with pytest.raises(ValueError, match="confirm_reset"):
-        EdgeConfig(policy="sv", replan_backoff=8, confirm_reset=True)
-    config = method_named("sv-gate-correct-tau0.1-confirm0.05r").edge_config(5.0)
-    assert (config.confirm_tau, config.confirm_reset, config.replan_backoff) == (0.05, True, 16)
-    assert not method_named("sv-gate-correct-tau0.1-confirm0.05").edge_config(5.0).confirm_reset
-
-
-class _HeadGate(ScriptedGate):
-    """Flags steps in `high_at` on the tau 0.1 head only (the 0.15 head never), calibrated for both."""
-
-    def __init__(self, high_at: set[int]) -> None:
-        super().__init__(high_at)
-        self.cfg = self.cfg.model_copy(update={"taus": (0.1, 0.15, 0.2)})
-        self.calibration = {"0.1": {"0.1": 0.5}, "0.15": {"0.1": 0.5}, "0.2": {"0.3": 0.5}}  # 0.2: not at 0.1
-        self.heads: list[float] = []
-
-    def assess(self, obs: Any, context: np.ndarray, chunk_norm: np.ndarray, idx: int, tau: float) -> Any:
-        p, fresh = super().assess(obs, context, chunk_norm, idx, tau)
-        self.heads.append(tau)
-        return (p if tau == 0.1 else 0.1), fresh
-
-
-@pytest.mark.parametrize(("shift", "replans_at"), [(0.0, [10]), (1.0, [10, 11, 13, 17, 25])])
-def test_a_false_alarm_moves_the_gate_to_its_next_head_and_a_confirmed_replan_keeps_it(
-    shift: float, replans_at: list[int]
-) -> None:
-    gate = _HeadGate(high_at=set(range(10, 31)))
-    config = EdgeConfig(policy="sv", tau=0.1, replan_backoff=8, confirm_tau=0.05, confirm_raise=0.05)
-    stats = EdgeRuntime(StepEnv(length=40), _ShiftPlanner(shift), gate, config).run_episode(0)
-    assert stats.replan_steps == replans_at
-    # agreeing plans: after the false alarm at 10 every check reads the 0.15 head, which never flags
-    assert set(gate.heads[10:]) == ({0.15} if shift == 0.0 else {0.1})
-    raised = EdgeRuntime(StepEnv(length=40), _ShiftPlanner(0.0), _HeadGate(set()), config)
-    assert [raised._raised(t) for t in (0.1, 0.15)] == [0.15, 0.15]  # 0.2 is not calibrated at miss 0.1: the top
-    with pytest.raises(ValueError, match="needs a replan gate"):
-        EdgeRuntime(StepEnv(length=5), ScriptedPlanner(), ScriptedVerifier(set()), replace(config, gate_correct=False))
-    assert method_named("sv-gate-correct-tau0.1-confirm0.1-raise0.05").edge_config(5.0).confirm_raise == 0.05
-
-
-@pytest.mark.parametrize(("replan_min", "replans_at"), [(0.0, [10, 11, 13, 17, 25]), (0.03, [10, 11, 13, 17, 25]),
-                                                         (0.05, [])])  # fmt: skip
-def test_a_replan_goes_out_only_where_the_gates_own_estimate_moves_the_action_by_more_than_replan_min(
-    replan_min: float, replans_at: list[int]
-) -> None:
-    # the scripted correction sets dimension 1 to 0.5 where the plan has 0: E_t = 0.5 / 14 = 0.036 from a_t
-    env, planner, gate = StepEnv(length=40), ScriptedPlanner(), ScriptedGate(high_at=set(range(10, 31)), correct=True)
-    config = EdgeConfig(policy="sv", tau=0.2, replan_backoff=8, gate_correct=True, replan_min=replan_min)
-    stats = EdgeRuntime(env, planner, gate, config).run_episode(0)
-    assert stats.replan_steps == replans_at and planner.seen_steps == [0, *replans_at]
-    # vetoed: every flagged check (steps 10 to 30) of the one chunk, which runs on corrected
-    assert stats.vetoed == (21 if replans_at == [] else 0)
-    starts = {0, *replans_at}  # a chunk's first action runs as planned; every other one is corrected
-    assert all((a[1] == pytest.approx(0.5)) != (t in starts) for t, a in enumerate(env.executed))
-    with pytest.raises(ValueError, match="replan_min"):
-        EdgeConfig(policy="sv", replan_min=0.05)  # no correction to read
-    assert method_named("sv-gate-correct-tau0.1-confirm0.2-rmin0.12").edge_config(5.0).replan_min == 0.12
+    config = method_named("sv-gate-correct-tau0.1-confirm0.05").edge_config(5.0)
+    assert (config.confirm_tau, config.replan_backoff) == (0.05, 16)

@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 import pytest
+from svvla.client.config import EdgeConfig, RealtimeConfig
 from svvla.client.plan_source import ReceivedPlan
-from svvla.client.realtime import RealtimeConfig, RealtimeRuntime
-from svvla.client.runtime import EdgeConfig
+from svvla.client.runtime import EdgeRuntime
 
 from tests.fakes import ScriptedGate, ScriptedPlanner, ScriptedVerifier, StepEnv, tags
 
@@ -48,7 +48,7 @@ def first_steps(env: StepEnv) -> dict[int, tuple[int, int]]:
 
 def test_without_prefetch_the_robot_stalls_while_the_planner_computes() -> None:
     env, planner = StepEnv(length=60), SlowPlanner()
-    rt = RealtimeRuntime(
+    rt = EdgeRuntime(
         env, planner, None, EdgeConfig(policy="open-loop", execute_horizon=8), realtime=RealtimeConfig(hz=HZ)
     )
     stats = rt.run_episode(0)
@@ -66,7 +66,7 @@ def test_without_prefetch_the_robot_stalls_while_the_planner_computes() -> None:
 def test_prefetch_hides_the_latency_and_aligns_chunks_to_executed_steps() -> None:
     env, planner = StepEnv(length=80), SlowPlanner()
     cfg = EdgeConfig(policy="open-loop", execute_horizon=32)
-    stats = RealtimeRuntime(env, planner, None, cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True)).run_episode(0)
+    stats = EdgeRuntime(env, planner, None, cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True)).run_episode(0)
     executed = tags(env)
     firsts = first_steps(env)
     assert len(firsts) >= 3
@@ -84,7 +84,7 @@ def test_no_prefetch_when_the_latency_outlasts_the_horizon() -> None:
     # 10 ticks per plan against an 8-action horizon: a prefetch would arrive after all 8 ran, too late
     env, planner = StepEnv(length=70), SlowPlanner()
     cfg = EdgeConfig(policy="open-loop", execute_horizon=8)
-    RealtimeRuntime(env, planner, None, cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True)).run_episode(0)
+    EdgeRuntime(env, planner, None, cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True)).run_episode(0)
     executed = {call for call, _ in tags(env) if call > 0}
     asked = len(planner.seen_steps)
     assert asked >= 3
@@ -98,7 +98,7 @@ def test_a_stretch_lets_a_prefetch_beat_a_latency_longer_than_the_horizon() -> N
     env, planner = StepEnv(length=80), SlowPlanner()
     cfg = EdgeConfig(policy="open-loop", execute_horizon=8)
     realtime = RealtimeConfig(hz=HZ, prefetch=True, stretch=4)
-    rt = RealtimeRuntime(env, planner, None, cfg, realtime=realtime)
+    rt = EdgeRuntime(env, planner, None, cfg, realtime=realtime)
     stats = rt.run_episode(0)
     firsts = first_steps(env)
     asks = [e["step"] for e in rt.events if e["kind"] == "plan_requested"]  # (a request may still be computing)
@@ -125,13 +125,13 @@ def test_a_stretch_lets_a_prefetch_beat_a_latency_longer_than_the_horizon() -> N
 def test_deviation_cancels_the_chunk_and_the_prefetch_and_asks_from_the_current_step() -> None:
     env, planner = StepEnv(length=100), SlowPlanner()
     cfg = EdgeConfig(policy="sv", tau=0.3)
-    rt = RealtimeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True))
+    rt = EdgeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True))
     rt.run_episode(0)
     prefetch_step = planner.seen_steps[1]  # when the prefetch for the second chunk went out
     # same episode again, now with the verifier rejecting the plan 2 steps after that prefetch went out
     env, planner = StepEnv(length=100), SlowPlanner()
     verifier = ScriptedVerifier(deviate_at={prefetch_step + 2})
-    rt = RealtimeRuntime(env, planner, verifier, cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True))
+    rt = EdgeRuntime(env, planner, verifier, cfg, realtime=RealtimeConfig(hz=HZ, prefetch=True))
     stats = rt.run_episode(0)
     assert stats.replans >= 1
     deviated = prefetch_step + 2
@@ -149,20 +149,26 @@ def test_realtime_config_is_validated() -> None:
     with pytest.raises(ValueError):
         RealtimeConfig(lead_steps=0)
     with pytest.raises(ValueError, match="real-time"):
-        RealtimeRuntime(StepEnv(5), SlowPlanner(), ScriptedVerifier(set()), EdgeConfig(policy="verifier-action"))
+        EdgeRuntime(
+            StepEnv(5),
+            SlowPlanner(),
+            ScriptedVerifier(set()),
+            EdgeConfig(policy="verifier-action"),
+            realtime=RealtimeConfig(hz=HZ),
+        )
     np.testing.assert_equal(RealtimeConfig().hz, 20.0)
 
 
 def test_keep_moving_goes_on_with_the_chunk_after_a_deviation_and_aligns_the_new_one() -> None:
     env, planner = StepEnv(length=60), SlowPlanner()
     cfg = EdgeConfig(policy="sv", tau=0.3)
-    probe = RealtimeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ))
+    probe = EdgeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ))
     probe.run_episode(0)
     start = first_steps(env)[1][0]  # where the first chunk begins to execute
     deviated = start + 5
     env, planner = StepEnv(length=60), SlowPlanner()
     verifier = ScriptedVerifier(deviate_at={deviated, deviated + 1, deviated + 2})
-    rt = RealtimeRuntime(env, planner, verifier, cfg, realtime=RealtimeConfig(hz=HZ, keep_moving=True))
+    rt = EdgeRuntime(env, planner, verifier, cfg, realtime=RealtimeConfig(hz=HZ, keep_moving=True))
     stats = rt.run_episode(0)
     executed = tags(env)
     assert planner.seen_steps[:2] == [0, deviated]  # the replan was asked at the deviation
@@ -179,12 +185,12 @@ def test_keep_moving_goes_on_with_the_chunk_after_a_deviation_and_aligns_the_new
 def test_keep_moving_with_a_correcting_gate_executes_corrected_actions_while_the_replan_computes() -> None:
     env, planner = StepEnv(length=60), SlowPlanner()
     cfg = EdgeConfig(policy="sv", tau=0.2, gate_correct=True)
-    RealtimeRuntime(env, planner, ScriptedGate(set(), correct=True), cfg, realtime=RealtimeConfig(hz=HZ)).run_episode(0)
+    EdgeRuntime(env, planner, ScriptedGate(set(), correct=True), cfg, realtime=RealtimeConfig(hz=HZ)).run_episode(0)
     start = first_steps(env)[1][0]
     deviated = start + 5
     env, planner = StepEnv(length=60), SlowPlanner()
     gate = ScriptedGate(high_at={deviated}, correct=True)
-    rt = RealtimeRuntime(env, planner, gate, cfg, realtime=RealtimeConfig(hz=HZ, keep_moving=True))
+    rt = EdgeRuntime(env, planner, gate, cfg, realtime=RealtimeConfig(hz=HZ, keep_moving=True))
     stats = rt.run_episode(0)
     executed = tags(env)
     assert planner.seen_steps[:2] == [0, deviated] and stats.replans == 1
@@ -203,11 +209,11 @@ def test_keep_moving_with_a_correcting_gate_executes_corrected_actions_while_the
 def test_a_stretch_creeps_along_the_chunk_while_the_replan_computes() -> None:
     env, planner = StepEnv(length=60), SlowPlanner()
     cfg = EdgeConfig(policy="sv", tau=0.3)
-    RealtimeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ)).run_episode(0)
+    EdgeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ)).run_episode(0)
     deviated = first_steps(env)[1][0] + 5
     env, planner = StepEnv(length=60), SlowPlanner()
     realtime = RealtimeConfig(hz=HZ, keep_moving=True, stretch=3)
-    stats = RealtimeRuntime(env, planner, ScriptedVerifier({deviated}), cfg, realtime=realtime).run_episode(0)
+    stats = EdgeRuntime(env, planner, ScriptedVerifier({deviated}), cfg, realtime=realtime).run_episode(0)
     step, index = first_steps(env)[2]
     slow = env.executed[deviated:step]
     assert len(slow) > 6 and stats.slow_steps == len(slow) and stats.hold_steps == first_steps(env)[1][0]
@@ -241,11 +247,11 @@ class PositionEnv(StepEnv):
 def test_position_alignment_starts_a_late_chunk_where_its_planned_path_is_nearest_the_robot() -> None:
     env, planner = PositionEnv(length=60), SlowPlanner()
     cfg = EdgeConfig(policy="sv", tau=0.3)
-    RealtimeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ)).run_episode(0)
+    EdgeRuntime(env, planner, ScriptedVerifier(set()), cfg, realtime=RealtimeConfig(hz=HZ)).run_episode(0)
     deviated = first_steps(env)[1][0] + 5
     env, planner = PositionEnv(length=60), SlowPlanner()
     realtime = RealtimeConfig(hz=HZ, keep_moving=True, align="position")
-    RealtimeRuntime(env, planner, ScriptedVerifier({deviated}), cfg, realtime=realtime).run_episode(0)
+    EdgeRuntime(env, planner, ScriptedVerifier({deviated}), cfg, realtime=realtime).run_episode(0)
     step, index = first_steps(env)[2]
     moves = moves_between(env, deviated, step)
     # recomputed here: the robot's x when asked and now, and chunk 2's planned x before each of its actions

@@ -178,37 +178,6 @@ def test_the_replan_budget_defers_deviation_replans_but_never_the_end_of_a_chunk
     assert all(idx < 8 for _, idx in tags(env))  # never an action past the end of the chunk held
 
 
-def test_a_late_budget_leaves_the_early_replans_free_and_paces_the_rest() -> None:
-    # every check deviates; a burst of 1, one replan earned every 10 steps, holding from step 10 on: replans at
-    # 1..9 are free (nothing spent, the credit is full at 10); the replan at 10 spends it; the chunk from 10 runs
-    # on to its end (a plan at 18, not charged); the credit is full again at 20; the chunk from 20 ends at 28
-    env, planner = StepEnv(length=30), ScriptedPlanner()
-    config = EdgeConfig(policy="sv", tau=0.3, chunk=8, replan_budget=1, budget_refill=10, budget_after=10)
-    rt = EdgeRuntime(env, planner, ScriptedVerifier(set(range(30))), config)
-    stats = rt.run_episode(0)
-    assert planner.seen_steps == [*range(11), 18, 20, 28]
-    deferred = [e["step"] for e in rt.events if e["kind"] == "replan_deferred"]
-    assert deferred == [*range(11, 18), 19, *range(21, 28), 29] and stats.deferred == len(deferred)
-    assert all(idx < 8 for _, idx in tags(env))  # never an action past the end of the chunk held
-    with pytest.raises(ValueError, match="needs replan_budget"):
-        EdgeConfig(policy="sv", budget_after=10)
-
-
-def test_a_late_budget_counts_executed_actions_not_the_still_steps_before_a_plan() -> None:
-    # the first three requests fail: steps 0-2 hold still, the first plan comes at step 3, so the 10th action
-    # executes at step 12 and the budget holds from step 13 (a budget counted in steps would hold from step 10).
-    # Every check deviates: replans at 4..13 free or paid from the full credit (the one at 13 spends it); the
-    # chunk from 13 runs on to its end (a plan at 21, not charged); the credit is full again at 23
-    env, planner = StepEnv(length=30), ScriptedPlanner(fail_calls=(1, 2, 3))
-    config = EdgeConfig(policy="sv", tau=0.3, chunk=8, replan_budget=1, budget_refill=10, budget_after=10)
-    rt = EdgeRuntime(env, planner, ScriptedVerifier(set(range(30))), config)
-    stats = rt.run_episode(0)
-    assert stats.hold_steps == 3
-    assert planner.seen_steps == [*range(3, 14), 21, 23]
-    deferred = [e["step"] for e in rt.events if e["kind"] == "replan_deferred"]
-    assert deferred == [*range(14, 21), 22, *range(24, 30)] and stats.deferred == len(deferred)
-
-
 def test_sv_replans_when_the_chunk_runs_out_without_asking_the_verifier() -> None:
     env = StepEnv(length=10)
     planner = ScriptedPlanner()

@@ -37,13 +37,13 @@ def test_what_a_step_does_with_its_chunk(config: EdgeConfig, state: ChunkState, 
 
 
 def test_a_checker_without_reference_actions_leaves_young_chunks_unchecked() -> None:
-    rule = StepRule(EdgeConfig(policy="sv", min_replan_gap=3), corrects=False)
+    rule = StepRule(EdgeConfig(policy="sv", min_replan_gap=3), stands_in=False)
     assert rule.use(ChunkState(True, idx=2)) == "execute" and rule.use(ChunkState(True, idx=3)) == "check"
 
 
 def test_verdicts() -> None:
     verifier = StepRule(EdgeConfig(policy="sv", min_replan_gap=3))
-    gate = StepRule(EdgeConfig(policy="sv", min_replan_gap=3), corrects=False)
+    gate = StepRule(EdgeConfig(policy="sv", min_replan_gap=3), stands_in=False)
     young, old = ChunkState(True, idx=2), ChunkState(True, idx=3)
     assert verifier.judge(0.2, 0.2, young) == "accept"  # at the threshold: accepted (E_t <= tau)
     assert verifier.judge(0.3, 0.2, young) == "correct" and verifier.judge(0.3, 0.2, old) == "replan"
@@ -59,39 +59,10 @@ def test_the_backoff_doubles_after_quick_replans_and_resets_after_a_long_chunk()
     assert StepRule(EdgeConfig(policy="sv")).gap_after_replan(ChunkState(True, idx=1)) == 1  # off
 
 
-def test_with_halving_a_long_chunk_halves_the_gap_instead_of_resetting_it() -> None:
-    rule = StepRule(EdgeConfig(policy="sv", replan_backoff=16, backoff_halve=True))
-    assert rule.gap_after_replan(ChunkState(True, idx=30, gap=16)) == 8
-    assert rule.gap_after_replan(ChunkState(True, idx=30, gap=8)) == 4
-    assert rule.gap_after_replan(ChunkState(True, idx=30, gap=1)) == 1  # never below one
-    assert rule.gap_after_replan(ChunkState(True, idx=8, gap=8)) == 16  # a quick replan still doubles it
-    with pytest.raises(ValueError, match="backoff_halve"):
-        EdgeConfig(policy="sv", backoff_halve=True)  # nothing to halve without a backoff
-
-
-def test_a_replan_of_a_chunk_no_older_than_the_quick_age_doubles_the_gap_too() -> None:
-    """A gate that never fires on a chunk's first few actions replans at age 4 with gap 1: without the age
-    rule that is 'not quick' and the gap stays 1 for good; with it the gap grows."""
-    old = StepRule(EdgeConfig(policy="sv", replan_backoff=16))
-    new = StepRule(EdgeConfig(policy="sv", replan_backoff=16, backoff_quick_age=8))
-    s = ChunkState(True, idx=4, gap=1)
-    assert old.gap_after_replan(s) == 1 and new.gap_after_replan(s) == 2
-    assert new.gap_after_replan(ChunkState(True, idx=8, gap=2)) == 4  # at the age: still quick
-    assert new.gap_after_replan(ChunkState(True, idx=9, gap=2)) == 1  # older than both: a chunk that paid
-    assert new.gap_after_replan(ChunkState(True, idx=16, gap=16)) == 16  # as soon as allowed, capped
-    gaps, gap = [], 1
-    for _ in range(5):  # the stuck pattern: every chunk replanned 4 actions into it (or as soon as the gap allows)
-        gap = new.gap_after_replan(ChunkState(True, idx=max(4, gap), gap=gap))
-        gaps.append(gap)
-    assert gaps == [2, 4, 8, 16, 16]
-    with pytest.raises(ValueError, match="backoff_quick_age"):
-        EdgeConfig(policy="sv", backoff_quick_age=65)
-
-
 def test_a_gates_min_replan_gap_is_where_the_backoff_starts_doubling() -> None:
     """A gate checks nothing younger than `min_replan_gap`: a replan at that age is as quick as checks
     allow, so the gap doubles from there (without it, a stuck gate replans every 4 actions for good)."""
-    gate = StepRule(EdgeConfig(policy="sv", replan_backoff=16, min_replan_gap=4), corrects=False)
+    gate = StepRule(EdgeConfig(policy="sv", replan_backoff=16, min_replan_gap=4), stands_in=False)
     assert gate.use(ChunkState(True, idx=3, gap=1)) == "execute" and gate.use(ChunkState(True, idx=4, gap=1)) == "check"
     assert gate.gap_after_replan(ChunkState(True, idx=4, gap=1)) == 8
     assert gate.use(ChunkState(True, idx=7, gap=8)) == "execute" and gate.use(ChunkState(True, idx=8, gap=8)) == "check"
@@ -108,6 +79,9 @@ def test_the_replan_budget_earns_one_replan_per_refill_up_to_its_burst() -> None
     assert rule.budget_credit(0, 5) == 5 and rule.budget_credit(15, 10) == 20  # capped at 2 replans' worth
     assert rule.budget_full == 20  # an episode starts with 2 replans' credit
     assert not rule.budget_allows(9) and rule.budget_allows(10)
+    assert rule.budget_spend(5, 4) == (False, 9)  # earned 4, still short of a replan: deferred, nothing spent
+    assert rule.budget_spend(5, 5) == (True, 0)  # enough: one replan's worth spent
+    assert rule.budget_spend(20, 100) == (True, 10)  # the credit never grows past the burst
     assert StepRule(EdgeConfig(policy="sv")).budget_allows(0)  # no budget: always
     with pytest.raises(ValueError, match="budget_refill"):
         EdgeConfig(policy="sv", replan_budget=2, budget_refill=0)
@@ -118,9 +92,8 @@ def test_the_replan_budget_earns_one_replan_per_refill_up_to_its_burst() -> None
 def test_a_replans_verdict_moves_the_gap_only_where_it_is_asked_to() -> None:
     plain = StepRule(EdgeConfig(policy="sv", replan_backoff=8))
     confirm = StepRule(EdgeConfig(policy="sv", replan_backoff=8, confirm_tau=0.1))
-    reset = StepRule(EdgeConfig(policy="sv", replan_backoff=8, confirm_tau=0.1, confirm_reset=True))
     assert plain.gap_after_plan(1, 1, 0.0) == 1  # off: the age rule's gap stands
     assert confirm.gap_after_plan(1, 1, 0.1) == 2  # a false alarm (at the threshold) doubles from the youngest age
     assert confirm.gap_after_plan(4, 2, 0.05) == 4  # never below what the age rule already gave
     assert confirm.gap_after_plan(8, 8, 0.0) == 8  # capped at the backoff
-    assert confirm.gap_after_plan(4, 2, 0.3) == 4 and reset.gap_after_plan(4, 2, 0.3) == 1  # a confirmed replan
+    assert confirm.gap_after_plan(4, 2, 0.3) == 4  # a confirmed replan: the age rule's gap stands
