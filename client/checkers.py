@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from svvla.checkpoints import default_verifier_checkpoint
 from svvla.client.gate import TorchGate
 from svvla.client.verifier import VARIANTS, TorchVerifier, Verifier, VerifierConfig, variant_flags
-from svvla.server.defaults import default_verifier_checkpoint
 
 
 def load_checker(path: Path | None, context_dim: int, variant: str | None = None) -> tuple[Verifier | TorchGate, str]:

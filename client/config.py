@@ -1,48 +1,107 @@
-"""How the edge executes chunks (`EdgeConfig`): one schema the runtime, `svvla-edge` and `svvla eval` share."""
+"""How the edge executes chunks (`EdgeConfig`): the one schema the runtime, `svvla-edge` and `svvla eval` share.
+
+Each field is declared once, with what it means (`knob`): that text is its `svvla-edge` flag's help (for
+the fields that have a flag), `--set key=value` reaches every field, and a field with a name part is how
+`svvla eval`'s method names spell it (`sv-gate-tau0.1-miss0.2-backoff16`): the name grammar
+(`evaluation/methods.py`), the gate's operating-point names and the flags are all read from here. The
+rules of what goes together are `__post_init__`'s, the one place they are checked.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+import argparse
+import re
+from collections.abc import Mapping
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any, Literal
 
 Policy = Literal["sv", "open-loop", "verifier-action"]
 Align = Literal["time", "position"]
 
 
+def knob(
+    default: Any, doc: str, *, flag: str | None = None, part: str | None = None, then: tuple[str, str] | None = None
+) -> Any:
+    """An `EdgeConfig` field: its default and meaning; `flag`: its `svvla-edge` flag ("" for `--<name>`);
+    `part`: how a method name spells it (`-tau`, then the value; a bool's part alone); `then`: (a letter, a
+    field) whose value follows this one's in the same part (`-budget6r24`: ("r", "budget_refill"))."""
+    return field(default=default, metadata={"doc": doc, "flag": flag, "part": part, "then": then})
+
+
 @dataclass(frozen=True)
 class EdgeConfig:
-    """How the edge executes chunks."""
+    """How the edge executes chunks. The fields with a name part come in the order method names spell them."""
 
-    policy: Policy = "sv"
-    tau: float = 0.2
-    chunk: int = 64  # at most this many actions of each plan are used
-    execute_horizon: int | None = None  # actions executed per chunk at most (default: chunk); sv replans after them
-    verify_every: int = 1  # sv: check every N-th action of a chunk (the paper's official code: 8)
-    # sv: a chunk younger than this many actions executes a'_t instead of replanning (a replan gate leaves it unchecked)
-    min_replan_gap: int = 0
-    # sv: after a replan of a chunk no older than the current gap, double the gap (1, 2, 4, ... up to this
-    # many actions; 0: off) and make no check of a chunk younger than it; a chunk that outlives it resets it
-    replan_backoff: int = 0
-    # sv with replan_backoff: a deviation replan's own plan says whether it was needed (its first action against
-    # the a_t it replaced: E*_t, known when it arrives, at no extra call). One that lies within this of a_t was a
-    # false alarm and doubles the gap as a quick replan does, whatever the chunk's age (0: off)
-    confirm_tau: float = 0.0
-    # sv: a budget of deviation replans, a token bucket: at most this many in a burst (0: no budget), one more
-    # earned every `budget_refill` steps; a replan it denies is deferred (the chunk runs on, corrected by a
-    # correcting gate) and the next check may ask again. A used-up chunk is replanned whatever the budget.
-    replan_budget: int = 0
-    budget_refill: int = 24
-    verifier_gripper: bool = False  # every executed action takes its gripper command from the verifier
-    gripper_check: bool = False  # sv: E_t compares the gripper command alone (where the verifier is sharpest)
-    relative_check: bool = False  # sv: E_t measures the change of a'_t - a_t since the chunk's first action
-    gate_miss: float = 0.1  # a replan gate: the miss rate its calibrated replan threshold was chosen for
-    # a replan gate with a correction head: every action of a chunk past its first executes the gate's
-    # estimate of what a fresh plan would do now (the planned a_t plus a residual), replans as before
-    gate_correct: bool = False
-    correct_min: float = 0.0  # gate_correct: keep a_t as planned where the correction moves it by E_t <= this
-    plan_timeout: float = 5.0
-    max_consecutive_faults: int = 100  # hold steps in a row before the episode is given up
-    gripper_index: int = 6
+    policy: Policy = knob(
+        "sv", "sv: verify every step (SV-VLA); open-loop: BASE; verifier-action: the no-replanning ablation", flag=""
+    )
+    gripper_check: bool = knob(
+        False, "sv: E_t compares the gripper command alone (where the verifier is sharpest)", flag="", part="-gripcheck"
+    )
+    relative_check: bool = knob(
+        False,
+        "sv: E_t measures how far a'_t - a_t has moved since the chunk's first action (one more verifier call per "
+        "chunk), so a verifier that disagrees with every fresh plan does not replan each step",
+        flag="",
+        part="-rel",
+    )
+    tau: float = knob(0.2, "the deviation threshold in (0, 1) (a replan gate: the head it reads)", flag="", part="-tau")
+    gate_miss: float = knob(
+        0.1,
+        "a replan gate: the share of needed replans its calibrated threshold may miss",
+        flag="--miss-rate",
+        part="-miss",
+    )
+    verify_every: int = knob(
+        1, "sv: check every N-th action of a chunk (the paper's official code: 8)", flag="", part="-every"
+    )
+    min_replan_gap: int = knob(
+        0,
+        "sv: never replan a chunk younger than this many actions; a rejected action executes the verifier's a'_t "
+        "(a gate leaves them unchecked, a correcting gate corrects them; 0: every rejection replans, as in the paper)",
+        flag="",
+        part="-gap",
+    )
+    replan_backoff: int = knob(
+        0,
+        "sv: after a replan of a chunk no older than the current gap, double the gap (1, 2, 4, ... up to this many "
+        "actions; 0: off) and check no chunk younger than it; a chunk that outlives it resets it",
+        flag="",
+        part="-backoff",
+    )
+    replan_budget: int = knob(
+        0,
+        "sv: a token bucket of deviation replans: at most this many in a burst (0: no budget), one more earned "
+        "every budget_refill steps; a replan it denies is deferred (the chunk runs on, corrected by a correcting "
+        "gate). A used-up chunk is replanned whatever the budget",
+        part="-budget",
+        then=("r", "budget_refill"),
+    )
+    budget_refill: int = knob(24, "the replan budget earns one replan every this many steps")
+    confirm_tau: float = knob(
+        0.0,
+        "sv with a backoff: a deviation replan whose own plan lies within this of the a_t it replaced (E*_t, known "
+        "when it arrives, at no extra call) was a false alarm and doubles the gap as a quick replan does (0: off)",
+        part="-confirm",
+    )
+    execute_horizon: int | None = knob(
+        None,
+        "actions executed per chunk at most (default: chunk; open-loop: BASE's horizon; sv: replan after them "
+        "even without a deviation)",
+        flag="",
+        part="-k",
+    )
+    chunk: int = knob(64, "at most this many actions of each plan are used", flag="")
+    verifier_gripper: bool = knob(False, "every executed action takes its gripper command from the verifier")
+    gate_correct: bool = knob(
+        False,
+        "a replan gate with a correction head: every action of a chunk past its first executes the gate's estimate "
+        "of what a fresh plan would do now (the planned a_t plus a residual); replans as before",
+    )
+    correct_min: float = knob(0.0, "gate_correct: keep a_t as planned where the correction moves it by E_t <= this")
+    plan_timeout: float = knob(5.0, "seconds to wait for one chunk")
+    max_consecutive_faults: int = knob(100, "hold steps in a row before the episode is given up")
+    gripper_index: int = knob(6, "the gripper command's place in an action")
 
     def __post_init__(self) -> None:
         if self.policy not in ("sv", "open-loop", "verifier-action"):
@@ -126,29 +185,158 @@ SETTABLE = {f.name: f for f in fields(EdgeConfig) if f.name not in ("plan_timeou
 """EdgeConfig fields `--set key=value` reaches (the plan timeout has its own flag)."""
 
 
+def _kind(name: str) -> type:
+    """The type a field's values take (an int that may be None counts as int)."""
+    default = SETTABLE[name].default
+    if isinstance(default, bool):
+        return bool
+    if isinstance(default, int) or default is None:
+        return int
+    return type(default)
+
+
+def parse_value(key: str, text: str) -> Any:
+    """One field's value from text, typed by the field (an int field that may be None takes `none`)."""
+    kind, text = _kind(key), text.strip()
+    if kind is bool:
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(text)
+        return text.lower() in ("true", "1")
+    if kind is int:
+        return None if text.lower() == "none" and SETTABLE[key].default is None else int(text)
+    return kind(text)
+
+
 def parse_settings(items: list[str]) -> dict[str, Any]:
-    """`key=value` strings -> EdgeConfig field values, typed by the field's default (int, float, bool,
-    str, or an int that may be `none`); a clear error for an unknown key or a value of the wrong kind."""
+    """`key=value` strings -> EdgeConfig field values, typed by the field (int, float, bool, str, or an int
+    that may be `none`); a clear error for an unknown key or a value of the wrong kind."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, raw = item.partition("=")
         key = key.strip().replace("-", "_")
         if not sep or key not in SETTABLE:
             raise ValueError(f"--set {item!r}: want key=value with key one of {', '.join(sorted(SETTABLE))}")
-        default = SETTABLE[key].default
-        text = raw.strip()
         try:
-            if isinstance(default, bool):
-                if text.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError(text)
-                value: Any = text.lower() in ("true", "1")
-            elif isinstance(default, int) or (default is None and key == "execute_horizon"):
-                value = None if text.lower() == "none" else int(text)
-            elif isinstance(default, float):
-                value = float(text)
-            else:
-                value = text
+            out[key] = parse_value(key, raw)
         except ValueError:
-            raise ValueError(f"--set {item!r}: {key} takes a {type(default).__name__}") from None
-        out[key] = value
+            raise ValueError(f"--set {item!r}: {key} takes a {_kind(key).__name__}") from None
     return out
+
+
+def settings_of(fragment: Mapping[str, Any], what: str) -> dict[str, Any]:
+    """A stored `EdgeConfig` fragment (a gate's operating point), its keys checked and its values typed."""
+    unknown = sorted(set(fragment) - set(SETTABLE))
+    if unknown:
+        raise ValueError(f"{what}: {', '.join(unknown)} {'is' if len(unknown) == 1 else 'are'} not EdgeConfig fields")
+    out = {}
+    for key, value in fragment.items():
+        try:
+            out[key] = parse_value(key, value) if isinstance(value, str) else value
+        except ValueError:
+            raise ValueError(f"{what}: {key} takes a {_kind(key).__name__}, not {value!r}") from None
+        if _kind(key) is float and isinstance(out[key], int) and not isinstance(out[key], bool):
+            out[key] = float(out[key])
+    return out
+
+
+# ---- svvla-edge's flags, from the schema -------------------------------------------------------------
+
+
+def flagged() -> list[Any]:
+    """The fields `svvla-edge` has a flag for, in declaration order."""
+    return [f for f in fields(EdgeConfig) if f.metadata.get("flag") is not None]
+
+
+def add_flags(parser: argparse.ArgumentParser) -> None:
+    """A flag for each flagged field (default: unset, so that only what the user gives overrides the
+    checker's defaults), and `--set KEY=VALUE` for any field."""
+    for f in flagged():
+        flag = f.metadata["flag"] or "--" + f.name.replace("_", "-")
+        default = f"default {f.default}" if f.default is not MISSING else ""
+        doc = f"{f.metadata['doc']} ({default})" if f.default not in (None, False) else f.metadata["doc"]
+        if _kind(f.name) is bool:
+            parser.add_argument(flag, dest=f.name, action="store_const", const=True, default=None, help=doc)
+        elif f.name == "policy":
+            parser.add_argument(flag, dest=f.name, choices=["sv", "open-loop", "verifier-action"], help=doc)
+        else:
+            parser.add_argument(flag, dest=f.name, type=_kind(f.name), default=None, help=doc)
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set any EdgeConfig field by name (e.g. --set gate_miss=0.2 --set verify_every=4); wins over the flags",
+    )
+
+
+def explicit_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """What the user set: the flags given, then `--set` (which wins)."""
+    given = {f.name: getattr(args, f.name) for f in flagged() if getattr(args, f.name, None) is not None}
+    return {**given, **parse_settings(args.set)}
+
+
+def resolve_config(defaults: Mapping[str, Any], explicit: Mapping[str, Any], **fixed: Any) -> EdgeConfig:
+    """The one precedence rule: `EdgeConfig`'s defaults, then the checker's (`defaults`: a gate's backoff and
+    operating point), then what the user set (`explicit`), then what the caller fixes (the plan timeout)."""
+    return EdgeConfig(**{**defaults, **explicit, **fixed})
+
+
+# ---- method names, from the schema ---------------------------------------------------------------------
+
+
+def _value_pattern(name: str) -> str:
+    kind = _kind(name)
+    if kind is float:
+        return r"0?\.\d+"
+    return r"\d+" if name == "min_replan_gap" else r"[1-9]\d*"
+
+
+def _spell(name: str, value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def named_fields() -> list[Any]:
+    """The fields method names spell, in the order they spell them."""
+    return [f for f in fields(EdgeConfig) if f.metadata.get("part")]
+
+
+def parts_pattern() -> str:
+    """The regular expression of the name parts, each optional, in order (groups named by field)."""
+    out = []
+    for f in named_fields():
+        part = re.escape(f.metadata["part"])
+        if _kind(f.name) is bool:
+            out.append(f"(?P<{f.name}>{part})?")
+            continue
+        then = f.metadata.get("then")
+        tail = f"{then[0]}(?P<{then[1]}>{_value_pattern(then[1])})" if then else ""
+        out.append(f"(?:{part}(?P<{f.name}>{_value_pattern(f.name)}){tail})?")
+    return "".join(out)
+
+
+def parts_settings(groups: Mapping[str, str | None]) -> dict[str, Any]:
+    """The fields a name's parts set (a `parts_pattern` match's groups); a part left out sets nothing."""
+    out: dict[str, Any] = {}
+    for name, text in groups.items():
+        if text is None or name not in SETTABLE:
+            continue
+        out[name] = True if _kind(name) is bool else parse_value(name, text)
+    return out
+
+
+def spell_parts(settings: Mapping[str, Any], base: Mapping[str, Any], always: tuple[str, ...] = ()) -> str:
+    """The name parts of `settings` that differ from `base` (and those in `always`), in order."""
+    out = []
+    for f in named_fields():
+        value = settings.get(f.name, base.get(f.name))
+        then = f.metadata.get("then")
+        later = settings.get(then[1], base.get(then[1])) if then else None
+        if f.name not in always and value == base.get(f.name):
+            if not then or later == base.get(then[1]):
+                continue
+        if _kind(f.name) is bool:
+            out.append(f.metadata["part"] if value else "")
+            continue
+        tail = f"{then[0]}{_spell(then[1], later)}" if then else ""
+        out.append(f"{f.metadata['part']}{_spell(f.name, value)}{tail}")
+    return "".join(out)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
+from dataclasses import fields
 from pathlib import Path
 from typing import Any, Literal
 
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from safetensors.torch import load_file, save_file
-from svvla.client.config import EdgeConfig
+from svvla.client.config import SETTABLE, EdgeConfig, settings_of, spell_parts
 from svvla.client.verifier import TinyViT, VerifierConfig, recorded_planner
 from svvla.protocol.identity import PlannerIdentity
 from torch import nn
@@ -55,61 +56,56 @@ RETIRED_KNOBS: dict[str, Any] = {
 }
 """Operating-point keys of knobs measured, found not to pay and taken out (docs/lab/), with their off values."""
 
+GATE_DEFAULTS: dict[str, Any] = {"tau": GATE_CORRECT_TAU, "gate_miss": GATE_MISS, "replan_backoff": GATE_BACKOFF}
+"""Where a correcting gate runs when its folder stores no operating point."""
 
-class OperatingPoint(BaseModel):
-    """Where `svvla-edge` runs a correcting gate by default: the replan head's tau, the calibrated miss rate, the
-    backoff and the replan budget. It is chosen on the selection seeds for one gate and stored in its folder
-    (`svvla checkpoints add-gate --operating-point`): a head's tau means what that gate's label means (a
-    deviation, a replan's benefit), so the point belongs to the gate. A gate without one runs at the constants
-    above (tau 0.1, miss rate 0.1, backoff 16, no budget)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class OperatingPoint:
+    """Where `svvla-edge` runs a correcting gate by default: an `EdgeConfig` fragment (the replan head's tau, the
+    calibrated miss rate, the backoff, a replan budget, confirm_tau, ...) over `GATE_DEFAULTS`. It is chosen on the
+    selection seeds for one gate and stored in its folder (`svvla checkpoints add-gate --operating-point`): a
+    head's tau means what that gate's label means (a deviation, a replan's benefit), so the point belongs to the
+    gate. `EdgeConfig` says what goes together; `svvla eval` names it by `method()`."""
 
-    tau: float = Field(default=GATE_CORRECT_TAU, gt=0, lt=1)
-    gate_miss: float = Field(default=GATE_MISS, gt=0, lt=1)
-    replan_backoff: int = Field(default=GATE_BACKOFF, ge=1)  # (the method grid names no gate without one)
-    replan_budget: int = Field(default=0, ge=0)
-    budget_refill: int = Field(default=24, ge=1)
-    confirm_tau: float = Field(default=0.0, ge=0, lt=1)  # a replan its own plan shows unneeded doubles the gap
-
-    @model_validator(mode="before")
-    @classmethod
-    def _retired_knobs_off(cls, data: Any) -> Any:
-        """Gates saved while the screened knobs existed store them at their off values: dropped; a gate that
-        set one runs a configuration the edge no longer has, and is refused."""
-        if not isinstance(data, dict):
-            return data
-        data = dict(data)
-        for key, off in RETIRED_KNOBS.items():
-            if key in data:
-                if data[key] != off:
-                    raise ValueError(f"operating point sets {key}={data[key]!r}, a knob the edge no longer has")
-                del data[key]
-        return data
-
-    @model_validator(mode="after")
-    def _fields_go_together(self) -> OperatingPoint:
-        """What goes together is `EdgeConfig`'s to say (confirm_tau needs a backoff, ...), for a correcting gate."""
-        EdgeConfig(policy="sv", gate_correct=True, **self.edge_settings())
-        return self
-
-    def method(self) -> str:
-        """Its name in `svvla eval`'s grid
-        (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>][-confirm<C>]`)."""
-        name = f"sv-gate-correct-tau{self.tau:g}"
-        if self.gate_miss != GATE_MISS:
-            name += f"-miss{self.gate_miss:g}"
-        if self.replan_backoff != GATE_BACKOFF:
-            name += f"-backoff{self.replan_backoff}"
-        if self.replan_budget:
-            name += f"-budget{self.replan_budget}r{self.budget_refill}"
-        if self.confirm_tau:
-            name += f"-confirm{self.confirm_tau:g}"
-        return name
+    def __init__(self, **settings: Any) -> None:
+        for key, off in RETIRED_KNOBS.items():  # gates saved while these existed store them at their off values
+            if key in settings:
+                if settings[key] != off:
+                    raise ValueError(f"operating point sets {key}={settings[key]!r}, a knob the edge no longer has")
+                settings.pop(key)
+        self.settings = settings_of(settings, "operating point")
+        edge = self.edge_settings()
+        if edge["replan_backoff"] < 1:  # (the method grid names no correcting gate without one)
+            raise ValueError("an operating point's replan_backoff must be >= 1")
+        EdgeConfig(policy="sv", gate_correct=True, **edge)  # refused here when its fields do not go together
 
     def edge_settings(self) -> dict[str, Any]:
-        """The `EdgeConfig` fields it sets."""
-        return self.model_dump()
+        """The `EdgeConfig` fields it sets: the defaults, and what it stores over them."""
+        return {**GATE_DEFAULTS, **self.settings}
+
+    def to_json(self) -> dict[str, Any]:
+        return self.edge_settings()
+
+    def method(self) -> str:
+        """Its name in `svvla eval`'s grid (`sv-gate-correct-tau<tau>[-miss<a>][-backoff<B>][-budget<C>r<R>]
+        [-confirm<C>]`): the parts that differ from `sv-gate-correct`'s, tau always."""
+        base = {**{f.name: f.default for f in fields(EdgeConfig)}, "replan_backoff": GATE_BACKOFF}
+        return "sv-gate-correct" + spell_parts(self.edge_settings(), base, always=("tau",))
+
+    def __getattr__(self, name: str) -> Any:
+        edge = self.__dict__.get("settings")
+        if edge is None or name not in SETTABLE:
+            raise AttributeError(name)
+        return self.edge_settings().get(name, SETTABLE[name].default)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, OperatingPoint) and self.edge_settings() == other.edge_settings()
+
+    def __hash__(self) -> int:
+        return hash(tuple(sorted(self.edge_settings().items())))
+
+    def __repr__(self) -> str:
+        return f"OperatingPoint({self.settings})"
 
 
 class GateConfig(BaseModel):
@@ -254,7 +250,7 @@ class TorchGate:
         gate = cls(model, meta.get("calibration"), checkpoint=str(path), trained=True)
         gate.trained_for = recorded_planner(meta)
         if "operating_point" in meta:
-            gate.with_operating_point(OperatingPoint.model_validate(meta["operating_point"]))
+            gate.with_operating_point(OperatingPoint(**meta["operating_point"]))
         return gate
 
     def with_operating_point(self, point: OperatingPoint) -> TorchGate:
@@ -273,7 +269,7 @@ class TorchGate:
         save_file({k: v.contiguous() for k, v in self.model.state_dict().items()}, path / GATE_WEIGHTS_FILE)
         meta = {"config": self.cfg.model_dump(mode="json"), "calibration": self.calibration, **(extra or {})}
         if self.operating_point != OperatingPoint():
-            meta["operating_point"] = self.operating_point.model_dump()
+            meta["operating_point"] = self.operating_point.to_json()
         (path / GATE_CONFIG_FILE).write_text(json.dumps(meta, indent=2))
 
     def check_context(self, context_dim: int) -> None:

@@ -51,7 +51,7 @@ def calls_by_outcome(rows: list[Row], scene: str | None = None) -> list[Row]:
         calls = sum(e["planner_calls"] for e in eps)
         named = known_method(method)
         needs = [x for e in won for x in e.get("replan_needs", ())]
-        unneeded = float(np.mean([x <= named.tau for x in needs])) if needs and named is not None else None
+        unneeded = float(np.mean([x <= named.edge.tau for x in needs])) if needs and named is not None else None
         out.append(
             {
                 "scene": sc,
@@ -132,7 +132,7 @@ def _threshold(row: Row) -> tuple[str | None, float | None]:
     if config:
         return config.get("policy"), config.get("tau")
     method = known_method(row["method"])
-    return (method.policy, method.tau) if method is not None else (None, None)
+    return (method.edge.policy, method.edge.tau) if method is not None else (None, None)
 
 
 def replan_index(rows: list[Row], scene: str = "static") -> list[Row]:

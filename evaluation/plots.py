@@ -73,21 +73,21 @@ def _tau_point(name: str) -> bool:
     if m is None:
         return False
     plain = (
-        m.verify_every == 1
-        and m.min_replan_gap == 0
-        and m.horizon is None
-        and not (m.prefetch or m.verifier_gripper or m.gripper_check or m.relative_check)
+        m.edge.verify_every == 1
+        and m.edge.min_replan_gap == 0
+        and m.edge.execute_horizon is None
+        and not (m.hides_latency or m.edge.verifier_gripper or m.edge.gripper_check or m.edge.relative_check)
     )
-    return m.policy == "sv" and m.verifier == "full" and plain
+    return m.edge.policy == "sv" and m.verifier == "full" and plain
 
 
 def tau_sweep(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST) -> Path | None:
     """Success and planner calls against tau; None when fewer than two tau values were run."""
     avg = _averages(rows, cost)
-    run = sorted((m for m in avg if _tau_point(m)), key=lambda m: method_named(m).tau)
+    run = sorted((m for m in avg if _tau_point(m)), key=lambda m: method_named(m).edge.tau)
     if len(run) < 2:
         return None
-    taus = [method_named(m).tau for m in run]
+    taus = [method_named(m).edge.tau for m in run]
     fig, ax = plt.subplots(figsize=(5.5, 4))
     ax.plot(taus, [100 * avg[m]["success"] for m in run], "o-", color="tab:blue", label="success")
     ax.set_xlabel("τ")
@@ -108,7 +108,7 @@ def open_loop_frontier(avg: dict[str, dict[str, float]]) -> list[tuple[float, fl
     points = sorted(
         (a["planner_calls"], a["success"])
         for m, a in avg.items()
-        if (k := known_method(m)) is not None and k.policy == "open-loop" and not k.prefetch
+        if (k := known_method(m)) is not None and k.edge.policy == "open-loop" and not k.pacing.prefetch
     )
     best: list[tuple[float, float]] = []
     for calls, success in sorted(points, key=lambda p: (p[0], -p[1])):
@@ -140,9 +140,9 @@ def frontier(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST
     avg = _averages(rows, cost)
     loop = sorted(
         (
-            (known_method(m).horizon or 64, m)
+            (known_method(m).edge.execute_horizon or 64, m)
             for m in avg
-            if (k := known_method(m)) and k.policy == "open-loop" and not k.prefetch
+            if (k := known_method(m)) and k.edge.policy == "open-loop" and not k.pacing.prefetch
         ),
     )
     if not loop:
@@ -163,9 +163,12 @@ def frontier(rows: list[dict[str, Any]], path: Path, title: str, cost=PAPER_COST
         label="open-loop frontier (none beats it in both)",
     )
     selfs = sorted(
-        (method_named(m).tau, m)
+        (method_named(m).edge.tau, m)
         for m in avg
-        if (k := known_method(m)) and k.verifier == "self" and k.verify_every == 1 and k.horizon is None
+        if (k := known_method(m))
+        and k.verifier == "self"
+        and k.edge.verify_every == 1
+        and k.edge.execute_horizon is None
     )
     if selfs:
         ax.plot(
@@ -221,7 +224,7 @@ def timeline_marks(row: dict[str, Any], tau: float | None = None) -> tuple[bool,
     recorded before the runtime kept its replan steps mark every score over the threshold instead."""
     gate = row.get("score_name") == "replan_probability"
     threshold = tau if tau is not None else row.get("score_threshold")
-    threshold = float(threshold if threshold is not None else method_named(row["method"]).tau)
+    threshold = float(threshold if threshold is not None else method_named(row["method"]).edge.tau)
     scores = dict(zip(row.get("verify_steps", []), row.get("deviations", []), strict=True))
     if "replan_steps" in row:
         replans = [(s, scores[s]) for s in row["replan_steps"] if s in scores]

@@ -12,27 +12,23 @@ import re
 from pathlib import Path
 from typing import Any
 
-from svvla.evaluation.methods import EDGE_DEFAULT
+from svvla.evaluation.methods import DEFAULT, edge_default
 from svvla.evaluation.tables import DRAFT_PASS_FRACTION, PAPER_COST, planner_seconds, scene_title, wilson
 
-HEADLINE: tuple[tuple[str, str, str], ...] = (
-    ("heldout", "base-k8", "BASE, replan every 8"),
-    ("heldout", "sv", "the paper's verifier"),
-    ("heldout", "sv-gate-correct", "replan gate + correction at τ 0.2"),
-    ("heldout", "sv-gate-correct-tau0.1", "replan gate + correction at τ 0.1, every replan's gap by age"),
-    ("heldout", EDGE_DEFAULT, "**replan gate + correction, default**"),
-    ("heldout-confirm", EDGE_DEFAULT, "**replan gate + correction, default**"),
-    ("heldout", "sv-self", "bound: a fresh plan"),
-    ("heldout-ar", "spec-decoding", "Spec-VLA: speculative decoding, chunks of 4"),
-    ("heldout-realtime", "base-k8", "BASE, replan every 8"),
-    ("heldout-realtime", "sv-gate-correct", "replan gate + correction at τ 0.2"),
-    ("heldout-realtime", "sv-gate-correct-tau0.1", "replan gate + correction at τ 0.1, every replan's gap by age"),
-    ("heldout-realtime", EDGE_DEFAULT, "**replan gate + correction, default**"),
-    ("heldout-realtime-confirm", EDGE_DEFAULT, "**replan gate + correction, default**"),
+HEADLINE: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    ("replan gate (default)", DEFAULT, ("heldout", "heldout-confirm", "heldout-realtime", "heldout-realtime-confirm")),
+    ("replan every 8", "base-k8", ("heldout", "heldout-realtime")),
+    ("the paper's verifier", "sv", ("heldout", "heldout-realtime")),
+    ("Spec-VLA (speculative decoding)", "spec-decoding", ("heldout-ar",)),
 )
-"""The README headline's rows: (manifest record, method, note), grouped by scene in this order. A scene's rows
-may come from several records (the speculative-decoding baseline from its own); docs/results.md has every row
+"""The README headline's rows: (plain name, method, the manifest records it is read from; a later record's row
+wins). `default` stands for what `svvla-edge` runs by default (`edge_default()`); docs/results.md has every row
 of every record."""
+HEADLINE_SCENES = {
+    "static": "static",
+    "dynamic": "dynamic",
+    "dynamic-realtime-1373ms": "dynamic, real time (1.373 s a plan)",
+}
 RECORD_NOTES = {
     "heldout-ar": "Made with `ar-planner/`, whose encoder is planner 18's (the planner shipped before planner 21).",
     "selection-ar": "Made with `ar-planner/`, whose encoder is planner 18's (the planner shipped before planner 21).",
@@ -148,26 +144,40 @@ def results_markdown(manifest: dict[str, Any]) -> str:
 
 
 def headline_markdown(manifest: dict[str, Any]) -> str:
-    """The README's headline: the `HEADLINE` rows found in the manifest's records, one table per scene
-    (a scene's rows may come from several records: base-k8 from one, the shipped gate from a later one)."""
+    """The README's headline: one table, a row per `HEADLINE` method (plain names), per scene its success and
+    planner calls (and in real time its seconds per episode at 20 Hz), from the manifest's held-out records."""
     recorded = manifest.get("results", {})
-    scenes: dict[str, dict[str, dict[str, Any]]] = {}
-    notes: dict[str, str] = {}
-    for record_name, method, note in HEADLINE:
-        for scene, methods in recorded.get(record_name, {}).get("results", {}).items():
-            if method in methods:
-                scenes.setdefault(scene, {})[method] = methods[method]
-                notes[method] = note
+    found: dict[str, dict[str, dict[str, Any]]] = {}  # plain name -> scene -> pooled
+    default = edge_default()
+    for plain, method, records in HEADLINE:
+        name = default if method == DEFAULT else method
+        for record_name in records:
+            for scene, methods in recorded.get(record_name, {}).get("results", {}).items():
+                if scene in HEADLINE_SCENES and name in methods:
+                    found.setdefault(plain, {})[scene] = pooled(methods[name])
+    scenes = [s for s in HEADLINE_SCENES if any(s in per for per in found.values())]
     if not scenes:
-        names = sorted({r for r, _, _ in HEADLINE})
+        names = sorted({r for _, _, records in HEADLINE for r in records})
         return f"(no {' or '.join(names)} evaluation recorded in the manifest yet)\n"
-    out = []
-    for scene, rows in scenes.items():
-        sizes = sorted({sum(s["episodes"] for s in per.values()) for per in rows.values()})
-        size = " or ".join(str(n) for n in sizes)
-        out += [f"**{scene_title(scene)}**, held-out seeds ({size} episodes a row):", ""]
-        out += [*scene_table(rows, notes), ""]
-    return "\n".join(out)
+    head, rule = "| method |", "|---|"
+    for scene in scenes:
+        title = HEADLINE_SCENES[scene]
+        head += f" {title}: success | planner calls |" + (" s per episode |" if "realtime" in scene else "")
+        rule += "---|---|" + ("---|" if "realtime" in scene else "")
+    lines = [head, rule]
+    for plain, _, _ in HEADLINE:
+        if plain not in found:
+            continue
+        cells = []
+        for scene in scenes:
+            p = found[plain].get(scene)
+            cells += [f"{p['success']:.1%}", f"{p['planner_calls']:.1f}"] if p else ["—", "—"]
+            if "realtime" in scene:
+                cells.append(_f(p["steps"] / 20.0 if p and p["steps"] is not None else None, ".1f"))
+        lines.append(f"| {plain} | " + " | ".join(cells) + " |")
+    sizes = sorted({p["episodes"] for per in found.values() for p in per.values()})
+    size = " or ".join(str(n) for n in sizes)
+    return "\n".join([*lines, "", f"Held-out seeds 10000–10049 of each suite, {size} episodes a cell.", ""])
 
 
 def write_docs(repo: Path, manifest: dict[str, Any]) -> list[Path]:

@@ -39,6 +39,7 @@ class EvalConfig:
     realtime: bool = False  # the simulator steps at 20 Hz of wall time while the planner computes
     planner_latency_ms: float = 0.0  # the server takes at least this long per pass (paper: 1373)
     settings: dict[str, Any] = field(default_factory=dict)  # EdgeConfig overrides for every method (`--set`)
+    any_planner: bool = False  # run checkers trained for another planner than the one served (refused by default)
 
     @property
     def scene(self) -> str:
@@ -49,72 +50,64 @@ class EvalConfig:
         return label
 
 
-def _verifier(variant: str, path: Path | None, context_dim: int, progress: Callable[[str], None]):
-    """The checker a method needs (`svvla.client.checkers`), said out loud."""
-    from svvla.client.checkers import load_checker
-
-    checker, what = load_checker(path, context_dim, variant)
-    progress(f"checker for {variant}: {what}")
-    return checker
-
-
-@dataclass
-class _Served:
-    """One planner server process, a client of it, and what it says it serves."""
-
-    server: Any
-    client: Any
-    info: Any
-
-
 class _Bench:
     """The planner servers (own processes, one per planner and decoding a method needs, started when
-    first needed), their clients, and the environments and verifiers episodes need."""
+    first needed) and the environments and checkers episodes need; each episode is an `EdgeSession` over
+    them (`client/edge_session.py`: the checks and refusals `svvla-edge` makes, made here alike)."""
 
     def __init__(self, cfg: EvalConfig, progress: Callable[[str], None]) -> None:
         import torch
 
         torch.set_num_threads(1)  # the edge verifier shares the cores with the simulator and the server
         self.cfg, self.progress = cfg, progress
-        self.served: dict[tuple[str, tuple[tuple[str, str], ...]], _Served] = {}
+        self.served: dict[tuple[str, tuple[tuple[str, str], ...]], Any] = {}
         self.verifiers: dict[str, Any] = {}
         self.envs: dict[str, Any] = {}
         self.self_verifiers: dict[str, Any] = {}
         self.recorder: Any = None  # the Rerun recorder, started with the first episode recorded
 
-    def planner_for(self, method: Method) -> _Served:
-        """The server of the planner (and decoding) `method` runs on, started on first use."""
+    def planner_for(self, method: Method) -> Any:
+        """The link to the planner (and decoding) `method` runs on, its server started on first use."""
         key = (method.planner, method.decoding)
         if key not in self.served:
             self.served[key] = self._start(method)
         return self.served[key]
 
-    def _start(self, method: Method) -> _Served:
-        from svvla.client import PlannerClient
-        from svvla.client.local_planner import LocalPlanner
+    def _start(self, method: Method) -> Any:
+        from svvla.client.edge_session import PlannerLink, PlannerSource
 
         cfg = self.cfg
-        if method.planner == "ar":  # without --ar-planner: the shipped one (or an untrained one, said so)
-            extra = ["--model", "ar"] + (["--checkpoint", str(cfg.ar_planner)] if cfg.ar_planner else [])
-            extra += [arg for key, value in method.decoding for arg in ("--option", f"{key}={value}")]
-        else:
-            extra = ["--checkpoint", str(cfg.planner)] if cfg.planner else []
+        checkpoint = cfg.ar_planner if method.planner == "ar" else cfg.planner  # None: the shipped (or untrained) one
+        extra = [arg for key, value in method.decoding for arg in ("--option", f"{key}={value}")]
         if cfg.planner_latency_ms > 0:
             extra += ["--min-latency-ms", str(cfg.planner_latency_ms)]
-        server = LocalPlanner(extra, server_id=f"local-{os.getpid()}-{len(self.served)}").start()
-        try:
-            client = PlannerClient(
-                connect=[server.endpoint], model=method.planner, server_id=server.server_id, timeout=cfg.plan_timeout
-            )
-            client.wait_for_server(timeout=120.0)
-            info = client.info()
-        except BaseException:
-            server.stop()
-            raise
-        trained = "trained " + str(info.checkpoint) if info.trained else "UNTRAINED"
+        source = PlannerSource(
+            model=method.planner,
+            checkpoint=checkpoint,
+            extra_args=tuple(extra),
+            server_id=f"local-{os.getpid()}-{len(self.served)}",
+            timeout=cfg.plan_timeout,
+            probe_default=False,
+        )
+        link = PlannerLink.open(source)
         decoding = ", " + ", ".join(f"{k}={v}" for k, v in method.decoding) if method.decoding else ""
-        self.progress(f"planner {info.server_id} ({info.model}{decoding}): {trained}")
-        return _Served(server, client, info)
+        self.progress(f"planner {link.info.server_id} ({link.info.model}{decoding}): {link.describe()}")
+        return link
+
+    def _checker(self, method: Method, suite: str, link: Any) -> Any:
+        """The checker `method` needs (None: none), loaded once per variant and checked against the planner."""
+        from svvla.client.edge_session import open_checker
+
+        if method.verifier is None:
+            return None
+        if method.verifier == "self":  # the bound of evaluation/oracles.py, one per environment
+            return self._self_verifier(suite, link)
+        if method.verifier not in self.verifiers:
+            path = self.cfg.verifiers.get(method.verifier)
+            model, what = open_checker(path, link.info, method.verifier, allow_any=self.cfg.any_planner)
+            self.progress(f"checker for {method.verifier}: {what}")
+            self.verifiers[method.verifier] = model
+        return self.verifiers[method.verifier]
 
     def episode(
         self,
@@ -125,43 +118,34 @@ class _Bench:
         record: Path | None = None,
     ) -> dict[str, Any]:
         """One episode through the real server; its results row. `record`: its Rerun recording goes here."""
-        from svvla.client.config import RealtimeConfig
-        from svvla.client.runtime import EdgeRuntime
-        from svvla.sim.simulators import make_environment
+        from svvla.client.edge_session import EdgeSession, SceneSpec, open_environment
 
         cfg = self.cfg
-        served = self.planner_for(method)
+        link = self.planner_for(method)
         if suite not in self.envs:
-            self.envs[suite] = make_environment(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
-        verifier = None
-        if method.verifier == "self":  # the bound of evaluation/oracles.py, one per environment
-            verifier = self._self_verifier(suite, served)
-        elif method.verifier is not None:
-            if method.verifier not in self.verifiers:
-                path = cfg.verifiers.get(method.verifier)
-                dim = served.info.context_dim
-                self.verifiers[method.verifier] = _verifier(method.verifier, path, dim, self.progress)
-            verifier = self.verifiers[method.verifier]
+            self.envs[suite] = open_environment(
+                SceneSpec(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic), link.info
+            )
         edge = method.edge_config(cfg.plan_timeout)
         if method.planner != "oft":  # chunks of the autoregressive planner's horizon, each executed whole
-            edge = replace(edge, chunk=min(edge.chunk, served.info.chunk_size))
-        env = self.envs[suite]
+            edge = replace(edge, chunk=min(edge.chunk, link.info.chunk_size))
         recorder = None
         if record is not None:
             recorder = self._recorder()
             recorder.record_next_to(record)
-        realtime = None
-        if cfg.realtime:
-            realtime = RealtimeConfig(
-                prefetch=method.prefetch,
-                keep_moving=method.keep_moving,
-                stretch=method.stretch,
-                align="position" if method.align_position else "time",
-            )
-        runtime = EdgeRuntime(env, served.client, verifier, edge, served.info, realtime=realtime, observer=recorder)
-        stats = runtime.run_episode(seed, on_frame=on_frame)
+        session = EdgeSession.open(
+            link,
+            self.envs[suite],
+            checker=self._checker(method, suite, link),
+            config=edge,
+            realtime=method.pacing if cfg.realtime else None,
+            observer=recorder,
+        )
+        stats = session.runtime.run_episode(seed, on_frame=on_frame)
+        info = link.info
         row = {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json(), "seed": seed}
-        return {**row, "config": asdict(edge)}  # what it ran with: tables read it, not a re-parsed name
+        planner = {"model": info.model, "server_id": info.server_id, "checkpoint": info.checkpoint}
+        return {**row, "config": asdict(edge), "planner": planner}  # what it ran with: tables read it, not the name
 
     def _recorder(self) -> Any:
         """The one Rerun recorder (its worker process) every recorded episode of this run shares."""
@@ -172,7 +156,7 @@ class _Bench:
             self.recorder = EpisodeRecorder(path=self.cfg.out / "rerun.rrd", position_scale=POS_SCALE)
         return self.recorder
 
-    def _self_verifier(self, suite: str, served: _Served) -> Any:
+    def _self_verifier(self, suite: str, served: Any) -> Any:
         """A fresh plan per check from this suite's environment (`sv-self`)."""
         from svvla.evaluation.oracles import PlannerVerifier
 
@@ -186,11 +170,8 @@ class _Bench:
             self.recorder.close()
         for env in self.envs.values():
             env.close()
-        for served in self.served.values():
-            try:
-                served.client.close()
-            finally:
-                served.server.stop()
+        for link in self.served.values():
+            link.close()
 
 
 def _can_record() -> bool:
@@ -296,7 +277,7 @@ def _episode_figure(bench: _Bench, rows: list[dict[str, Any]], methods: list[Met
     mine = [r for r in by_scene(rows).get(cfg.scene, []) if r["method"] in names]
     if not mine:
         return []
-    verified = [r for r in mine if method_named(r["method"]).policy == "sv"]
+    verified = [r for r in mine if method_named(r["method"]).edge.policy == "sv"]
     pick = max(verified, key=lambda r: (r["replans"], -r["seed"])) if verified else mine[0]
     frames: list[Any] = []
     stem = f"episode-{cfg.scene}-{pick['method']}-{pick['suite']}-{pick['seed']}"

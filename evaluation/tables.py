@@ -250,7 +250,9 @@ def _tables(rows: list[dict[str, Any]], cost: tuple[float, float], scene: str) -
         for m in verified:
             st, avg = pooled[m], averages[m]
             # what the rows ran with; rows written before they carried their config: what the name says
-            spec = configs[m] or {k: getattr(specs[m], k) for k in ("policy", "tau", "verify_every", "min_replan_gap")}
+            spec = configs[m] or {
+                k: getattr(specs[m].edge, k) for k in ("policy", "tau", "verify_every", "min_replan_gap")
+            }
             delta = None if ref is None or avg is None else 100 * (avg - ref)
             own = "every step" if spec["policy"] == "verifier-action" else f"{st['fallbacks']:.1f}"  # a'_t executed
             lines.append(

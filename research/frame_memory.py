@@ -28,7 +28,7 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads for the training step")
     args = parser.parse_args()
     import torch
-    from svvla.server.defaults import default_planner_checkpoint
+    from svvla.checkpoints import default_planner_checkpoint
     from svvla.server.oft import OFTPlanner
     from svvla.train.data import Frames, load_demos
     from svvla.train.planner import Batches, chunk_weights, planner_loss

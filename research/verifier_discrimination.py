@@ -75,8 +75,8 @@ def main() -> int:
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
+    from svvla.checkpoints import default_planner_checkpoint, default_verifier_checkpoint
     from svvla.client.verifier import TorchVerifier
-    from svvla.server.defaults import default_planner_checkpoint, default_verifier_checkpoint
     from svvla.server.oft import OFTPlanner
 
     torch.set_num_threads(1)

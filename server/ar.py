@@ -33,8 +33,8 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 from safetensors.torch import load_file, save_file
+from svvla.checkpoints import default_ar_checkpoint
 from svvla.protocol import Observation
-from svvla.server.defaults import default_ar_checkpoint
 from svvla.server.oft import Normalization, OFTConfig, OFTModel, OFTPlanner
 from svvla.server.planner import PlanBatch, Planner, PlannerSpec
 from torch import nn

@@ -78,7 +78,7 @@ def load_planner(
 ):
     """The planner to serve, and a sentence saying what it is (trained or not)."""
     import torch
-    from svvla.server.defaults import default_planner_checkpoint
+    from svvla.checkpoints import default_planner_checkpoint
     from svvla.server.oft import OFTConfig, OFTPlanner
 
     if device.startswith("cuda") and not torch.cuda.is_available():

@@ -116,6 +116,7 @@ def _eval(args: argparse.Namespace) -> int:
             rerun_all=args.rerun_all,
             planner_latency_ms=args.planner_latency_ms,
             settings=parse_settings(args.set),
+            any_planner=args.any_planner,
         )
         known = SIMULATORS[args.sim]
         unknown = [s for s in cfg.suites if s not in known]
@@ -462,7 +463,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--suites", default=None, help="comma-separated (default: spatial,object,goal; on LIBERO libero_spatial,...)"
     )
-    ev.add_argument("--methods", default="base-k8,base-k64,sv", help="comma-separated, see svvla.evaluation.methods")
+    ev.add_argument(
+        "--methods",
+        default="base-k8,base-k64,sv",
+        help="comma-separated (`default`: what svvla-edge runs by default; see svvla.evaluation.methods)",
+    )
     ev.add_argument("--episodes", type=int, default=50, help="per suite and method")
     ev.add_argument("--first-seed", type=int, default=10_000, help="held-out seeds start here")
     ev.add_argument("--out", type=Path, required=True, help="folder; rerunning resumes it")
@@ -485,6 +490,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="override an EdgeConfig field for every method (e.g. gate_miss=0.2); the method's name says so",
     )
     ev.add_argument("--gate", type=Path, default=None, help="for sv-gate (a replan gate, `svvla train gate`)")
+    ev.add_argument(
+        "--any-planner",
+        action="store_true",
+        help="run verifiers or gates trained for another planner than the one served (refused by default)",
+    )
     ev.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
     ev.add_argument(
         "--no-video", action="store_true", help="skip the rerun of one episode for its timeline PNG and video"
@@ -508,7 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ship = commands.add_parser("checkpoints", help="the shipped models and their manifest")
     ship_actions = ship.add_subparsers(dest="action", required=True)
-    from svvla.server.defaults import checkpoint_root
+    from svvla.checkpoints import checkpoint_root
 
     for action, text in (
         ("pack", "copy trained models in and write the manifest"),

@@ -261,7 +261,7 @@ def test_an_ar_planner_ships_beside_the_other_models_and_is_verified(trained_ar,
     import json
     import shutil
 
-    from svvla.server.defaults import checkpoint_root
+    from svvla.checkpoints import checkpoint_root
     from svvla.train.ship import add_ar, verify
 
     _, path, _ = trained_ar

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from svvla.checkpoints import ENV_VAR
 from svvla.client.checkers import load_checker
 from svvla.client.gate import GateConfig, GateModel, TorchGate
 from svvla.client.verifier import TorchVerifier, VerifierConfig
-from svvla.server.defaults import ENV_VAR
 
 SMALL = {"image_size": 16, "patch": 8, "dim": 16, "depth": 1, "heads": 2, "fusion_dim": 8, "context_dim": 3}
 

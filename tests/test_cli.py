@@ -12,11 +12,11 @@ import sys
 import time
 from pathlib import Path
 
+from svvla.checkpoints import default_planner_checkpoint
 from svvla.client import PlannerClient
 from svvla.client.local_planner import free_tcp_port
 from svvla.protocol import keys
 from svvla.protocol.session import SessionConfig
-from svvla.server.defaults import default_planner_checkpoint
 
 from .conftest import start_server
 
@@ -59,7 +59,7 @@ def test_embedded_default_starts_a_local_planner_and_reports(tmp_path: Path) -> 
     ran = data["config"]["edge"]
     if default_planner_checkpoint() is not None:  # what ran: the shipped correcting gate's defaults
         from svvla.client.gate import GATE_CORRECT_MIN
-        from svvla.evaluation.methods import EDGE_DEFAULT, method_named, shipped_operating_point
+        from svvla.evaluation.methods import edge_default, method_named, shipped_operating_point
 
         point = shipped_operating_point()  # the shipped gate's own, from its folder
         assert (ran["replan_backoff"], ran["gate_correct"], ran["correct_min"]) == (
@@ -71,7 +71,7 @@ def test_embedded_default_starts_a_local_planner_and_reports(tmp_path: Path) -> 
         assert (ran["replan_budget"], ran["budget_refill"]) == (point.replan_budget, point.budget_refill)
         assert f"tau {point.tau:g}, miss rate {point.gate_miss:g}" in out
 
-        assert dataclasses.asdict(method_named(EDGE_DEFAULT).edge_config(ran["plan_timeout"])) == ran
+        assert dataclasses.asdict(method_named(edge_default()).edge_config(ran["plan_timeout"])) == ran
     else:  # an untrained verifier: the paper's tau
         assert ran["tau"] == 0.2
     episodes = data["episodes"]

@@ -35,35 +35,50 @@ def test_unknown_methods_and_methods_this_mode_cannot_run_are_refused_with_a_rea
 
 def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
     m = method_named("sv-tau0.3-every8")
-    assert (m.policy, m.verifier, m.tau, m.verify_every) == ("sv", "full", 0.3, 8)
-    assert (method_named("sv-every4").tau, method_named("sv-every4").verify_every) == (0.2, 4)
+    assert (m.edge.policy, m.verifier, m.edge.tau, m.edge.verify_every) == ("sv", "full", 0.3, 8)
+    assert (method_named("sv-every4").edge.tau, method_named("sv-every4").edge.verify_every) == (0.2, 4)
     m = method_named("sv-tau0.25-every2-gap16")
-    assert (m.tau, m.verify_every, m.min_replan_gap) == (0.25, 2, 16)
+    assert (m.edge.tau, m.edge.verify_every, m.edge.min_replan_gap) == (0.25, 2, 16)
     assert m.edge_config(plan_timeout=1.0).min_replan_gap == 16
-    assert (method_named("sv-tau.35").tau, method_named("sv-tau.35").verify_every) == (0.35, 1)
+    assert (method_named("sv-tau.35").edge.tau, method_named("sv-tau.35").edge.verify_every) == (0.35, 1)
     assert method_named("sv-tau0.4") is method_named("sv-tau0.4")  # listed names stay the listed methods
     g = method_named("base-k64-vgrip")
-    assert (g.policy, g.horizon, g.verifier, g.verifier_gripper) == ("open-loop", 64, "full", True)
+    assert (g.edge.policy, g.edge.execute_horizon, g.verifier, g.edge.verifier_gripper) == (
+        "open-loop",
+        64,
+        "full",
+        True,
+    )
     assert method_named("sv-tau0.3-every8-vgrip").edge_config(plan_timeout=1.0).verifier_gripper
-    assert not method_named("sv-every8").verifier_gripper
+    assert not method_named("sv-every8").edge.verifier_gripper
     k16 = method_named("base-k16")
-    assert (k16.policy, k16.horizon, k16.verifier) == ("open-loop", 16, None)
+    assert (k16.edge.policy, k16.edge.execute_horizon, k16.verifier) == ("open-loop", 16, None)
     assert k16.edge_config(plan_timeout=1.0).execute_horizon == 16
     assert method_named("base-k8") is method_named("base-k8")
     sp = method_named("sv-plan-tau0.1-every4")
-    assert (sp.policy, sp.verifier, sp.tau, sp.verify_every) == ("sv", "plan", 0.1, 4)
+    assert (sp.edge.policy, sp.verifier, sp.edge.tau, sp.edge.verify_every) == ("sv", "plan", 0.1, 4)
     assert method_named("sv-plan-vgrip").verifier == "plan" and method_named("sv-tau0.1").verifier == "full"
     capped = method_named("sv-no-image-tau0.4-k8")
-    assert (capped.policy, capped.verifier, capped.tau, capped.horizon) == ("sv", "no-image", 0.4, 8)
+    assert (capped.edge.policy, capped.verifier, capped.edge.tau, capped.edge.execute_horizon) == (
+        "sv",
+        "no-image",
+        0.4,
+        8,
+    )
     assert capped.edge_config(plan_timeout=1.0).execute_horizon == 8
     assert method_named("sv-no-context-gap4").verifier == "no-context" and method_named("sv-k16").verifier == "full"
-    assert method_named("sv-tau0.3").horizon is None  # no cap: a chunk runs until it deviates or ends
+    assert method_named("sv-tau0.3").edge.execute_horizon is None  # no cap: a chunk runs until it deviates or ends
     gc = method_named("sv-gripcheck-tau0.5-k16")
-    assert (gc.verifier, gc.tau, gc.horizon, gc.gripper_check) == ("full", 0.5, 16, True)
-    assert gc.edge_config(plan_timeout=1.0).gripper_check and not method_named("sv-tau0.5").gripper_check
+    assert (gc.verifier, gc.edge.tau, gc.edge.execute_horizon, gc.edge.gripper_check) == ("full", 0.5, 16, True)
+    assert gc.edge_config(plan_timeout=1.0).gripper_check and not method_named("sv-tau0.5").edge.gripper_check
     rel = method_named("sv-no-image-rel-tau0.3")
-    assert (rel.verifier, rel.tau, rel.relative_check, rel.gripper_check) == ("no-image", 0.3, True, False)
-    assert rel.edge_config(plan_timeout=1.0).relative_check and not method_named("sv").relative_check
+    assert (rel.verifier, rel.edge.tau, rel.edge.relative_check, rel.edge.gripper_check) == (
+        "no-image",
+        0.3,
+        True,
+        False,
+    )
+    assert rel.edge_config(plan_timeout=1.0).relative_check and not method_named("sv").edge.relative_check
     bad_names = (
         "sv-tau1.5",
         "sv-tau0.1-plan",
@@ -83,16 +98,30 @@ def test_any_point_of_the_tau_by_verify_every_grid_is_a_method() -> None:
     )
     bad_names += ("base-k65", "base-k0", "base-k08")
     p = method_named("sv-no-image+prefetch")
-    assert (p.policy, p.verifier, p.tau, p.prefetch) == ("sv", "no-image", 0.2, True)
-    assert (method_named("base-k3+prefetch").horizon, method_named("base-k3+prefetch").prefetch) == (3, True)
-    assert method_named("sv+prefetch") is method_named("sv+prefetch")
+    assert (p.edge.policy, p.verifier, p.edge.tau, p.pacing.prefetch) == ("sv", "no-image", 0.2, True)
+    assert (
+        method_named("base-k3+prefetch").edge.execute_horizon,
+        method_named("base-k3+prefetch").pacing.prefetch,
+    ) == (3, True)
+    assert method_named("sv+prefetch") == method_named("sv+prefetch")
     with pytest.raises(ValueError, match="only with --realtime"):
         resolve(["base-k3+prefetch"])
-    assert resolve(["sv-tau0.3-every8+prefetch"], realtime=True)[0].verify_every == 8
+    assert resolve(["sv-tau0.3-every8+prefetch"], realtime=True)[0].edge.verify_every == 8
     c = method_named("sv-gate-correct+creep4+align")
-    assert (c.keep_moving, c.stretch, c.align_position, c.gate_correct) == (True, 4, True, True)
+    assert (c.pacing.keep_moving, c.pacing.stretch, (c.pacing.align == "position"), c.edge.gate_correct) == (
+        True,
+        4,
+        True,
+        True,
+    )
     c = method_named("base-k12+prefetch+creep3")
-    assert (c.policy, c.horizon, c.prefetch, c.keep_moving, c.stretch) == ("open-loop", 12, True, False, 3)
+    assert (c.edge.policy, c.edge.execute_horizon, c.pacing.prefetch, c.pacing.keep_moving, c.pacing.stretch) == (
+        "open-loop",
+        12,
+        True,
+        False,
+        3,
+    )
     with pytest.raises(ValueError, match="only with --realtime"):
         resolve(["sv+creep2"])
     bad_names += ("sv-no-replan+prefetch", "sv+prefetch+prefetch", "+prefetch")

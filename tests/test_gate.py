@@ -149,13 +149,18 @@ def test_the_runtime_refuses_a_gate_where_it_cannot_decide(config: EdgeConfig) -
 
 def test_gate_methods_carry_tau_and_miss_rate_and_miss_belongs_to_the_gate() -> None:
     m = method_named("sv-gate-tau0.25-miss0.2")
-    assert (m.verifier, m.tau, m.gate_miss, m.policy) == ("gate", 0.25, 0.2, "sv")
+    assert (m.verifier, m.edge.tau, m.edge.gate_miss, m.edge.policy) == ("gate", 0.25, 0.2, "sv")
     assert m.edge_config(5.0).gate_miss == 0.2
-    assert method_named("sv-gate").gate_miss == 0.1
+    assert method_named("sv-gate").edge.gate_miss == 0.1
     with pytest.raises(ValueError):
         method_named("sv-tau0.2-miss0.1")
     c = method_named("sv-gate-correct-tau0.25-miss0.2")
-    assert (c.verifier, c.tau, c.gate_miss, c.replan_backoff) == ("gate", 0.25, 0.2, m.replan_backoff)
+    assert (c.verifier, c.edge.tau, c.edge.gate_miss, c.edge.replan_backoff) == (
+        "gate",
+        0.25,
+        0.2,
+        m.edge.replan_backoff,
+    )
     assert c.edge_config(5.0).gate_correct and not m.edge_config(5.0).gate_correct
     assert method_named("sv-gate-correct-gap4").edge_config(5.0).min_replan_gap == 4
     budget = method_named("sv-gate-correct-tau0.1-miss0.3-budget6r24").edge_config(5.0)

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from svvla.checkpoints import checkpoint_root
 from svvla.client.cli import main as edge_main
 from svvla.client.gate import TorchGate
 from svvla.client.local_planner import free_tcp_port
@@ -28,7 +29,6 @@ from svvla.client.recording import (
     read_entity,
     recording_summary,
 )
-from svvla.server.defaults import checkpoint_root
 
 pytest.importorskip("rerun", reason="the test environment installs svvla[viz]")
 

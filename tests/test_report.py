@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
-from svvla.evaluation.methods import EDGE_DEFAULT
+from svvla.evaluation.methods import edge_default
 from svvla.evaluation.report import BEGIN, END, headline_markdown, pooled, results_markdown, write_docs
 from svvla.evaluation.tables import wilson
 
@@ -40,7 +40,7 @@ def test_docs_are_rewritten_between_the_markers_and_refused_without_them(tmp_pat
                 "results": {
                     "static": {
                         "base-k8": {"goal": _suite(50, 0.9, 8.0)},
-                        EDGE_DEFAULT: {"goal": _suite(50, 0.92, 4.0)},
+                        edge_default(): {"goal": _suite(50, 0.92, 4.0)},
                         "sv-gate": {"goal": _suite(50, 0.5, 9.0)},  # not a headline row
                         "base-k3": {"goal": _suite(50, 0.96, 20.0)},
                     }
@@ -54,14 +54,12 @@ def test_docs_are_rewritten_between_the_markers_and_refused_without_them(tmp_pat
     write_docs(tmp_path, manifest)
     readme = (tmp_path / "README.md").read_text()
     assert readme.startswith("intro\n") and readme.endswith("outro\n") and "old table" not in readme
-    assert f"| {EDGE_DEFAULT} (**replan gate + correction, default**) | 92% | 92.0%" in readme
+    assert "| replan gate (default) | 92.0% | 4.0 |" in readme and "| replan every 8 | 90.0% | 8.0 |" in readme
     table = [line for line in readme.splitlines() if line.startswith("|")]
     assert len({line.count("|") for line in table}) == 1  # header, rule and rows have as many cells
     assert "base-k3" not in readme and "| sv-gate " not in readme  # the headline keeps its rows
-    assert (
-        "2.00×" in readme and "0.50×" in readme
-    )  # base-k8's 8 calls against the gate's 4 and spec-decoding's 16 (another record)
-    assert readme.count("**Static scenes**") == 1
+    assert "| Spec-VLA (speculative decoding) | 80.0% | 16.0 |" in readme  # from another record
+    assert "dynamic" not in readme  # no scene without a recorded row
     results = (tmp_path / "docs" / "results.md").read_text()
     assert "base-k3" in results and "| sv-gate | 50% |" in results  # docs/results.md has every row of every record
     (tmp_path / "README.md").write_text("no markers\n")

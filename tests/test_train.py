@@ -419,7 +419,7 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
 
 
 def test_the_shipped_checkpoints_load_and_match_their_manifest() -> None:
-    from svvla.server.defaults import checkpoint_root
+    from svvla.checkpoints import checkpoint_root
     from svvla.train.ship import MANIFEST, SIZE_LIMIT, verify
 
     root = checkpoint_root()

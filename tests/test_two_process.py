@@ -12,12 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from svvla.checkpoints import default_planner_checkpoint
 from svvla.client import PlannerClient, PlannerTimeout, PlannerUnavailable
 from svvla.client.errors import PlannerCancelled, PlannerError
 from svvla.client.local_planner import free_tcp_port
 from svvla.protocol import ErrorCode
 from svvla.protocol.session import SessionConfig
-from svvla.server.defaults import default_planner_checkpoint
 
 from .conftest import start_server
 

@@ -19,8 +19,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from pydantic import ValidationError
-
 MANIFEST = "manifest.json"
 SIZE_LIMIT = 30 * 1024 * 1024  # what may be committed, all files together
 
@@ -92,16 +90,16 @@ def add_gate(root: Path, gate: Path, operating_point: dict[str, Any] | None = No
     point = None
     if operating_point is not None:
         try:
-            point = OperatingPoint.model_validate(operating_point)
-        except ValidationError as exc:
-            raise ValueError(f"--operating-point: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}") from None
+            point = OperatingPoint(**operating_point)
+        except ValueError as exc:
+            raise ValueError(f"--operating-point: {exc}") from None
         TorchGate.load(gate).with_operating_point(point)  # refused before anything is copied
 
     def stamp(folder: Path) -> None:
         if point is not None:
             meta_file = folder / GATE_CONFIG_FILE
             meta = json.loads(meta_file.read_text())
-            meta["operating_point"] = point.model_dump()
+            meta["operating_point"] = point.to_json()
             meta_file.write_text(json.dumps(meta, indent=2))
 
     def settings(training: dict[str, Any]) -> dict[str, Any]:
@@ -187,8 +185,8 @@ def pack(
     left unlisted) and write the manifest; refuses more than `SIZE_LIMIT` bytes. `keep_results` names
     records of the manifest there to carry over verbatim: evaluations of a model the new pack ships
     unchanged (the autoregressive planner's, say), which would otherwise be lost with the old pack."""
+    from svvla.checkpoints import verifier_folder
     from svvla.client.verifier import VARIANTS, variant_flags
-    from svvla.server.defaults import verifier_folder
     from svvla.sim.record import dataset_file
 
     ablations = ablations or {}
@@ -270,9 +268,9 @@ def record_results(root: Path, evaluations: dict[str, Path]) -> dict[str, Any]:
 
 def verify(root: Path) -> dict[str, Any]:
     """Check `root` against its manifest; raises ValueError naming the first mismatch."""
+    from svvla.checkpoints import verifier_folder
     from svvla.client.verifier import VARIANTS, TorchVerifier, variant_flags
     from svvla.protocol.identity import PlannerIdentity
-    from svvla.server.defaults import verifier_folder
     from svvla.server.oft import OFTPlanner
 
     manifest = _read_manifest(root)

@@ -1,4 +1,5 @@
-"""Where the shipped checkpoints live (`checkpoints/` at the repository root, or inside the package)."""
+"""Where the shipped checkpoints live (`checkpoints/` at the repository root, or `$SVVLA_CHECKPOINTS`): the one
+neutral place the server, the edge, training and evaluation all read them from."""
 
 from __future__ import annotations
 
