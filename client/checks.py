@@ -206,12 +206,16 @@ def checker_for(model: Any, config: EdgeConfig, info: ServerInfo) -> Checker | N
     low, high = np.asarray(info.action_low, np.float64), np.asarray(info.action_high, np.float64)
     if isinstance(model, TorchGate):
         return GateCheck(model, config, low, high)
+    if isinstance(model, Checker):  # a ready checker (it says itself whether it corrects)
+        if config.gate_correct and not model.corrects:
+            raise ValueError("gate_correct needs a checker that corrects (a replan gate with a correction head)")
+        return model
     if config.gate_correct:
         raise ValueError("gate_correct needs a replan gate as the checker")
     if isinstance(model, Verifier):
         return VerifierCheck(model, config, low, high)
-    if model is None or isinstance(model, Checker):
-        return model
+    if model is None:
+        return None
     raise TypeError(f"not a checker: {type(model).__name__}")
 
 

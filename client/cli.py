@@ -350,6 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)  # the edge shares its cores with the simulator
+    link: PlannerLink | None = None
     session: EdgeSession | None = None
     interrupted = False
     try:
@@ -382,7 +383,6 @@ def main(argv: list[str] | None = None) -> int:
                 observer=recorder,
             )
         except EdgeRefused as exc:
-            link.close()
             print(f"svvla-edge: {exc}", file=sys.stderr)
             return 2
         cfg, gate = session.config, isinstance(session.checker, TorchGate)
@@ -425,7 +425,9 @@ def main(argv: list[str] | None = None) -> int:
         if rerun_server is not None:
             rerun_server.close()
         if session is not None:
-            session.close()
+            session.close()  # the environment (the planner link is this function's)
+        if link is not None:
+            link.close()
     return 130 if interrupted else 0
 
 

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from svvla.protocol import Observation
+from svvla.protocol import Observation, ServerInfo
 
 
 @dataclass(frozen=True)
@@ -25,6 +25,23 @@ class PlannerSpec:
     trained: bool
     checkpoint: str | None = None
     device: str = "cpu"
+
+    def server_info(self, server_id: str) -> ServerInfo:
+        """What a server of this planner says of itself (`info`)."""
+        return ServerInfo(
+            model=self.model,
+            server_id=server_id,
+            chunk_size=self.chunk_size,
+            action_dim=self.action_dim,
+            proprio_dim=self.proprio_dim,
+            action_low=list(self.action_low),
+            action_high=list(self.action_high),
+            image_shapes=self.image_shapes,
+            context_dim=self.context_dim,
+            trained=self.trained,
+            checkpoint=self.checkpoint,
+            device=self.device,
+        )
 
 
 @dataclass(frozen=True)

@@ -112,20 +112,7 @@ class PlannerService:
         self.config = config
         spec = planner.spec()
         self.model = spec.model
-        self.info = ServerInfo(
-            model=spec.model,
-            server_id=config.server_id,
-            chunk_size=spec.chunk_size,
-            action_dim=spec.action_dim,
-            proprio_dim=spec.proprio_dim,
-            action_low=list(spec.action_low),
-            action_high=list(spec.action_high),
-            image_shapes=spec.image_shapes,
-            context_dim=spec.context_dim,
-            trained=spec.trained,
-            checkpoint=spec.checkpoint,
-            device=spec.device,
-        )
+        self.info = spec.server_info(config.server_id)
         self._info_frame = encode(self.info)
         self.stats = ServiceStats()
         self._queue: queue.Queue[_Pending] = queue.Queue(maxsize=config.max_queue)

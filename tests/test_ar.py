@@ -11,6 +11,8 @@ import torch
 from svvla.server.ar import ActionTokenizer, ARConfig, ARModel, DraftModel, greedy_decode, speculative_decode
 from svvla.server.oft import OFTConfig
 
+pytestmark = pytest.mark.process  # an ar planner server process
+
 TINY = ARConfig(
     observation=OFTConfig(image_size=32, grid=2, stem_channels=(8,), width=32, depth=2, heads=2, aux_dim=0),
     decoder_depth=2,

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from svvla.checkpoints import default_planner_checkpoint
 from svvla.client import PlannerClient
 from svvla.client.local_planner import free_tcp_port
@@ -19,6 +20,8 @@ from svvla.protocol import keys
 from svvla.protocol.session import SessionConfig
 
 from .conftest import start_server
+
+pytestmark = pytest.mark.e2e  # svvla-edge and svvla as subprocesses
 
 EPISODE_KEYS = {
     "seed",

@@ -150,6 +150,7 @@ def test_the_tau_sweep_plots_only_plain_sv_points(tmp_path: Path) -> None:
     assert "| sv-retired-name |" in text and "| sv | 0.2 | 1 | 0 |" in text
 
 
+@pytest.mark.e2e  # episodes through a planner server process
 def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
     cfg = EvalConfig(out=tmp_path, suites=["goal"], methods=["base-k8", "sv"], episodes=2, max_steps=12)
     lines: list[str] = []
@@ -210,6 +211,7 @@ def test_eval_runs_appends_resumes_and_tabulates(tmp_path: Path) -> None:
     assert "## Static scenes" in text and "## Dynamic scenes" in text and "Table 1 (dynamic)" in text
 
 
+@pytest.mark.e2e  # episodes through a planner server process
 def test_realtime_eval_counts_stalls_that_prefetch_removes(tmp_path: Path) -> None:
     """A planner padded to 150 ms per pass (3 ticks at 20 Hz): BASE-k8 stalls at every chunk, with
     prefetch only while waiting for the first."""

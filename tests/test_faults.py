@@ -26,6 +26,8 @@ from svvla.sim.env import TabletopEnv
 
 from .conftest import start_server
 
+pytestmark = pytest.mark.process  # server processes killed and restarted
+
 HORIZON = 8
 CONTROL_HZ = 20.0
 LEASE_CONFIG = Path(__file__).resolve().parents[1] / "deploy" / "zenoh-peer.json5"

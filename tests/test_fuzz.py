@@ -12,6 +12,7 @@ import time
 
 import msgpack
 import numpy as np
+import pytest
 from svvla.protocol import (
     ErrorCode,
     ErrorReply,
@@ -26,6 +27,8 @@ from svvla.protocol.codec import ARRAY_EXT
 from svvla.protocol.session import SessionConfig
 
 from .test_two_process import observation
+
+pytestmark = pytest.mark.process  # a planner server process under hostile frames
 
 N_MESSAGES = 3000
 GOOD_EVERY = 50

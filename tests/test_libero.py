@@ -19,6 +19,8 @@ from svvla.sim.libero import SETTLE_STEPS, LiberoEnv, axis_angle_xyzw
 
 from .conftest import start_server
 
+pytestmark = pytest.mark.e2e  # LIBERO episodes end to end
+
 
 @pytest.fixture(scope="module")
 def libero_env() -> LiberoEnv:

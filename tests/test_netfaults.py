@@ -27,7 +27,10 @@ from .test_two_process import observation
 
 ROOT = Path(__file__).resolve().parents[1]
 why_not = netns_unavailable()
-pytestmark = pytest.mark.skipif(why_not is not None, reason=f"no network namespaces here: {why_not}")
+pytestmark = [
+    pytest.mark.network,
+    pytest.mark.skipif(why_not is not None, reason=f"no network namespaces here: {why_not}"),
+]
 STEPS = 80
 MIN_PACKETS = 400
 

@@ -14,6 +14,8 @@ from svvla.client import PlannerClient
 from svvla.client.local_planner import free_tcp_port
 from svvla.server import plugins
 
+pytestmark = pytest.mark.process  # a plugin served by its own server process
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

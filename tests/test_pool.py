@@ -15,6 +15,8 @@ from svvla.client import PlannerClient
 from .conftest import start_server
 from .test_two_process import observation
 
+pytestmark = pytest.mark.process  # several server processes
+
 PASS_MS = 600.0
 
 

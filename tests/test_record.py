@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 from svvla.sim.record import OBS_KEYS, CollectConfig, collect, episode_path
 
+pytestmark = pytest.mark.process  # dataset collection as subprocesses
+
 
 def quiet(_: str) -> None:
     pass

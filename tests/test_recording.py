@@ -30,6 +30,8 @@ from svvla.client.recording import (
     recording_summary,
 )
 
+pytestmark = pytest.mark.e2e  # episodes recorded through the CLI and a Rerun worker
+
 pytest.importorskip("rerun", reason="the test environment installs svvla[viz]")
 
 

@@ -6,6 +6,10 @@ import json
 import subprocess
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.e2e  # the small grid end to end
+
 ROOT = Path(__file__).resolve().parent.parent
 METHODS = 15  # scripts/reproduce.sh: every static/dynamic method
 REALTIME_METHODS = 5

@@ -24,6 +24,8 @@ from svvla.train.verifier import Windows, train_verifier
 from .conftest import start_server
 from .test_train import TINY, TINY_VERIFIER, verifier_config
 
+pytestmark = pytest.mark.process  # a planner server process
+
 
 def test_identity_reads_the_weights_a_server_reports() -> None:
     a = PlannerIdentity.from_parts("oft", "planner (weights sha256 8dee89c5836aa45e)")

@@ -27,7 +27,10 @@ from .conftest import start_server
 from .test_two_process import observation
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "tls"
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
+pytestmark = [
+    pytest.mark.network,
+    pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed"),
+]
 
 
 def make_certs(folder: Path) -> None:

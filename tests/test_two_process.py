@@ -21,6 +21,8 @@ from svvla.protocol.session import SessionConfig
 
 from .conftest import start_server
 
+pytestmark = pytest.mark.process  # a planner server per test, in its own process
+
 
 def observation(seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)

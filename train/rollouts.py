@@ -1,6 +1,7 @@
 """`svvla data rollouts`: the planner's own rollouts, every state labelled with what a replan would change.
 
-The planner drives (in-process, one pass per step); it executes its chunk until a fresh plan from the
+The planner drives (in-process, one pass per step), through the edge's own loop (`EdgeRuntime.run_episode`,
+with `RolloutLabeller` as its checker and labelling hook); it executes its chunk until a fresh plan from the
 current observation disagrees with the planned a_t by more than an execution threshold drawn per
 episode (so the states cover chunks of every age that the gate will meet), and replans there:
 `sv-self`'s rule. With `gate`, a trained replan gate decides the replans instead (the fresh plans
@@ -28,6 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from svvla.client.checks import Assessment, GateCheck, Step
+from svvla.client.config import EdgeConfig
+from svvla.client.plan_source import PlanSource, ReceivedPlan
+from svvla.client.runtime import EdgeRuntime
+from svvla.protocol import ServerInfo, ServerTiming
 
 EXEC_TAUS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4)
 ROLLOUT_FILE = "rollouts.json"
@@ -91,65 +97,150 @@ def downsample(image: np.ndarray, size: int) -> np.ndarray:
     return image.reshape(size, f, size, f, 3).mean((1, 3)).round().astype(np.uint8)
 
 
-def _episode(
-    env, planner, verifier, gate, seed: int, tau_exec: float, size: int, rows: dict[str, list], horizon: int = 0
-) -> tuple[bool, int]:
-    """One rollout; appends its samples to `rows`; (success, steps). `gate`: (TorchGate, tau, threshold,
-    correct) decides the replans instead of the fresh plan's deviation, and with `correct` its correction
-    head's action is executed between them. `horizon` > 0 also records the fresh plan's and the scripted
-    expert's next `horizon` actions."""
-    from svvla.client.deviation import deviation, normalize_action
-    from svvla.protocol import Observation
-    from svvla.protocol.actions import unnormalize
-    from svvla.sim.branch import expert_continuation
-    from svvla.sim.expert import ExpertConfig, ScriptedExpert
+class InProcessPlanner(PlanSource):
+    """A planner model in this process as the runtime's plan source (one pass per request)."""
 
-    low, high = np.asarray(planner.norm.action_low, np.float64), np.asarray(planner.norm.action_high, np.float64)
-    obs, _ = env.reset(seed=seed)
-    expert = ScriptedExpert(env, ExpertConfig(), np.random.default_rng(seed)) if horizon else None
-    chunk = context = None
-    idx, t = 0, 0
-    while True:
-        label = expert.act() if expert is not None else None  # every step, so its phase follows the real state
-        out = planner.plan([Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])])
-        fresh, fresh_ctx = out.actions[0], out.contexts[0]
-        corrected = None
-        if chunk is not None and idx < len(chunk):
-            d = deviation(normalize_action(fresh[0], low, high), chunk[idx], low, high)  # sv-self's E_t
-            for cam, img in obs["images"].items():
-                rows[f"image_{cam}"].append(downsample(img, size))
-            rows["proprio"].append(np.asarray(obs["proprio"], np.float32))
-            rows["context"].append(context)
-            rows["chunk"].append(normalize_action(chunk, low, high).astype(np.float32))
-            rows["index"].append(idx)
-            rows["deviation"].append(d)
-            rows["fresh"].append(normalize_action(fresh[0], low, high).astype(np.float32))
-            rows["seed"].append(seed)
-            rows["step"].append(t)
-            if expert is not None:
-                rows["fresh_chunk"].append(normalize_action(fresh[:horizon], low, high).astype(np.float32))
-                ahead = expert_continuation(env, expert, label, horizon)
-                rows["expert_chunk"].append(normalize_action(ahead, low, high).astype(np.float32))
-            if verifier is not None:
-                ref = verifier.reference_action(obs["images"][verifier.camera], context)
-                rows["verifier_deviation"].append(deviation(ref, chunk[idx], low, high))
-            if gate is not None:
-                model, tau, threshold, correct = gate
-                p, estimate = model.assess(obs, context, rows["chunk"][-1], idx, tau)
-                replan = p > threshold
-                if correct and estimate is not None:
-                    corrected = unnormalize(estimate, low, high)
-            else:
-                replan = d > tau_exec
-            if replan:
-                chunk = None
-        if chunk is None or idx >= len(chunk):
-            chunk, context, idx, corrected = fresh, fresh_ctx, 0, None
-        obs, _, terminated, truncated, info = env.step(chunk[idx] if corrected is None else corrected)
-        idx += 1
-        t += 1
-        if terminated or truncated:
-            return bool(info.get("success", terminated)), t
+    def __init__(self, planner: Any) -> None:
+        self.planner = planner
+        self._info = planner.spec().server_info("in-process")
+        self.passes = 0
+
+    def info(self) -> ServerInfo:
+        return self._info
+
+    def plan(self, obs: Any, *, timeout: float | None = None) -> ReceivedPlan:
+        from svvla.protocol import Observation
+
+        self.passes += 1
+        out = self.planner.plan(
+            [Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])]
+        )
+        return ReceivedPlan(
+            request_id=f"in-process-{self.passes}",
+            server_id="in-process",
+            actions=out.actions[0],
+            context=out.contexts[0],
+            server_timing=ServerTiming(queue_ms=0.0, inference_ms=0.0),
+            rtt_ms=0.0,
+        )
+
+
+class FreshPlans(PlanSource):
+    """The plan source rollouts run on: a fresh plan per checked state is both the state's label and, when
+    the state is replanned, the plan the runtime asks for next, so it is made once (`fresh` remembers the
+    last one, by the observation it was made from)."""
+
+    def __init__(self, inner: PlanSource) -> None:
+        self.inner = inner
+        self._last: tuple[Any, ReceivedPlan] | None = None
+
+    def info(self) -> ServerInfo:
+        return self.inner.info()
+
+    def fresh(self, obs: Any) -> ReceivedPlan:
+        if self._last is None or self._last[0] is not obs:
+            self._last = (obs, self.inner.plan(obs))
+        return self._last[1]
+
+    def plan(self, obs: Any, *, timeout: float | None = None) -> ReceivedPlan:
+        return self.fresh(obs)
+
+
+class RolloutLabeller:
+    """The rollouts' checker (`client/checks.py`'s interface) and labelling hook on `EdgeRuntime.run_episode`.
+
+    At every checked state it makes a fresh plan from the current observation and records the sample (the
+    observation, the stale chunk, its index, E*_t and the fresh a_0; the expert's and the fresh plan's next
+    actions, the paper verifier's E_t); the replan decision is sv-self's (E*_t against the episode's
+    execution threshold) or, with `gate`, the gate's (whose corrections the runtime then executes). Call
+    `begin(seed, tau_exec)` before each episode and pass `on_frame` to `run_episode`: the expert acts at
+    every step, so its phase follows the real state."""
+
+    stands_in = False
+    replan_skip = None
+
+    def __init__(
+        self,
+        env: Any,
+        plans: FreshPlans,
+        rows: dict[str, list],
+        image_size: int,
+        horizon: int = 0,
+        verifier: Any = None,
+        gate: Any = None,
+    ) -> None:
+        info = plans.info()
+        self.low, self.high = np.asarray(info.action_low, np.float64), np.asarray(info.action_high, np.float64)
+        self.env, self.plans, self.rows, self.size, self.horizon = env, plans, rows, image_size, horizon
+        self.verifier, self.gate = verifier, gate
+        self.corrects = gate is not None and gate.corrects
+        self.score_name = "E*_t" if gate is None else gate.score_name
+        self.threshold = 0.0
+        self.calls, self.ms = 0, 0.0
+        self._expert: Any = None
+        self._label: Any = None
+        self._seed = 0
+
+    def begin(self, seed: int, tau_exec: float) -> None:
+        self._seed, self._expert, self._label = seed, None, None
+        self.threshold = tau_exec if self.gate is None else self.gate.threshold
+
+    def on_frame(self, obs: Any) -> None:
+        """Every step, before anything is decided: the expert's action for the state (its phase moves)."""
+        if not self.horizon:
+            return
+        from svvla.sim.expert import ExpertConfig, ScriptedExpert
+
+        if self._expert is None:  # the first step of an episode (the environment has just been reset)
+            self._expert = ScriptedExpert(self.env, ExpertConfig(), np.random.default_rng(self._seed))
+        self._label = self._expert.act()
+
+    def start_episode(self) -> None:
+        self.calls, self.ms = 0, 0.0
+        if self.gate is not None:
+            self.gate.start_episode()
+
+    def start_chunk(self, step: Step) -> None:
+        return None
+
+    def shown(self, t: int) -> np.ndarray | None:
+        return None
+
+    def action(self, step: Step) -> np.ndarray | None:
+        return self.assess(step).action
+
+    def assess(self, step: Step) -> Assessment:
+        from svvla.client.deviation import deviation, normalize_action
+        from svvla.sim.branch import expert_continuation
+
+        low, high, rows, obs = self.low, self.high, self.rows, step.obs
+        fresh = self.plans.fresh(obs).actions
+        d = deviation(normalize_action(fresh[0], low, high), step.planned, low, high)  # sv-self's E_t
+        for cam, img in obs["images"].items():
+            rows[f"image_{cam}"].append(downsample(img, self.size))
+        rows["proprio"].append(np.asarray(obs["proprio"], np.float32))
+        rows["context"].append(step.context)
+        rows["chunk"].append(normalize_action(step.chunk, low, high).astype(np.float32))
+        rows["index"].append(step.idx)
+        rows["deviation"].append(d)
+        rows["fresh"].append(normalize_action(fresh[0], low, high).astype(np.float32))
+        rows["seed"].append(self._seed)
+        rows["step"].append(step.t)
+        if self.horizon:
+            rows["fresh_chunk"].append(normalize_action(fresh[: self.horizon], low, high).astype(np.float32))
+            ahead = expert_continuation(self.env, self._expert, self._label, self.horizon)
+            rows["expert_chunk"].append(normalize_action(ahead, low, high).astype(np.float32))
+        if self.verifier is not None:
+            ref = self.verifier.reference_action(obs["images"][self.verifier.camera], step.context)
+            rows["verifier_deviation"].append(deviation(ref, step.planned, low, high))
+        if self.gate is not None:
+            return self.gate.assess(step)
+        return Assessment(d, self.threshold, None)
+
+
+def _bounds(plans: PlanSource) -> tuple[np.ndarray, np.ndarray]:
+    info = plans.info()
+    return np.asarray(info.action_low, np.float64), np.asarray(info.action_high, np.float64)
 
 
 def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print) -> list[Path]:
@@ -179,8 +270,13 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
         model = TorchGate.load(cfg.gate)
         if cfg.gate_correct and not model.corrects:
             raise ValueError(f"{cfg.gate} has no correction head (svvla train gate --correct)")
-        gate = (model, cfg.gate_tau, model.threshold(cfg.gate_tau, cfg.gate_miss), cfg.gate_correct)
+        gate = model
     env = TabletopEnv(cfg.suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
+    plans = FreshPlans(InProcessPlanner(planner))
+    # the rollout rule: check every action past a chunk's first, no backoff, no gap; a gate's corrections as-is
+    edge = EdgeConfig(
+        policy="sv", tau=cfg.gate_tau, gate_miss=cfg.gate_miss, gate_correct=gate is not None and cfg.gate_correct
+    )
     rng = np.random.default_rng(cfg.first_seed)
     taus = rng.choice(EXEC_TAUS, size=cfg.episodes)  # drawn up front: a resumed run draws the same
     shards, start, ran = [], time.perf_counter(), 0
@@ -198,11 +294,14 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
                 rows["verifier_deviation"] = []
             if cfg.expert_horizon:
                 rows["fresh_chunk"], rows["expert_chunk"] = [], []
+            gate_check = GateCheck(gate, edge, *_bounds(plans)) if gate is not None else None
+            labeller = RolloutLabeller(env, plans, rows, cfg.image_size, cfg.expert_horizon, verifier, gate_check)
+            runtime = EdgeRuntime(env, plans, labeller, edge, plans.info())
             wins = []
             for e in range(s0, min(s0 + cfg.shard_episodes, cfg.episodes)):
                 seed, tau = cfg.first_seed + e, float(taus[e])
-                ok, _steps = _episode(env, planner, verifier, gate, seed, tau, cfg.image_size, rows, cfg.expert_horizon)
-                wins.append(ok)
+                labeller.begin(seed, tau)
+                wins.append(runtime.run_episode(seed, on_frame=labeller.on_frame).success)
             arrays = {k: np.asarray(v) for k, v in rows.items()}
             arrays["success"] = np.asarray(wins)
             tmp = path.with_suffix(".tmp.npz")
