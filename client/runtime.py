@@ -9,29 +9,21 @@ and execute its first action. The per-step decisions are `StepRule`'s (`client/s
 `replan_budget` (a token bucket of deviation replans: a stuck episode asks at a bounded rate), the
 execution horizon, and the paper's no-replanning ablation (`verifier-action`).
 
-Pacing is a parameter of the same loop. Paused (the default, as in the paper): a request blocks, the
-environment waits, the chunk starts at its index 0. Wall clock (`realtime`, `RealtimeRuntime`): the
-environment steps at `hz` whatever the planner does; requests go out on a background thread; a step
-with no valid action holds still; a chunk is planned for the observation it was asked with, so on
-arrival the actions for the steps the robot has executed since are skipped (index = moves since the
-request; with `align` "position", the index whose planned end-effector position is nearest the
-robot's, for a robot that ran another chunk meanwhile), and it replaces the rest of the current
-chunk. `prefetch` asks `lead` steps before the chunk ends (from the measured latency unless fixed;
-not when the lead is not shorter than the horizon, whose reply would start past it); a deviation
-drops the chunk and cancels an in-flight request asked from an older observation; with
-`keep_moving` the chunk is executed on, unchecked (corrected, with a correcting gate), until the new
-one arrives. With a `stretch`, each action executed while a prefetch or such a replan computes is
-spread over that many steps (the robot creeps: fewer of the old chunk's actions run before the new
-one takes over, so it starts nearer its beginning; the prefetch lead is counted in those slow
-actions). The safety rules are the loop's, not a mode's: never an action past the end of the chunk
-held; hold still (zero motion, gripper as it was) when no valid action is left; give the episode up
-after `max_consecutive_faults` failed requests in a row while holding.
+Pacing is a component the loop is given (`client/pacing.py`). Paused (the default, as in the paper): a
+request blocks, the environment waits, the chunk starts at its index 0. Wall clock (`realtime=RealtimeConfig`):
+the environment steps at `hz` whatever the planner does; requests go out on a background thread; a step
+with no valid action holds still; a chunk is planned for the observation it was asked with, so on arrival
+the actions for the steps the robot has executed since are skipped (index = moves since the request, or
+with `align` "position" the index whose planned position is nearest the robot's), and it replaces the rest
+of the current chunk; `prefetch`, `keep_moving` and `stretch` are the wall clock's (`WallClock`). The
+safety rules are the loop's, not a pacing's: never an action past the end of the chunk held; hold still
+(zero motion, gripper as it was) when no valid action is left; give the episode up after
+`max_consecutive_faults` failed requests in a row while holding.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future
@@ -44,6 +36,7 @@ from svvla.client.config import EdgeConfig, Policy, RealtimeConfig
 from svvla.client.deviation import deviation, normalize_action
 from svvla.client.errors import PlannerCancelled, PlannerException
 from svvla.client.gate import TorchGate
+from svvla.client.pacing import pacing_for
 from svvla.client.plan_source import PlanSource, ReceivedPlan
 from svvla.client.recording import StepFrame
 from svvla.client.step_rule import ChunkState, StepRule
@@ -176,6 +169,7 @@ class EdgeRuntime:
         self.planner = planner
         self.config = config
         self.realtime = realtime
+        self.pacing = pacing_for(realtime)
         self.info = info or planner.info()
         if config.chunk > self.info.chunk_size:
             raise ValueError(f"chunk {config.chunk} exceeds the planner's chunk size {self.info.chunk_size}")
@@ -248,10 +242,7 @@ class EdgeRuntime:
                 ep.t += 1
                 if ended:
                     break
-                if self.realtime is not None:  # wait for the next tick of the wall clock
-                    delay = start + ep.t / self.realtime.hz - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
+                self.pacing.wait_tick(start, ep.t)  # (paused: at once)
         finally:
             if ep.pending is not None:
                 self.planner.cancel(ep.pending.future)
@@ -314,7 +305,7 @@ class EdgeRuntime:
         """This step's check: (the action to execute instead of the planned one, the reason to ask for a
         plan). A replan drops the chunk, or with `keep_moving` goes on with it while the new one comes."""
         checker, step = self._checker(), self._step(ep)
-        if self.realtime is not None and self.realtime.keep_moving and ep.pending is not None:
+        if self.pacing.keep_moving and ep.pending is not None:
             if ep.pending.reason == "deviation":  # the replan is on its way: go on unchecked (corrected)
                 return (self._corrected(ep, checker.action(step)) if checker.corrects else None), None
         state = ep.state()
@@ -345,7 +336,7 @@ class EdgeRuntime:
         if ep.pending is not None:  # asked from an older observation than this one
             self.planner.cancel(ep.pending.future)
             ep.pending = None
-        if self.realtime is not None and self.realtime.keep_moving:
+        if self.pacing.keep_moving:
             moved = self._corrected(ep, found.action)
             return (step.planned if moved is None else moved), "deviation"
         ep.chunk = None
@@ -372,33 +363,19 @@ class EdgeRuntime:
         horizon = self.config.horizon
         if ep.chunk is None or reason == "deviation":
             ask = reason or ("start" if ep.stats.planner_calls == 0 and ep.stats.faults == 0 else "retry")
-        elif self.realtime is not None and self.realtime.prefetch and horizon - ep.idx <= self._lead(ep) < horizon:
-            ask = "prefetch"  # (a reply slower than the whole horizon would start past it: unusable)
+        elif self.pacing.prefetch_due(horizon - ep.idx, horizon, ep.latency_s):
+            ask = "prefetch"
         else:
             return
-        timeout = self.config.plan_timeout
-        if self.realtime is None:
-            future: Future = Future()
-            try:
-                future.set_result(self.planner.plan(ep.obs, timeout=timeout))
-            except PlannerException as exc:
-                future.set_exception(exc)
-            ep.pending = _Request(future, ep.t, ep.moves, None, ask, time.perf_counter())
+        sent = time.perf_counter()
+        future = self.pacing.request(self.planner, ep.obs, self.config.plan_timeout)
+        if self.pacing.blocking:
+            ep.pending = _Request(future, ep.t, ep.moves, None, ask, sent)
             self._receive(ep)
         else:
             proprio = np.asarray(ep.obs.get("proprio", ()), np.float64)
-            ep.pending = _Request(
-                self.planner.plan_async(ep.obs, timeout=timeout), ep.t, ep.moves, proprio, ask, time.perf_counter()
-            )
+            ep.pending = _Request(future, ep.t, ep.moves, proprio, ask, sent)
             self.emit("plan_requested", ep.t, reason=ask)
-
-    def _lead(self, ep: Episode) -> int:
-        assert self.realtime is not None
-        if self.realtime.lead_steps is not None:
-            return self.realtime.lead_steps
-        if ep.latency_s is None:
-            return 1
-        return math.ceil(ep.latency_s * self.realtime.hz / self.realtime.stretch) + 1
 
     def _receive(self, ep: Episode) -> None:
         """Take a reply that has arrived: a fault (counted), a cancelled request (nothing), a chunk too
@@ -427,13 +404,14 @@ class EdgeRuntime:
         self.count_plan(plan, ep.t, ep.stats)
         if done.reason == "deviation" and ep.replaced is not None:
             self._confirm(ep, plan.actions[0])
-        if offset > 0 and self.realtime is not None and self.realtime.align == "position":
-            offset = self.nearest_index(plan.actions, done.proprio_at_ask, ep.obs.get("proprio"))
+        offset = self.pacing.start_index(
+            plan.actions, self.config.horizon, offset, done.proprio_at_ask, ep.obs.get("proprio")
+        )
         ep.chunk, ep.context, ep.idx, ep.first = plan.actions[: self.config.chunk], plan.context, offset, offset
         ep.part = 0
         if self.checker is not None:
             self.checker.start_chunk(self._step(ep))
-        fields = {"asked_at": done.asked_at, "start_index": offset} if self.realtime is not None else {}
+        fields = {} if self.pacing.blocking else {"asked_at": done.asked_at, "start_index": offset}
         self.emit(
             "chunk_received",
             ep.t,
@@ -461,26 +439,11 @@ class EdgeRuntime:
 
     # ---- pieces --------------------------------------------------------------------------------
 
-    def nearest_index(self, actions: np.ndarray, proprio_at_ask: Any, proprio_now: Any) -> int:
-        """The index within the execution horizon whose planned end-effector position (the asked-from
-        position plus the chunk's position deltas before it) is nearest the robot's position now; the
-        earliest of equals. Proprio and actions start with the position (x, y, z)."""
-        assert self.realtime is not None
-        if proprio_at_ask is None or proprio_now is None or len(proprio_now) < 3:
-            raise ValueError("position alignment needs proprio that starts with the end-effector position")
-        deltas = np.asarray(actions[: self.config.horizon, :3], np.float64) * self.realtime.position_scale
-        path = np.asarray(proprio_at_ask[:3], np.float64) + np.cumsum(np.vstack([np.zeros(3), deltas[:-1]]), axis=0)
-        return int(np.argmin(np.linalg.norm(path - np.asarray(proprio_now[:3], np.float64), axis=1)))
-
     def _stretch(self, ep: Episode) -> int:
-        """Steps each action of the chunk held takes now: `stretch` while the next chunk is computed and
-        this one is executed on (real time: a prefetch, or the replan after a deviation with `keep_moving`),
-        else 1."""
-        rt = self.realtime
-        if rt is not None and ep.chunk is not None and ep.pending is not None:
-            if ep.pending.reason in ("prefetch", "deviation"):
-                return rt.stretch
-        return 1
+        """Steps each action of the chunk held takes now (the pacing's stretch while the next chunk computes
+        and this one runs on: a prefetch, or a deviation replan with `keep_moving`)."""
+        moving_on = ep.chunk is not None and ep.pending is not None and ep.pending.reason in ("prefetch", "deviation")
+        return self.pacing.stretch(moving_on)
 
     def slowed(self, action: np.ndarray, parts: int) -> np.ndarray:
         """One of `parts` equal parts of `action`'s motion (every dimension but the gripper's is a delta),

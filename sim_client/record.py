@@ -97,20 +97,6 @@ Policy = Callable[[dict], np.ndarray]
 """An observation (the environment's dict) -> an action chunk (K, 7) in environment units."""
 
 
-def planner_policy(checkpoint: Path) -> Policy:
-    """A trained `oft` planner as a collection policy (torch is imported only here)."""
-    from svvla.protocol import Observation
-    from svvla.server.oft import OFTPlanner
-
-    planner = OFTPlanner.load(checkpoint)
-
-    def policy(obs: dict) -> np.ndarray:
-        observation = Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])
-        return planner.plan([observation]).actions[0]
-
-    return policy
-
-
 def record_episode(
     env: TabletopEnv,
     seed: int,
@@ -215,7 +201,7 @@ def episode_path(out: Path, seed: int) -> Path:
     return out / "episodes" / f"{seed:07d}.hdf5"
 
 
-def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> Path:
+def collect(config: CollectConfig, progress: Callable[[str], None] = print, policy: Policy | None = None) -> Path:
     """Record (or resume) `config.episodes` seeds, then rebuild `demo.hdf5`; returns its path."""
     out = Path(config.out)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
@@ -239,7 +225,8 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print) -> P
     env = TabletopEnv(
         config.suite, config.task, image_size=config.image_size, max_steps=config.max_steps, dynamic=config.dynamic
     )
-    policy = planner_policy(config.policy) if config.policy is not None else None
+    if (policy is None) != (config.policy is None):
+        raise ValueError("a policy-driven collection needs the policy its config names (svvla.train.rollouts)")
     start = time.perf_counter()
     try:
         for i, seed in enumerate(todo, 1):

@@ -29,7 +29,12 @@ def _data_collect(args: argparse.Namespace) -> int:
             branch_length=args.branch_length,
             branch_every=args.branch_every,
         )
-        collect(config, progress=lambda line: print(line, flush=True))
+        policy = None
+        if config.policy is not None:  # the planner drives (DAgger): a model of the layer above the simulator
+            from svvla.train.rollouts import planner_policy
+
+            policy = planner_policy(config.policy)
+        collect(config, progress=lambda line: print(line, flush=True), policy=policy)
     except (ValueError, OSError) as exc:  # OSError: e.g. a --policy folder that holds no checkpoint
         print(f"svvla data collect: {exc}", file=sys.stderr)
         return 2
@@ -138,7 +143,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _checkpoints(args: argparse.Namespace) -> int:
-    from svvla.train.ship import pack, record_results, verify
+    from svvla.ship import pack, record_results, verify
 
     try:
         if args.action == "pack":
@@ -149,7 +154,7 @@ def _checkpoints(args: argparse.Namespace) -> int:
             size = manifest["total_bytes"] / 2**20
             print(f"packed into {args.root}: {size:.2f} MiB, results {sorted(manifest['results'])}")
         elif args.action == "add-gate":
-            from svvla.train.ship import add_gate
+            from svvla.ship import add_gate
 
             point = None
             if args.operating_point:
@@ -159,7 +164,7 @@ def _checkpoints(args: argparse.Namespace) -> int:
             manifest = add_gate(args.root, args.gate, point)
             print(f"{args.root}: replan gate added; {', '.join(manifest['models'])} listed")
         elif args.action == "add-ar":
-            from svvla.train.ship import add_ar
+            from svvla.ship import add_ar
 
             manifest = add_ar(args.root, args.planner)
             print(f"{args.root}: ar planner added; {', '.join(manifest['models'])} listed")

@@ -264,7 +264,7 @@ def test_an_ar_planner_ships_beside_the_other_models_and_is_verified(trained_ar,
     import shutil
 
     from svvla.checkpoints import checkpoint_root
-    from svvla.train.ship import add_ar, verify
+    from svvla.ship import add_ar, verify
 
     _, path, _ = trained_ar
     root = tmp_path / "checkpoints"

@@ -58,7 +58,8 @@ def test_embedded_default_starts_a_local_planner_and_reports(tmp_path: Path) -> 
         assert str(default_planner_checkpoint()) in out and "UNTRAINED" not in out and "untrained" not in out
     data = json.loads(report.read_text())
     assert set(data) == {"config", "episodes", "summary"}
-    assert data["config"]["policy"] == "sv" and data["config"]["tau"] is None  # no --tau given
+    assert data["config"]["policy"] is None and data["config"]["tau"] is None  # no --policy nor --tau given
+    assert data["config"]["edge"]["policy"] == "sv"  # what ran
     ran = data["config"]["edge"]
     if default_planner_checkpoint() is not None:  # what ran: the shipped correcting gate's defaults
         from svvla.client.gate import GATE_CORRECT_MIN

@@ -55,3 +55,78 @@ def test_tables_read_the_config_rows_ran_with_not_the_name() -> None:
     ]
     table3 = [line for line in markdown(rows).splitlines() if line.startswith("| sv-gate | ")][-1]
     assert table3.startswith("| sv-gate | 0.3 | 2 | 0 | 100.0%")  # the name alone would say tau 0.2, every 1
+
+
+# ---- the schema: flags, precedence and method names are derived from EdgeConfig's declarations ----
+
+
+def test_every_flagged_field_has_its_flag_and_only_given_flags_count() -> None:
+    import argparse
+
+    from svvla.client.config import add_flags, explicit_settings, flagged
+
+    parser = argparse.ArgumentParser()
+    add_flags(parser)
+    names = {f.name for f in flagged()}
+    assert {"policy", "tau", "gate_miss", "verify_every", "execute_horizon", "relative_check"} <= names
+    helps = {a.dest: a.help for a in parser._actions}
+    assert all(f.metadata["doc"] in helps[f.name] for f in flagged())  # the field's own text is its help
+    assert explicit_settings(parser.parse_args([])) == {}  # nothing given: the checker's defaults stand
+    got = explicit_settings(parser.parse_args(["--miss-rate", "0.3", "--relative-check", "--set", "gate_miss=0.2"]))
+    assert got == {"gate_miss": 0.2, "relative_check": True}  # --set wins over the flag
+
+
+def test_one_precedence_rule_the_checkers_defaults_then_the_users() -> None:
+    from svvla.client.config import resolve_config
+
+    gate = {"replan_backoff": 16, "tau": 0.1, "confirm_tau": 0.2}
+    assert resolve_config(gate, {}).tau == 0.1
+    cfg = resolve_config(gate, {"tau": 0.3}, plan_timeout=2.0)
+    assert (cfg.tau, cfg.replan_backoff, cfg.confirm_tau, cfg.plan_timeout) == (0.3, 16, 0.2, 2.0)
+    with pytest.raises(ValueError, match="confirm_tau"):  # what goes together is checked on the result
+        resolve_config(gate, {"replan_backoff": 0})
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {},
+        {"tau": 0.3},
+        {"gripper_check": True, "tau": 0.5, "execute_horizon": 16},
+        {"relative_check": True, "verify_every": 8, "min_replan_gap": 0},
+        {"gate_miss": 0.2, "replan_backoff": 8, "replan_budget": 6, "budget_refill": 24, "confirm_tau": 0.15},
+        {"min_replan_gap": 4, "replan_budget": 2, "budget_refill": 48},
+    ],
+)
+def test_a_configs_name_parts_spell_it_and_parse_back(settings: dict) -> None:
+    """Names are written from the schema and read by the grammar built from the same schema."""
+    from dataclasses import asdict
+
+    from svvla.client.config import spell_parts
+
+    base = method_named("sv-gate")
+    name = "sv-gate" + spell_parts(settings, asdict(base.edge))
+    assert asdict(method_named(name).edge) == {**asdict(base.edge), **settings}
+    assert spell_parts({}, asdict(base.edge)) == ""
+
+
+def test_a_gate_operating_point_is_an_edge_config_fragment_named_by_the_same_parts() -> None:
+    from svvla.client.gate import OperatingPoint
+
+    op = OperatingPoint(tau=0.1, confirm_tau=0.2)
+    assert op.method() == "sv-gate-correct-tau0.1-confirm0.2"
+    assert {k: getattr(method_named(op.method()).edge, k) for k in op.edge_settings()} == op.edge_settings()
+    assert OperatingPoint(tau="0.1", confirm_tau="0.2") == op  # typed from text (add-gate --operating-point)
+    assert OperatingPoint(tau=0.1, confirm_tau=0.2, confirm_reset=False, budget_after=0) == op  # retired, off
+    with pytest.raises(ValueError, match="no longer has"):
+        OperatingPoint(tau=0.1, confirm_reset=True)
+    with pytest.raises(ValueError, match="not EdgeConfig fields"):
+        OperatingPoint(tau=0.1, quick=2)
+
+
+def test_default_is_what_svvla_edge_runs() -> None:
+    from svvla.evaluation.methods import edge_default, shipped_operating_point
+
+    default = method_named("default")
+    assert default.name == "default" and default.edge == method_named(edge_default()).edge
+    assert edge_default() == shipped_operating_point().method()

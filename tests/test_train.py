@@ -281,7 +281,7 @@ def test_verifier_trains_on_a_frozen_timm_format_encoder(data: Path, frozen_plan
 
 
 def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path: Path) -> None:
-    from svvla.train.ship import MANIFEST, pack, record_results, verify
+    from svvla.ship import MANIFEST, pack, record_results, verify
 
     planner = train_planner(config(data, tmp_path / "p", 4, model=TINY.model_copy(update={"film": True})), log=str)
     verifier = train_verifier(
@@ -342,7 +342,7 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
 
     # a replan gate joins the packed models with its record; verify checks its files; a new pack drops it
     from svvla.client.gate import GateConfig, GateModel, TorchGate
-    from svvla.train.ship import add_gate
+    from svvla.ship import add_gate
 
     gate_dir = tmp_path / "gate"
     TorchGate(
@@ -420,7 +420,7 @@ def test_checkpoints_pack_and_verify_against_their_manifest(data: Path, tmp_path
 
 def test_the_shipped_checkpoints_load_and_match_their_manifest() -> None:
     from svvla.checkpoints import checkpoint_root
-    from svvla.train.ship import MANIFEST, SIZE_LIMIT, verify
+    from svvla.ship import MANIFEST, SIZE_LIMIT, verify
 
     root = checkpoint_root()
     if not (root / MANIFEST).is_file():

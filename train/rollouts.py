@@ -97,6 +97,21 @@ def downsample(image: np.ndarray, size: int) -> np.ndarray:
     return image.reshape(size, f, size, f, 3).mean((1, 3)).round().astype(np.uint8)
 
 
+def planner_policy(checkpoint: Path) -> Callable[[dict], np.ndarray]:
+    """A trained `oft` planner as a demonstration collector's policy (`svvla data collect --policy`): an
+    observation in, a chunk out (torch is imported only here)."""
+    from svvla.protocol import Observation
+    from svvla.server.oft import OFTPlanner
+
+    planner = OFTPlanner.load(checkpoint)
+
+    def policy(obs: dict) -> np.ndarray:
+        observation = Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])
+        return planner.plan([observation]).actions[0]
+
+    return policy
+
+
 class InProcessPlanner(PlanSource):
     """A planner model in this process as the runtime's plan source (one pass per request)."""
 
