@@ -20,7 +20,7 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}"
 svvla=.venv/bin/svvla
 [ -x "$svvla" ] || svvla=svvla
 all=base-k8,base-k64,sv,sv-tau0.1,sv-tau0.4,sv-every4,sv-every8,sv-no-context,sv-no-image,sv-no-replan,sv-gate
-all+=,sv-gate-correct,sv-self,ar,spec-decoding  # the shipped default, the bound, the Spec-VLA baseline
+all+=,default,sv-self,ar,spec-decoding  # what svvla-edge runs by default, the bound, the Spec-VLA baseline
 common=(--suites spatial,object,goal --episodes "$episodes" --out "$out" "$@")
 "$svvla" eval --methods "$all" "${limit[@]}" "${common[@]}"
 "$svvla" eval --methods "$all" --dynamic "${limit[@]}" "${common[@]}"

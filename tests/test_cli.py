@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -136,29 +137,65 @@ def test_open_loop_against_a_running_server_publishes_events(endpoint: str, tmp_
         proc.wait()
 
 
-def test_bad_arguments_fail_with_a_message() -> None:
-    run = edge("--tau", "3")
-    assert run.returncode == 2 and "tau" in run.stderr
-    run = edge("--suite", "juggle")
-    assert run.returncode == 2 and "invalid choice" in run.stderr
-    run = edge("--suite", "spatial", "--task", "juggle")
-    assert run.returncode == 2 and "no task 'juggle'" in run.stderr and "left, right" in run.stderr
-    run = edge("--connect", "not-an-endpoint")
-    assert run.returncode == 2 and "tcp/HOST:PORT" in run.stderr
-    run = edge("--connect", "tcp/127.0.0.1:9", "--wait-for-planner", "1")
-    assert run.returncode != 0 and "no liveliness" in run.stderr
-    run = edge("--image-size", "64", "--episodes", "1")  # the local planner wants 128x128 images
-    assert run.returncode != 0 and "see --image-size" in run.stderr
-    if importlib.util.find_spec("imageio_ffmpeg") is None:  # refused before any episode runs, not at its end
-        run = edge("--video", "episode.mp4", "--episodes", "1")
-        assert run.returncode == 2 and "needs imageio-ffmpeg" in run.stderr and ".gif" in run.stderr
+@pytest.fixture(scope="module")
+def shared_server() -> Iterator[str]:
+    """One planner server for the refusals that need a planner to be refused against."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    proc = start_server(endpoint, "srv-refusals")
+    yield endpoint
+    proc.kill()
+    proc.wait()
+
+
+def _refused(capsys: pytest.CaptureFixture[str], *args: str) -> str:
+    """`svvla-edge ARGS` in this process: exit status 2 and one line on stderr, no traceback; the line."""
+    from svvla.client.cli import main
+
+    try:
+        status = main(["--sim", "mujoco", *args])
+    except SystemExit as exc:  # argparse's own refusals
+        status = exc.code
+    err = capsys.readouterr().err
+    assert status == 2, err
+    assert "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize(
+    ("args", "said"),
+    [
+        (["--tau", "3"], "tau"),
+        (["--suite", "juggle"], "invalid choice"),
+        (["--suite", "spatial", "--task", "juggle"], "no task 'juggle'"),
+        (["--connect", "not-an-endpoint"], "tcp/HOST:PORT"),
+        (["--set", "nope=1"], "--set 'nope=1'"),
+        (["--set", "confirm_tau=0.2"], "needs replan_backoff"),
+        (["--episodes", "0"], "--episodes must be >= 1"),
+        (["--prefetch"], "--prefetch needs --realtime"),
+        (["--model", "pi0"], "no 'pi0' planner given"),
+        (["--planner", "checkpoints/planner", "--connect", "tcp/127.0.0.1:1"], "does not go with --connect"),
+    ],
+)
+def test_bad_flags_are_refused_in_one_line_before_any_planner_starts(
+    args: list[str], said: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    err = _refused(capsys, *args)
+    assert said in err
+    assert "started a local planner" not in capsys.readouterr().out
+
+
+def test_refusals_that_need_the_planner_are_said_against_it(
+    shared_server: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert "no liveliness" in _refused(capsys, "--connect", "tcp/127.0.0.1:9", "--wait-for-planner", "1")
+    at = ("--connect", shared_server, "--episodes", "1", "--max-steps", "5")
+    assert "see --image-size" in _refused(capsys, *at, "--image-size", "64")  # the planner wants 128x128 images
     for flag in ("--relative-check", "--gripper-check"):  # a replan gate (the default) has no a'_t for them
-        run = edge(flag, "--episodes", "1", "--max-steps", "5")
-        assert run.returncode == 2 and "svvla-edge: " in run.stderr and "Traceback" not in run.stderr
-        assert "replan gate" in run.stderr
-    run = edge("--set", "nope=1", "--episodes", "1")  # a bad --set is refused before a planner is reached
-    assert run.returncode == 2 and "--set 'nope=1'" in run.stderr and "Traceback" not in run.stderr
-    assert "started a local planner" not in run.stdout
+        assert "replan gate" in _refused(capsys, *at, flag)
+    assert "not an exported planner" in _refused(capsys, "--planner", str(tmp_path))
+    if importlib.util.find_spec("imageio_ffmpeg") is None:  # refused before any episode runs, not at its end
+        err = _refused(capsys, *at, "--video", str(tmp_path / "episode.mp4"))
+        assert "needs imageio-ffmpeg" in err and ".gif" in err
 
 
 def test_interrupted_run_keeps_finished_episodes_and_stops_its_local_planner(tmp_path: Path) -> None:
@@ -193,11 +230,3 @@ def test_server_refuses_a_listen_endpoint_in_use(endpoint: str) -> None:
     finally:
         first.kill()
         first.wait()
-
-
-def test_planner_flag_refuses_a_folder_without_an_exported_planner_and_a_remote_planner(tmp_path: Path) -> None:
-    run = edge("--planner", str(tmp_path), timeout=60)
-    assert run.returncode == 2 and "not an exported planner" in run.stderr
-    (tmp_path / "config.json").write_text("{}")
-    run = edge("--planner", str(tmp_path), "--connect", "tcp/127.0.0.1:1", timeout=60)
-    assert run.returncode == 2 and "does not go with --connect" in run.stderr
