@@ -93,82 +93,119 @@ class CollectConfig:
             raise ValueError(f"grasp_offset must lie in [0, {MAX_GRASP_OFFSET}] m (further off, the expert backs up)")
 
 
-Policy = Callable[[dict], np.ndarray]
-"""An observation (the environment's dict) -> an action chunk (K, 7) in environment units."""
+class LabelledEnv:
+    """The environment with a recorder around it: every state stepped from is recorded with the scripted
+    expert's clean action for it (the label), what was executed, the reward, and with `branch_length` every
+    `branch_every`-th state's whole-chunk label (the expert run on from it). Whoever drives, the expert
+    (`expert_driver`) or a planner through the edge's own loop (`svvla.train.rollouts.planner_driver`),
+    steps it like the environment it wraps."""
+
+    def __init__(
+        self, env: TabletopEnv, noise: float, grasp_offset: float = 0.0, branch_length: int = 0, branch_every: int = 4
+    ) -> None:
+        self.env, self.noise, self.grasp_offset = env, noise, grasp_offset
+        self.branch_length, self.branch_every = branch_length, branch_every
+        self.observation_space, self.action_space = env.observation_space, env.action_space
+        self.expert: ScriptedExpert | None = None
+        self._label: np.ndarray | None = None
+
+    def reset(self, *, seed: int, options: dict | None = None) -> tuple[dict, dict]:
+        self.obs, self.info = self.env.reset(seed=seed)
+        config = ExpertConfig(noise=self.noise, grasp_offset=self.grasp_offset)
+        self.expert = ScriptedExpert(self.env, config, np.random.default_rng(seed + 1_000_003))
+        self.seed, self.perturbation, self._label = seed, None, None
+        self.rows: dict[str, list[np.ndarray]] = {
+            k: [] for k in ("actions", "executed", "rewards", "dones", "states", *OBS_KEYS)
+        }
+        self.branches: tuple[list[int], list[np.ndarray]] = ([], [])
+        return self.obs, self.info
+
+    def label(self) -> np.ndarray:
+        """The expert's action for the current state (asked once a state, so its phase follows the real
+        state), and the state's branch when one is due."""
+        if self._label is None:
+            assert self.expert is not None
+            self._label = self.expert.act()
+            if self.branch_length and self.env.steps % self.branch_every == 0:
+                self.branches[0].append(self.env.steps)
+                self.branches[1].append(expert_continuation(self.env, self.expert, self._label, self.branch_length))
+        return self._label
+
+    def step(self, executed: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        label, obs, rows = self.label(), self.obs, self.rows
+        rows["agentview_rgb"].append(obs["images"]["agentview"])
+        rows["eye_in_hand_rgb"].append(obs["images"]["wrist"])
+        rows["ee_pos"].append(obs["proprio"][:3])
+        rows["ee_ori"].append(obs["proprio"][3:6])
+        rows["gripper_states"].append(obs["proprio"][6:8])
+        rows["states"].append(np.concatenate([self.env.data.qpos, self.env.data.qvel]))
+        rows["actions"].append(label)
+        rows["executed"].append(np.asarray(executed, np.float32))
+        self.obs, reward, terminated, truncated, self.info = self.env.step(executed)
+        self._label = None
+        self.perturbation = self.info.get("perturbation", self.perturbation)
+        rows["rewards"].append(np.float32(reward))
+        rows["dones"].append(np.uint8(terminated))
+        return self.obs, reward, terminated, truncated, self.info
+
+    def episode(self, driven_by_policy: bool) -> tuple[dict[str, np.ndarray], dict]:
+        """The episode just run, as arrays and attributes."""
+        dtypes = {
+            "rewards": np.float32,
+            "dones": np.uint8,
+            "states": np.float64,
+            "agentview_rgb": np.uint8,
+            "eye_in_hand_rgb": np.uint8,
+        }
+        arrays = {k: np.stack(v).astype(dtypes.get(k, np.float32)) for k, v in self.rows.items()}
+        if self.branch_length:
+            arrays["branch_steps"] = np.asarray(self.branches[0], np.int32)
+            arrays["branch_actions"] = np.stack(self.branches[1]).astype(np.float32)
+        info = self.info
+        attrs = {
+            "seed": self.seed,
+            "suite": info["suite"],
+            "task": info["task"],
+            "instruction": info["instruction"],
+            "success": bool(info["success"]),
+            "num_samples": len(self.rows["actions"]),
+            "driver": "policy" if driven_by_policy else "expert",
+        }
+        if self.perturbation is not None:  # dynamic scenes: what moved, when (replays need a moved fixture's place)
+            attrs["perturbation"] = json.dumps(self.perturbation)
+        return arrays, attrs
+
+
+Driver = Callable[[LabelledEnv, int], None]
+"""Runs one episode of the labelled environment from its reset with this seed (the expert, or a planner)."""
+
+
+def expert_driver(env: LabelledEnv, seed: int) -> None:
+    """The scripted expert drives: its label, plus its action noise, is executed."""
+    env.reset(seed=seed)
+    while True:
+        assert env.expert is not None
+        _, _, terminated, truncated, _ = env.step(env.expert.perturb(env.label()))
+        if terminated or truncated:
+            return
 
 
 def record_episode(
     env: TabletopEnv,
     seed: int,
     noise: float,
-    policy: Policy | None = None,
-    horizon: int = 8,
+    driver: Driver | None = None,
     grasp_offset: float = 0.0,
     branch_length: int = 0,
     branch_every: int = 4,
 ) -> tuple[dict[str, np.ndarray], dict]:
-    """One episode as arrays (every state with the expert's label) and its attributes. The expert
-    (plus `noise` and off-centre descents up to `grasp_offset`) drives, or with `policy` the policy
-    does, executing `horizon` actions per chunk; with `branch_length` every `branch_every`-th state
-    also gets the expert's continuation from it (`branch_steps`, `branch_actions`)."""
-    obs, info = env.reset(seed=seed)
-    config = ExpertConfig(noise=noise, grasp_offset=grasp_offset)
-    expert = ScriptedExpert(env, config, np.random.default_rng(seed + 1_000_003))
-    rows: dict[str, list[np.ndarray]] = {
-        k: [] for k in ("actions", "executed", "rewards", "dones", "states", *OBS_KEYS)
-    }
-    branches: tuple[list[int], list[np.ndarray]] = ([], [])
-    chunk: np.ndarray | None = None
-    perturbation: dict | None = None
-    while True:
-        label = expert.act()  # every step, so the expert's phase follows the real state
-        if branch_length and env.steps % branch_every == 0:
-            branches[0].append(env.steps)
-            branches[1].append(expert_continuation(env, expert, label, branch_length))
-        if policy is None:
-            executed = expert.perturb(label)
-        else:
-            i = env.steps % horizon
-            if i == 0 or chunk is None:
-                chunk = policy(obs)
-            executed = np.asarray(chunk[i], np.float32)
-        rows["agentview_rgb"].append(obs["images"]["agentview"])
-        rows["eye_in_hand_rgb"].append(obs["images"]["wrist"])
-        rows["ee_pos"].append(obs["proprio"][:3])
-        rows["ee_ori"].append(obs["proprio"][3:6])
-        rows["gripper_states"].append(obs["proprio"][6:8])
-        rows["states"].append(np.concatenate([env.data.qpos, env.data.qvel]))
-        rows["actions"].append(label)
-        rows["executed"].append(executed)
-        obs, reward, terminated, truncated, info = env.step(executed)
-        perturbation = info.get("perturbation", perturbation)
-        rows["rewards"].append(np.float32(reward))
-        rows["dones"].append(np.uint8(terminated))
-        if terminated or truncated:
-            break
-    dtypes = {
-        "rewards": np.float32,
-        "dones": np.uint8,
-        "states": np.float64,
-        "agentview_rgb": np.uint8,
-        "eye_in_hand_rgb": np.uint8,
-    }
-    arrays = {k: np.stack(v).astype(dtypes.get(k, np.float32)) for k, v in rows.items()}
-    if branch_length:
-        arrays["branch_steps"] = np.asarray(branches[0], np.int32)
-        arrays["branch_actions"] = np.stack(branches[1]).astype(np.float32)
-    attrs = {
-        "seed": seed,
-        "suite": info["suite"],
-        "task": info["task"],
-        "instruction": info["instruction"],
-        "success": bool(info["success"]),
-        "num_samples": len(rows["actions"]),
-        "driver": "policy" if policy is not None else "expert",
-    }
-    if perturbation is not None:  # dynamic scenes: what moved, when (replays need a moved fixture's place)
-        attrs["perturbation"] = json.dumps(perturbation)
-    return arrays, attrs
+    """One episode as arrays (every state with the expert's label) and its attributes. The expert (plus
+    `noise` and off-centre descents up to `grasp_offset`) drives, or `driver` does; with `branch_length`
+    every `branch_every`-th state also gets the expert's continuation from it (`branch_steps`,
+    `branch_actions`)."""
+    labelled = LabelledEnv(env, noise, grasp_offset, branch_length, branch_every)
+    (driver or expert_driver)(labelled, seed)
+    return labelled.episode(driven_by_policy=driver is not None)
 
 
 def _write_group(group: h5py.Group, arrays: dict[str, np.ndarray], attrs: dict) -> None:
@@ -201,7 +238,7 @@ def episode_path(out: Path, seed: int) -> Path:
     return out / "episodes" / f"{seed:07d}.hdf5"
 
 
-def collect(config: CollectConfig, progress: Callable[[str], None] = print, policy: Policy | None = None) -> Path:
+def collect(config: CollectConfig, progress: Callable[[str], None] = print, driver: Driver | None = None) -> Path:
     """Record (or resume) `config.episodes` seeds, then rebuild `demo.hdf5`; returns its path."""
     out = Path(config.out)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
@@ -225,20 +262,13 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print, poli
     env = TabletopEnv(
         config.suite, config.task, image_size=config.image_size, max_steps=config.max_steps, dynamic=config.dynamic
     )
-    if (policy is None) != (config.policy is None):
-        raise ValueError("a policy-driven collection needs the policy its config names (svvla.train.rollouts)")
+    if (driver is None) != (config.policy is None):
+        raise ValueError("a policy-driven collection needs a driver for the planner its config names")
     start = time.perf_counter()
     try:
         for i, seed in enumerate(todo, 1):
             arrays, attrs = record_episode(
-                env,
-                seed,
-                config.noise,
-                policy,
-                config.horizon,
-                config.grasp_offset,
-                config.branch_length,
-                config.branch_every,
+                env, seed, config.noise, driver, config.grasp_offset, config.branch_length, config.branch_every
             )
             _atomic_h5(episode_path(out, seed), lambda f, a=arrays, t=attrs: _write_group(f, a, t))
             rate = (time.perf_counter() - start) / i
@@ -249,7 +279,7 @@ def collect(config: CollectConfig, progress: Callable[[str], None] = print, poli
     finally:
         env.close()
     env_args = {"suite": config.suite, "task": config.task, "image_size": config.image_size, "dynamic": config.dynamic}
-    return merge(out, seeds, env_args=env_args, progress=progress, keep_failed=policy is not None)
+    return merge(out, seeds, env_args=env_args, progress=progress, keep_failed=driver is not None)
 
 
 def merge(

@@ -29,12 +29,12 @@ def _data_collect(args: argparse.Namespace) -> int:
             branch_length=args.branch_length,
             branch_every=args.branch_every,
         )
-        policy = None
-        if config.policy is not None:  # the planner drives (DAgger): a model of the layer above the simulator
-            from svvla.train.rollouts import planner_policy
+        driver = None
+        if config.policy is not None:  # the planner drives (DAgger), through the edge's own loop
+            from svvla.train.rollouts import planner_driver
 
-            policy = planner_policy(config.policy)
-        collect(config, progress=lambda line: print(line, flush=True), policy=policy)
+            driver = planner_driver(config.policy, config.horizon)
+        collect(config, progress=lambda line: print(line, flush=True), driver=driver)
     except (ValueError, OSError) as exc:  # OSError: e.g. a --policy folder that holds no checkpoint
         print(f"svvla data collect: {exc}", file=sys.stderr)
         return 2

@@ -140,3 +140,25 @@ class ScriptedGate(TorchGate):
             fresh = np.array(chunk_norm[idx], np.float64)
             fresh[1] = 0.5
         return (0.9 if t in self.high_at else 0.1), fresh
+
+
+class ChunkFunction(PlanSource):
+    """A plan source whose chunks a function of the observation writes (`(obs) -> (K, 7)`), counting calls."""
+
+    def __init__(self, write: Any) -> None:
+        self.write = write
+        self.calls = 0
+
+    def info(self) -> ServerInfo:
+        return info().model_copy(update={"image_shapes": {}})
+
+    def plan(self, obs: Any, *, timeout: float | None = None) -> ReceivedPlan:
+        self.calls += 1
+        return ReceivedPlan(
+            request_id=f"f{self.calls}",
+            server_id="fake",
+            actions=np.asarray(self.write(obs), np.float32),
+            context=np.zeros(3, np.float32),
+            server_timing=ServerTiming(queue_ms=0.0, inference_ms=0.0),
+            rtt_ms=0.0,
+        )

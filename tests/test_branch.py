@@ -14,6 +14,9 @@ from svvla.sim.branch import expert_continuation
 from svvla.sim.env import TabletopEnv
 from svvla.sim.expert import ExpertConfig, ScriptedExpert
 from svvla.sim.record import CollectConfig, record_episode
+from svvla.train.rollouts import planner_driver
+
+from tests.fakes import ChunkFunction
 
 
 @pytest.mark.parametrize("dynamic", [False, True])
@@ -63,7 +66,7 @@ def test_policy_episodes_record_branches_and_the_trainer_supervises_them_whole(t
         return chunk
 
     env = TabletopEnv("goal", image_size=32, max_steps=20)
-    arrays, _ = record_episode(env, 3, 0.0, drift, horizon=5, branch_length=12, branch_every=3)
+    arrays, _ = record_episode(env, 3, 0.0, planner_driver(ChunkFunction(drift), 5), branch_length=12, branch_every=3)
     env.close()
     steps = arrays["branch_steps"]
     assert steps.tolist() == list(range(0, 20, 3))
@@ -114,7 +117,7 @@ def test_own_closed_loop_episodes_supervise_whole_chunks_with_what_ran_and_stop_
         return chunk
 
     env = TabletopEnv("goal", image_size=32, max_steps=20)
-    arrays, _ = record_episode(env, 3, 0.0, fresh_plan, horizon=1)
+    arrays, _ = record_episode(env, 3, 0.0, planner_driver(ChunkFunction(fresh_plan), 1))
     env.close()
     attrs = {"seed": 3, "suite": "goal", "task": "t", "instruction": "x", "num_samples": 20, "driver": "policy"}
     with h5py.File(tmp_path / "demo.hdf5", "w") as f:

@@ -137,21 +137,22 @@ def test_policy_driven_episodes_execute_the_policy_and_keep_expert_labels(tmp_pa
     expert labels every visited state, and failed episodes are kept (their states are the point)."""
     from svvla.sim.env import TabletopEnv
     from svvla.sim.record import record_episode
+    from svvla.train.rollouts import planner_driver
 
-    calls: list[int] = []
+    from tests.fakes import ChunkFunction
 
     def drift(obs: dict) -> np.ndarray:  # a poor policy: drift sideways and never grasp
-        calls.append(len(calls))
         chunk = np.zeros((64, 7), np.float32)
         chunk[:, 1] = 0.3
         chunk[:, 6] = -1.0
         return chunk
 
     env = TabletopEnv("goal", image_size=32, max_steps=20)
-    arrays, attrs = record_episode(env, seed=3, noise=0.0, policy=drift, horizon=5)
+    planner = ChunkFunction(drift)
+    arrays, attrs = record_episode(env, seed=3, noise=0.0, driver=planner_driver(planner, 5))
     env.close()
     assert attrs["driver"] == "policy" and not attrs["success"] and attrs["num_samples"] == 20
-    assert len(calls) == 4  # 20 steps, a new chunk every 5
+    assert planner.calls == 4  # 20 steps, a new chunk every 5
     np.testing.assert_allclose(arrays["executed"][:, 1], 0.3)
     assert np.abs(arrays["actions"] - arrays["executed"]).max() > 0.1  # the labels are the expert's own
     expert_only, _ = record_episode(TabletopEnv("goal", image_size=32, max_steps=20), seed=3, noise=0.0)
@@ -167,6 +168,7 @@ def test_policy_driven_episodes_execute_the_policy_and_keep_expert_labels(tmp_pa
                 out=tmp_path / str(kept), suite="goal", episodes=2, image_size=32, max_steps=10, policy=policy
             ),
             progress=lambda _: None,
+            driver=None if policy is None else planner_driver(policy, 8),
         )
         with h5py.File(out) as f:
             assert len(f["data"]) == kept  # failed expert episodes are left out, policy-driven ones kept

@@ -97,19 +97,22 @@ def downsample(image: np.ndarray, size: int) -> np.ndarray:
     return image.reshape(size, f, size, f, 3).mean((1, 3)).round().astype(np.uint8)
 
 
-def planner_policy(checkpoint: Path) -> Callable[[dict], np.ndarray]:
-    """A trained `oft` planner as a demonstration collector's policy (`svvla data collect --policy`): an
-    observation in, a chunk out (torch is imported only here)."""
-    from svvla.protocol import Observation
-    from svvla.server.oft import OFTPlanner
+def planner_driver(source: Path | PlanSource, horizon: int) -> Any:
+    """A planner as a demonstration collector's driver (`svvla data collect --policy P --horizon H`, DAgger):
+    the edge's own loop runs it open loop, `horizon` actions a chunk, on the labelled environment
+    (`svvla.sim.record.LabelledEnv`), which records the expert's label of every state visited. `source`: an
+    exported `oft` planner (run in this process), or any plan source."""
+    if isinstance(source, Path):
+        from svvla.server.oft import OFTPlanner
 
-    planner = OFTPlanner.load(checkpoint)
+        source = InProcessPlanner(OFTPlanner.load(source))
+    plans, info = source, source.info()
+    config = EdgeConfig(policy="open-loop", execute_horizon=horizon, chunk=min(64, info.chunk_size))
 
-    def policy(obs: dict) -> np.ndarray:
-        observation = Observation(images=obs["images"], proprio=obs["proprio"], instruction=obs["instruction"])
-        return planner.plan([observation]).actions[0]
+    def drive(env: Any, seed: int) -> None:
+        EdgeRuntime(env, plans, None, config, info).run_episode(seed)
 
-    return policy
+    return drive
 
 
 class InProcessPlanner(PlanSource):
