@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 import json
 import re
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from svvla.client.config import EdgeConfig, RealtimeConfig, parse_settings, parts_pattern, parts_settings
@@ -229,11 +229,3 @@ def resolve(names: list[str], realtime: bool = False) -> list[Method]:
             raise ValueError(f"method {name!r} has no real-time variant")
         out.append(m)
     return out
-
-
-def describe(method: Method) -> dict[str, Any]:
-    """The configuration a method runs (its EdgeConfig fields that differ from the defaults, and its checker),
-    for tables that say which configuration a name stands for."""
-    defaults = {f.name: f.default for f in fields(EdgeConfig)}
-    changed = {k: v for k, v in asdict(method.edge).items() if v != defaults[k]}
-    return {"checker": method.verifier, **changed}

@@ -62,6 +62,7 @@ class _Bench:
         self.cfg, self.progress = cfg, progress
         self.served: dict[tuple[str, tuple[tuple[str, str], ...]], Any] = {}
         self.verifiers: dict[str, Any] = {}
+        self.checker_what: dict[str, str] = {"self": "sv-self: a fresh plan per check"}
         self.envs: dict[str, Any] = {}
         self.self_verifiers: dict[str, Any] = {}
         self.recorder: Any = None  # the Rerun recorder, started with the first episode recorded
@@ -107,6 +108,7 @@ class _Bench:
             model, what = open_checker(path, link.info, method.verifier, allow_any=self.cfg.any_planner)
             self.progress(f"checker for {method.verifier}: {what}")
             self.verifiers[method.verifier] = model
+            self.checker_what[method.verifier] = what
         return self.verifiers[method.verifier]
 
     def episode(
@@ -145,7 +147,9 @@ class _Bench:
         info = link.info
         row = {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json(), "seed": seed}
         planner = {"model": info.model, "server_id": info.server_id, "checkpoint": info.checkpoint}
-        return {**row, "config": asdict(edge), "planner": planner}  # what it ran with: tables read it, not the name
+        checker = self.checker_what.get(method.verifier) if method.verifier else None
+        # what it ran with: tables read it, not the name
+        return {**row, "config": asdict(edge), "checker": checker, "planner": planner}
 
     def _recorder(self) -> Any:
         """The one Rerun recorder (its worker process) every recorded episode of this run shares."""

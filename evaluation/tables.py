@@ -125,7 +125,38 @@ def markdown(rows: list[dict[str, Any]], cost: tuple[float, float] = PAPER_COST)
     ]
     for scene, part in by_scene(rows).items():
         lines += _tables(part, cost, scene)
+    lines += configurations(rows)
     return "\n".join(lines) + "\n"
+
+
+def configurations(rows: list[dict[str, Any]]) -> list[str]:
+    """What each method name ran (its rows' recorded `EdgeConfig`, the fields that differ from the defaults,
+    and the planner that served it): `default` says which configuration it was."""
+    from dataclasses import fields
+
+    from svvla.client.config import EdgeConfig
+
+    defaults = {f.name: f.default for f in fields(EdgeConfig) if f.name != "plan_timeout"}
+    seen: dict[str, tuple[str, str, str]] = {}
+    for r in rows:
+        if r["method"] in seen or "config" not in r:
+            continue
+        changed = {k: v for k, v in r["config"].items() if k in defaults and v != defaults[k]}
+        planner = r.get("planner", {})
+        served = f"{planner.get('model', '?')} {planner.get('checkpoint') or 'untrained'}" if planner else "—"
+        settings = ", ".join(f"{k}={v}" for k, v in changed.items()) or "the defaults"
+        seen[r["method"]] = (settings, r.get("checker") or "—", served)
+    if not seen:
+        return []
+    lines = [
+        "",
+        "## Configurations",
+        "",
+        "| method | EdgeConfig (what differs from the defaults) | checker | planner |",
+        "|---|---|---|---|",
+    ]
+    lines += [f"| {m} | {cfg} | {checker} | {served} |" for m, (cfg, checker, served) in seen.items()]
+    return lines
 
 
 def scene_title(scene: str) -> str:

@@ -53,8 +53,10 @@ def test_tables_read_the_config_rows_ran_with_not_the_name() -> None:
         }
         for s in range(3)
     ]
-    table3 = [line for line in markdown(rows).splitlines() if line.startswith("| sv-gate | ")][-1]
+    tables, configurations = markdown(rows).split("## Configurations")
+    table3 = [line for line in tables.splitlines() if line.startswith("| sv-gate | ")][-1]
     assert table3.startswith("| sv-gate | 0.3 | 2 | 0 | 100.0%")  # the name alone would say tau 0.2, every 1
+    assert "| sv-gate | tau=0.3, verify_every=2, replan_backoff=16 |" in configurations  # what the name ran
 
 
 # ---- the schema: flags, precedence and method names are derived from EdgeConfig's declarations ----

@@ -31,7 +31,12 @@ def test_reproduce_small_writes_every_table_and_figure(tmp_path: Path) -> None:
         "static-realtime-1373ms": 3 * REALTIME_METHODS,
     }
     assert all(r["steps"] <= 40 for r in rows)
-    tables = (out / "tables.md").read_text()
+    tables, configurations = (out / "tables.md").read_text().split("## Configurations")
+    from svvla.evaluation.methods import shipped_operating_point
+
+    default = next(line for line in configurations.splitlines() if line.startswith("| default | "))
+    point = shipped_operating_point()  # `default` says which configuration it ran: the shipped gate's point
+    assert f"tau={point.tau}" in default and "gate_correct=True" in default and "replan gate" in default
     for title in ("Static scenes", "Dynamic scenes", "Static scenes, real time at 20 Hz (planner ≥ 1373ms per pass)"):
         assert f"## {title}" in tables
     assert tables.count("### Table 3") == 3 and tables.count("| sv-no-replan |") == 6  # Tables 1-3, twice
