@@ -14,7 +14,9 @@ from svvla.client.gate import TorchGate
 from svvla.client.verifier import VARIANTS, TorchVerifier, Verifier, VerifierConfig, variant_flags
 
 
-def load_checker(path: Path | None, context_dim: int, variant: str | None = None) -> tuple[Verifier | TorchGate, str]:
+def load_checker(
+    path: Path | None, context_dim: int | None, variant: str | None = None
+) -> tuple[Verifier | TorchGate, str]:
     """The checker and a line saying what it is. `variant` None: what `path` holds, else the shipped
     gate, else the shipped verifier; a variant name ("gate", "full", "no-context", ...): that one."""
     if variant is None:
@@ -27,19 +29,20 @@ def load_checker(path: Path | None, context_dim: int, variant: str | None = None
         if path is None or not TorchGate.is_gate_folder(path):
             raise ValueError(f"a replan gate is needed (svvla train gate); {path or 'none is shipped'} holds none")
         gate = TorchGate.load(path)
-        gate.check_context(context_dim)
+        if context_dim is not None:  # (None: not checked here)
+            gate.check_context(context_dim)
         return gate, f"replan gate {path}"
     if variant not in VARIANTS:
         raise ValueError(f"unknown verifier variant {variant!r}; known: gate, {', '.join(VARIANTS)}")
     path = path or default_verifier_checkpoint(variant)
     if path is None:
         use_image, use_context, use_plan = VARIANTS[variant]
-        config = VerifierConfig(
-            context_dim=context_dim, use_image=use_image, use_context=use_context, use_plan=use_plan
-        )
+        dim = context_dim if context_dim is not None else VerifierConfig().context_dim
+        config = VerifierConfig(context_dim=dim, use_image=use_image, use_context=use_context, use_plan=use_plan)
         return TorchVerifier.fresh(config), f"UNTRAINED {variant} verifier (no checkpoint given or shipped)"
     verifier = TorchVerifier.load(path)
-    verifier.check_context(context_dim)
+    if context_dim is not None:
+        verifier.check_context(context_dim)
     if variant_flags(verifier.cfg) != VARIANTS[variant]:
         raise ValueError(f"{path} is not a {variant} verifier")
     return verifier, f"{variant} verifier, trained checkpoint {path}"

@@ -137,7 +137,16 @@ def open_checker(
     try:
         model, what = load_checker(path, info.context_dim, variant)
     except ValueError as exc:
+        if "F0 of size" not in str(exc):
+            raise EdgeRefused(str(exc)) from None
+        model, what = load_checker(path, None, variant)  # say first whose it is (its F0 cannot fit either)
+        _check_identity(model, what, info, allow_any=False)
         raise EdgeRefused(str(exc)) from None
+    _check_identity(model, what, info, allow_any)
+    return model, what
+
+
+def _check_identity(model: CheckerModel, what: str, info: ServerInfo, allow_any: bool) -> None:
     trained_for = model.trained_for
     serving = PlannerIdentity.of(info)
     if trained_for is not None and not trained_for.matches(serving):
@@ -148,7 +157,6 @@ def open_checker(
                 "svvla data rollouts + svvla train gate) or pass --any-planner"
             )
         log.warning("%s (--any-planner)", message)
-    return model, what
 
 
 def checker_defaults(model: CheckerModel | None, policy: str, correct: bool = True) -> dict[str, Any]:
@@ -163,12 +171,20 @@ def checker_defaults(model: CheckerModel | None, policy: str, correct: bool = Tr
 
 
 def edge_config(
-    model: CheckerModel | None, explicit: Mapping[str, Any], plan_timeout: float, correct: bool = True
+    model: CheckerModel | None,
+    explicit: Mapping[str, Any],
+    plan_timeout: float,
+    correct: bool = True,
+    chunk_size: int | None = None,
 ) -> EdgeConfig:
-    """The one precedence rule, as `svvla-edge` runs it: EdgeConfig's defaults < the checker's < the user's."""
+    """The one precedence rule, as `svvla-edge` runs it: EdgeConfig's defaults < the planner's and the checker's
+    (a planner of shorter chunks uses all of each; a gate's backoff and operating point) < the user's."""
     policy = explicit.get("policy", EdgeConfig.policy)
+    defaults = checker_defaults(model, policy, correct)
+    if chunk_size is not None and chunk_size < EdgeConfig.chunk:
+        defaults["chunk"] = chunk_size
     try:
-        return resolve_config(checker_defaults(model, policy, correct), explicit, plan_timeout=plan_timeout)
+        return resolve_config(defaults, explicit, plan_timeout=plan_timeout)
     except ValueError as exc:
         raise EdgeRefused(str(exc)) from None
 
@@ -268,7 +284,8 @@ class EdgeSession:
                     variant = checker if isinstance(checker, str) else None
                     model, what = open_checker(path, link.info, variant, allow_any)
             if config is None:
-                config = edge_config(model, explicit, explicit.get("plan_timeout", EdgeConfig.plan_timeout), correct)
+                timeout = explicit.get("plan_timeout", EdgeConfig.plan_timeout)
+                config = edge_config(model, explicit, timeout, correct, link.info.chunk_size)
             if realtime is not None and config.policy == "verifier-action":
                 raise EdgeRefused("real time runs policies sv and open-loop")
             env = open_environment(scene, link.info) if isinstance(scene, SceneSpec) else scene

@@ -240,7 +240,17 @@ class PlannerClient(PlanSource):
             except _ServerGone as again:
                 raise PlannerUnavailable(f"{gone}; the retry on {retry} failed too: {again}") from None
 
+    def _cameras_for(self, observation: Observation, sid: str | None) -> Observation:
+        """The observation with the cameras the planner declares (`ServerInfo.image_shapes`) and no others: an
+        edge renders what it has, a planner reads what it asked for (and refuses the rest)."""
+        info = self._info.get(sid) if sid else next(iter(self._info.values()), None)
+        if info is None or set(observation.images) <= set(info.image_shapes):
+            return observation
+        images = {cam: img for cam, img in observation.images.items() if cam in info.image_shapes}
+        return observation.model_copy(update={"images": images})
+
     def _attempt(self, observation: Observation, rid: str, sid: str | None, timeout: float) -> ReceivedPlan:
+        observation = self._cameras_for(observation, sid)
         key = keys.plan_key(self.model, sid or "*")
         frame = encode(PlanRequest(request_id=rid, observation=observation, timeout_ms=timeout * 1000.0))
         token = zenoh.CancellationToken()

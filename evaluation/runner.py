@@ -16,6 +16,7 @@ from typing import Any
 
 from svvla.evaluation.methods import Method, method_named, resolve
 from svvla.evaluation.tables import by_scene, load_results, markdown, scene_of
+from svvla.protocol.identity import PlannerIdentity
 
 HELD_OUT_SEED = 10_000  # demonstrations are recorded from seed 0 up; evaluation starts far above
 
@@ -28,6 +29,12 @@ class EvalConfig:
     episodes: int = 50
     first_seed: int = HELD_OUT_SEED
     planner: Path | None = None  # None: the shipped checkpoint (or an untrained model)
+    # the planner under test, when it is not svvla's own: a server already running (`planner_connect`, endpoints;
+    # `server_id` pins one), or a plugin served locally (`planner_model` NAME with `planner_options` KEY=VALUE)
+    planner_connect: list[str] = field(default_factory=list)
+    planner_model: str = "oft"
+    planner_options: list[str] = field(default_factory=list)
+    server_id: str | None = None
     ar_planner: Path | None = None  # the autoregressive planner of `ar`/`spec-decoding`; None: the shipped one
     verifiers: dict[str, Path | None] = field(default_factory=dict)  # variant -> folder; None: shipped/fresh
     plan_timeout: float = 10.0
@@ -40,6 +47,17 @@ class EvalConfig:
     planner_latency_ms: float = 0.0  # the server takes at least this long per pass (paper: 1373)
     settings: dict[str, Any] = field(default_factory=dict)  # EdgeConfig overrides for every method (`--set`)
     any_planner: bool = False  # run checkers trained for another planner than the one served (refused by default)
+
+    def __post_init__(self) -> None:
+        if self.planner_connect and (self.planner is not None or self.planner_options):
+            raise ValueError("--planner-connect evaluates a planner already served: no --planner or --option")
+        if self.planner_connect and self.planner_latency_ms:
+            raise ValueError("--planner-latency-ms pads a local server's passes; a served planner has its own")
+        if self.planner_model == "ar" and any(m in ("ar", "spec-decoding") for m in self.methods):
+            raise ValueError("the ar methods start their own ar planner: evaluate --model ar with the other methods")
+        bad = [o for o in self.planner_options if "=" not in o]
+        if bad:
+            raise ValueError(f"--option wants KEY=VALUE, not {bad[0]!r}")
 
     @property
     def scene(self) -> str:
@@ -75,24 +93,30 @@ class _Bench:
         return self.served[key]
 
     def _start(self, method: Method) -> Any:
+        """The planner `method` runs on: the autoregressive planner of the speculative-decoding methods (a
+        local server with their decoding options), else the planner under test (a served one, or a local
+        server of the checkpoint or plugin asked for)."""
         from svvla.client.edge_session import PlannerLink, PlannerSource
+        from svvla.protocol.session import SessionConfig
 
         cfg = self.cfg
-        checkpoint = cfg.ar_planner if method.planner == "ar" else cfg.planner  # None: the shipped (or untrained) one
-        extra = [arg for key, value in method.decoding for arg in ("--option", f"{key}={value}")]
-        if cfg.planner_latency_ms > 0:
-            extra += ["--min-latency-ms", str(cfg.planner_latency_ms)]
-        source = PlannerSource(
-            model=method.planner,
-            checkpoint=checkpoint,
-            extra_args=tuple(extra),
-            server_id=f"local-{os.getpid()}-{len(self.served)}",
-            timeout=cfg.plan_timeout,
-            probe_default=False,
-        )
-        link = PlannerLink.open(source)
+        latency = ["--min-latency-ms", str(cfg.planner_latency_ms)] if cfg.planner_latency_ms > 0 else []
+        server_id = f"local-{os.getpid()}-{len(self.served)}"
+        if method.planner == "ar":
+            options = [arg for key, value in method.decoding for arg in ("--option", f"{key}={value}")]
+            source = PlannerSource(model="ar", checkpoint=cfg.ar_planner, extra_args=(*options, *latency))
+        elif cfg.planner_connect:
+            session = SessionConfig(connect=tuple(cfg.planner_connect))
+            source = PlannerSource(session=session, model=cfg.planner_model, server_id=cfg.server_id, wait=30.0)
+        else:
+            options = [arg for option in cfg.planner_options for arg in ("--option", option)]
+            source = PlannerSource(model=cfg.planner_model, checkpoint=cfg.planner, extra_args=(*options, *latency))
+        if source.session is None:
+            source = replace(source, server_id=server_id, probe_default=False)
+        link = PlannerLink.open(replace(source, timeout=cfg.plan_timeout))
         decoding = ", " + ", ".join(f"{k}={v}" for k, v in method.decoding) if method.decoding else ""
-        self.progress(f"planner {link.info.server_id} ({link.info.model}{decoding}): {link.describe()}")
+        where = f" at {', '.join(cfg.planner_connect)}" if source.session is not None else ""
+        self.progress(f"planner {link.info.server_id}{where} ({link.info.model}{decoding}): {link.describe()}")
         return link
 
     def _checker(self, method: Method, suite: str, link: Any) -> Any:
@@ -129,8 +153,11 @@ class _Bench:
                 SceneSpec(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic), link.info
             )
         edge = method.edge_config(cfg.plan_timeout)
-        if method.planner != "oft":  # chunks of the autoregressive planner's horizon, each executed whole
-            edge = replace(edge, chunk=min(edge.chunk, link.info.chunk_size))
+        if edge.chunk > link.info.chunk_size:  # a planner of shorter chunks (the ar planner's 4, a VLA's 10 or 50)
+            try:
+                edge = replace(edge, chunk=link.info.chunk_size)
+            except ValueError as exc:
+                raise ValueError(f"method {method.name!r} on chunks of {link.info.chunk_size} actions: {exc}") from None
         recorder = None
         if record is not None:
             recorder = self._recorder()
@@ -146,7 +173,8 @@ class _Bench:
         stats = session.runtime.run_episode(seed, on_frame=on_frame)
         info = link.info
         row = {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json(), "seed": seed}
-        planner = {"model": info.model, "server_id": info.server_id, "checkpoint": info.checkpoint}
+        identity = PlannerIdentity.of(info).to_json()
+        planner = {"model": info.model, "server_id": info.server_id, "checkpoint": info.checkpoint, **identity}
         checker = self.checker_what.get(method.verifier) if method.verifier else None
         # what it ran with: tables read it, not the name
         return {**row, "config": asdict(edge), "checker": checker, "planner": planner}

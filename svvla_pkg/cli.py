@@ -48,6 +48,9 @@ def _data_rollouts(args: argparse.Namespace) -> int:
         config = RolloutConfig(
             out=args.out,
             planner=args.planner,
+            planner_connect=tuple(args.planner_connect),
+            planner_model=args.planner_model,
+            server_id=args.server_id,
             suite=args.suite,
             episodes=args.episodes,
             first_seed=args.first_seed,
@@ -105,6 +108,10 @@ def _eval(args: argparse.Namespace) -> int:
             episodes=args.episodes,
             first_seed=args.first_seed,
             planner=args.planner,
+            planner_connect=args.planner_connect,
+            planner_model=args.model,
+            planner_options=args.option,
+            server_id=args.server_id,
             ar_planner=args.ar_planner,
             verifiers={
                 "full": args.verifier,
@@ -299,7 +306,17 @@ def build_parser() -> argparse.ArgumentParser:
     rollouts = data.add_parser(
         "rollouts", help="the planner's own rollouts, each state labelled with what a fresh plan would change"
     )
-    rollouts.add_argument("--planner", type=Path, required=True, help="planner checkpoint folder (runs in-process)")
+    rollouts.add_argument("--planner", type=Path, default=None, help="planner checkpoint folder (runs in-process)")
+    rollouts.add_argument(
+        "--planner-connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="or the planner a server serves (svvla-planner-server at tcp/HOST:PORT): every state's fresh plan "
+        "and every executed chunk is a request to it",
+    )
+    rollouts.add_argument("--planner-model", default="oft", help="with --planner-connect: the model it serves")
+    rollouts.add_argument("--server-id", default=None, help="with --planner-connect: this server of a pool")
     rollouts.add_argument("--suite", default="spatial", choices=sorted(SUITES))
     rollouts.add_argument("--episodes", type=int, default=50)
     rollouts.add_argument("--first-seed", type=int, default=50_000, help="0-9999 or 50000-89999")
@@ -477,6 +494,29 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--first-seed", type=int, default=10_000, help="held-out seeds start here")
     ev.add_argument("--out", type=Path, required=True, help="folder; rerunning resumes it")
     ev.add_argument("--planner", type=Path, default=None, help="planner checkpoint (default: the shipped one)")
+    ev.add_argument(
+        "--planner-connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="evaluate the planner a server already serves (svvla-planner-server at tcp/HOST:PORT); no local server",
+    )
+    ev.add_argument(
+        "--model",
+        "--planner-model",
+        dest="model",
+        default="oft",
+        help="the planner under test: the model a --planner-connect server serves, or a plugin started locally "
+        "(a name of the svvla.planners entry points, or module:Class; as svvla-planner-server --model)",
+    )
+    ev.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a setting of the local plugin planner, repeatable (as svvla-planner-server --option)",
+    )
+    ev.add_argument("--server-id", default=None, help="with --planner-connect: use this server of the pool only")
     ev.add_argument(
         "--ar-planner",
         type=Path,

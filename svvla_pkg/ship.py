@@ -66,7 +66,11 @@ def evaluation_record(folder: Path) -> dict[str, Any]:
                     tokens_per_pass=round(st["tokens_per_pass"], 4),
                 )
     commands = folder / "commands.txt"
-    return {"commands": commands.read_text().splitlines() if commands.exists() else [], "results": out}
+    record = {"commands": commands.read_text().splitlines() if commands.exists() else [], "results": out}
+    served = {(r["planner"]["model"], r["planner"].get("weights")) for r in rows if "planner" in r}
+    if served:  # which planners the rows ran on (rows recorded before they said so have no record)
+        record["planners"] = [{"model": m, "weights": w} for m, w in sorted(served, key=str)]
+    return record
 
 
 GATE = "verifier-gate"  # the replan gate's folder and manifest name

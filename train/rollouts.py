@@ -57,7 +57,10 @@ def rollouts_planner(folders: list[Path]) -> dict[str, Any] | None:
 @dataclass(frozen=True)
 class RolloutConfig:
     out: Path
-    planner: Path
+    planner: Path | None = None  # an exported oft planner, run in this process ...
+    planner_connect: tuple[str, ...] = ()  # ... or the planner a server serves (endpoints), asked over the protocol
+    planner_model: str = "oft"  # with planner_connect: the model the server serves
+    server_id: str | None = None  # with planner_connect: this server of a pool (default: the first that answers)
     suite: str = "spatial"
     episodes: int = 50
     first_seed: int = 50_000
@@ -73,6 +76,8 @@ class RolloutConfig:
     expert_horizon: int = 16  # record the fresh plan's and the expert's next this many actions (0: neither)
 
     def __post_init__(self) -> None:
+        if (self.planner is None) == (not self.planner_connect):
+            raise ValueError("give the planner that drives: --planner FOLDER or --planner-connect ENDPOINT")
         if self.gate_correct and self.gate is None:
             raise ValueError("gate_correct needs a gate (--gate)")
         if self.expert_horizon < 0:
@@ -107,7 +112,7 @@ def planner_driver(source: Path | PlanSource, horizon: int) -> Any:
 
         source = InProcessPlanner(OFTPlanner.load(source))
     plans, info = source, source.info()
-    config = EdgeConfig(policy="open-loop", execute_horizon=horizon, chunk=min(64, info.chunk_size))
+    config = EdgeConfig(policy="open-loop", execute_horizon=horizon, chunk=min(EdgeConfig.chunk, info.chunk_size))
 
     def drive(env: Any, seed: int) -> None:
         EdgeRuntime(env, plans, None, config, info).run_episode(seed)
@@ -150,6 +155,7 @@ class FreshPlans(PlanSource):
 
     def __init__(self, inner: PlanSource) -> None:
         self.inner = inner
+        self.passes = 0  # planner requests made (one per state of an episode but its first action's)
         self._last: tuple[Any, ReceivedPlan] | None = None
 
     def info(self) -> ServerInfo:
@@ -157,6 +163,7 @@ class FreshPlans(PlanSource):
 
     def fresh(self, obs: Any) -> ReceivedPlan:
         if self._last is None or self._last[0] is not obs:
+            self.passes += 1
             self._last = (obs, self.inner.plan(obs))
         return self._last[1]
 
@@ -264,16 +271,45 @@ def _bounds(plans: PlanSource) -> tuple[np.ndarray, np.ndarray]:
 def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print) -> list[Path]:
     """Record what is missing of `cfg` into `cfg.out`; the shard files."""
     import torch
-    from svvla.protocol.identity import PlannerIdentity
     from svvla.server.oft import OFTPlanner
-    from svvla.sim.env import TabletopEnv
 
     torch.set_num_threads(1)
+    link = None
+    if cfg.planner is not None:
+        source: PlanSource = InProcessPlanner(OFTPlanner.load(cfg.planner))
+        where = str(cfg.planner)
+    else:
+        from svvla.client.edge_session import PlannerLink, PlannerSource
+        from svvla.protocol.session import SessionConfig
+
+        session = SessionConfig(connect=tuple(cfg.planner_connect))
+        link = PlannerLink.open(PlannerSource(session=session, model=cfg.planner_model, server_id=cfg.server_id))
+        link.client.server_id = link.info.server_id  # pinned: every label and chunk from the same weights
+        source, where = link.client, f"served by {link.info.server_id} at {', '.join(cfg.planner_connect)}"
+    try:
+        return _collect(cfg, source, where, progress)
+    finally:
+        if link is not None:
+            link.close()
+
+
+def _collect(cfg: RolloutConfig, source: PlanSource, where: str, progress: Callable[[str], None]) -> list[Path]:
+    from svvla.protocol.identity import PlannerIdentity
+    from svvla.sim.env import TabletopEnv
+
+    identity = PlannerIdentity.of(source.info()).to_json()
+    meta_file = cfg.out / ROLLOUT_FILE
+    if meta_file.is_file():
+        before = json.loads(meta_file.read_text()).get("planner_identity")
+        if before is not None and before != identity:
+            raise ValueError(
+                f"{cfg.out} holds rollouts of planner {before}; this one is {identity}: a gate learns one planner, "
+                "use a new --out"
+            )
     cfg.out.mkdir(parents=True, exist_ok=True)
-    planner = OFTPlanner.load(cfg.planner)
     meta = {k: str(v) for k, v in asdict(cfg).items()}
-    meta["planner_identity"] = PlannerIdentity.of(planner.spec()).to_json()
-    (cfg.out / ROLLOUT_FILE).write_text(json.dumps(meta, indent=2))
+    meta.update(planner=where, planner_identity=identity)
+    meta_file.write_text(json.dumps(meta, indent=2))
     verifier = None
     if cfg.verifier is not None:
         from svvla.client.verifier import TorchVerifier
@@ -290,11 +326,11 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
             raise ValueError(f"{cfg.gate} has no correction head (svvla train gate --correct)")
         gate = model
     env = TabletopEnv(cfg.suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic)
-    plans = FreshPlans(InProcessPlanner(planner))
+    plans = FreshPlans(source)
     # the rollout rule: check every action past a chunk's first, no backoff, no gap; a gate's corrections as-is
-    edge = EdgeConfig(
-        policy="sv", tau=cfg.gate_tau, gate_miss=cfg.gate_miss, gate_correct=gate is not None and cfg.gate_correct
-    )
+    correct = gate is not None and cfg.gate_correct
+    chunk = min(EdgeConfig.chunk, plans.info().chunk_size)  # a planner of shorter chunks: all of each
+    edge = EdgeConfig(policy="sv", tau=cfg.gate_tau, gate_miss=cfg.gate_miss, gate_correct=correct, chunk=chunk)
     rng = np.random.default_rng(cfg.first_seed)
     taus = rng.choice(EXEC_TAUS, size=cfg.episodes)  # drawn up front: a resumed run draws the same
     shards, start, ran = [], time.perf_counter(), 0
@@ -330,8 +366,8 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
             left = (time.perf_counter() - start) / ran * (cfg.episodes - done)
             progress(
                 f"{cfg.suite}{' dynamic' if cfg.dynamic else ''}: {done}/{cfg.episodes} episodes, "
-                f"{len(arrays['index'])} samples in {path.name} ({sum(wins)}/{len(wins)} succeeded); "
-                f"~{left / 60:.1f} min left"
+                f"{len(arrays['index'])} samples in {path.name} ({sum(wins)}/{len(wins)} succeeded), "
+                f"{plans.passes / ran:.0f} planner passes an episode; ~{left / 60:.1f} min left"
             )
     finally:
         env.close()

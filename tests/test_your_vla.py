@@ -1,0 +1,100 @@
+"""Your VLA, our edge, end to end: a plugin planner in its own server process, the gate's rollouts collected
+through the service, a gate trained on them and bound to that planner, an evaluation against the served
+planner, and the edge refusing that gate against another planner."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from svvla.client.local_planner import free_tcp_port
+
+from tests.test_plugins import _example
+
+pytestmark = pytest.mark.e2e  # a server process and the command-line tools, each in its own process
+
+
+def _svvla(*args: str, env: dict[str, str] | None = None, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "svvla.cli", *args], capture_output=True, text=True, env=env, timeout=timeout
+    )
+
+
+def test_a_served_plugin_planner_gets_rollouts_a_bound_gate_and_a_table(tmp_path: Path) -> None:
+    folder = _example(tmp_path)  # docs/design.md's hold planner: chunks of 16, F0 of one number
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    env = {**os.environ, "PYTHONPATH": str(folder), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    server = subprocess.Popen(
+        [sys.executable, "-m", "svvla.server.cli", "--model", "hold_planner:HoldPlanner", "--listen", endpoint],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        served = ("--planner-connect", endpoint, "--planner-model", "hold")
+        for name, seed in (("train", 50_000), ("cal", 60_000)):
+            run = _svvla(
+                "data", "rollouts", *served, "--suite", "goal", "--episodes", "2", "--first-seed", str(seed),
+                "--max-steps", "12", "--expert-horizon", "0", "--out", str(tmp_path / name), env=env,
+            )  # fmt: skip
+            assert run.returncode == 0, run.stderr
+            assert "planner passes an episode" in run.stdout
+        meta = json.loads((tmp_path / "train" / "rollouts.json").read_text())
+        assert meta["planner_identity"] == {"model": "hold", "weights": None}
+        # the same folder, another planner: refused, nothing mixed
+        run = _svvla(
+            "data", "rollouts", "--planner", "checkpoints/planner", "--suite", "goal", "--episodes", "2",
+            "--first-seed", "50000", "--max-steps", "12", "--out", str(tmp_path / "train"), env=env,
+        )  # fmt: skip
+        assert run.returncode == 2 and "holds rollouts of planner" in run.stderr and "Traceback" not in run.stderr
+
+        run = _svvla(
+            "train", "gate", "--data", str(tmp_path / "train"), "--calibration", str(tmp_path / "cal"),
+            "--correct", "--steps", "2", "--batch-size", "8", "--eval-every", "2", "--save-every", "2",
+            "--fp32", "--out", str(tmp_path / "gate"), env=env,
+        )  # fmt: skip
+        assert run.returncode == 0, run.stderr
+        gate = tmp_path / "gate" / "gate"
+        assert json.loads((gate / "gate.json").read_text())["config"]["context_dim"] == 1
+
+        run = _svvla(
+            "eval", *served, "--methods", "sv-gate-correct,base-k8", "--gate", str(gate), "--suites", "goal",
+            "--episodes", "1", "--first-seed", "20000", "--max-steps", "12", "--no-video",
+            "--out", str(tmp_path / "eval"), env=env,
+        )  # fmt: skip
+        assert run.returncode == 0, run.stderr
+        rows = [json.loads(line) for line in (tmp_path / "eval" / "results.jsonl").read_text().splitlines()]
+        assert {r["method"] for r in rows} == {"sv-gate-correct", "base-k8"}
+        assert all(r["planner"]["model"] == "hold" and r["config"]["chunk"] == 16 for r in rows)
+        assert "started a local planner" not in run.stdout  # the served planner, no local server
+        assert "| sv-gate-correct |" in (tmp_path / "eval" / "tables.md").read_text()
+    finally:
+        server.kill()
+        server.wait()
+
+    # the gate is bound to the hold planner: against the shipped planner the edge refuses it, in one line
+    edge = subprocess.run(
+        [sys.executable, "-m", "svvla.client.cli", "--verifier", str(gate), "--episodes", "1", "--max-steps", "5"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert edge.returncode == 2 and "trained for planner" in edge.stderr and "Traceback" not in edge.stderr
+
+
+def test_an_endpoint_nobody_serves_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    nobody = f"tcp/127.0.0.1:{free_tcp_port()}"
+    for args in (
+        ("eval", "--planner-connect", nobody, "--methods", "base-k8", "--suites", "goal", "--episodes", "1"),
+        ("data", "rollouts", "--planner-connect", nobody, "--suite", "goal", "--episodes", "1"),
+    ):
+        run = _svvla(*args, "--out", str(tmp_path / args[0]), timeout=120)
+        assert run.returncode == 2 and "no liveliness" in run.stderr and "Traceback" not in run.stderr
+    run = _svvla("eval", "--planner-connect", nobody, "--planner", "checkpoints/planner", "--out", str(tmp_path / "x"))
+    assert run.returncode == 2 and "no --planner" in run.stderr
