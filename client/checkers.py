@@ -35,6 +35,11 @@ def load_checker(
     if variant not in VARIANTS:
         raise ValueError(f"unknown verifier variant {variant!r}; known: gate, {', '.join(VARIANTS)}")
     path = path or default_verifier_checkpoint(variant)
+    if context_dim == 0 and VARIANTS[variant][1]:
+        raise ValueError(
+            f"the planner has no F0 (context_dim 0) and the {variant} verifier reads one: use a no-context verifier "
+            "or a replan gate"
+        )
     if path is None:
         use_image, use_context, use_plan = VARIANTS[variant]
         dim = context_dim if context_dim is not None else VerifierConfig().context_dim

@@ -119,7 +119,7 @@ class GateConfig(BaseModel):
     dim: int = Field(default=96, ge=16)
     depth: int = Field(default=2, ge=1)
     heads: int = Field(default=4, ge=1)
-    context_dim: int = Field(default=128, ge=1)
+    context_dim: int = Field(default=128, ge=0)  # 0: a planner without F0 (the gate reads the rest)
     proprio_dim: int = 8
     action_dim: int = 7
     hidden: int = Field(default=256, ge=8)
@@ -158,7 +158,7 @@ class GateModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.encoders = nn.ModuleDict({cam: TinyViT(cfg.encoder_config()) for cam in cfg.cameras})
-        self.context_norm = nn.LayerNorm(cfg.context_dim)
+        self.context_norm = nn.LayerNorm(cfg.context_dim) if cfg.context_dim else None
         self.index = nn.Embedding(MAX_INDEX, 16)
         fused = cfg.dim * len(cfg.cameras) + cfg.context_dim + cfg.proprio_dim + cfg.action_dim * LOOKAHEAD + 16
         self.trunk = nn.Sequential(
@@ -185,7 +185,10 @@ class GateModel(nn.Module):
         """Logits (B, len(taus)), the E*_t estimate (B,), and with a correction head the fresh plan's
         normalised a_0 estimate (B, action_dim): the planned a_t plus a learned residual, in [-1, 1]."""
         parts = [self.encoders[cam](self._sized(images[cam])) for cam in self.cfg.cameras]
-        parts += [proprio, self.context_norm(context), actions, self.index(index.clamp(0, MAX_INDEX - 1))]
+        parts.append(proprio)
+        if self.context_norm is not None:  # (a planner without F0 has none to read)
+            parts.append(self.context_norm(context))
+        parts += [actions, self.index(index.clamp(0, MAX_INDEX - 1))]
         hidden = self.trunk(torch.cat(parts, dim=-1))
         out = self.out(hidden)
         fresh = None

@@ -47,7 +47,7 @@ class VerifierConfig(BaseModel):
     heads: int = Field(default=4, ge=1)
     mlp_ratio: float = 2.0
     norm_eps: float = 1e-5  # timm's ViTs use 1e-6
-    context_dim: int = Field(default=128, ge=1)
+    context_dim: int = Field(default=128, ge=0)
     fusion_dim: int = Field(default=256, ge=8)
     action_dim: int = 7
     use_image: bool = True
@@ -60,6 +60,8 @@ class VerifierConfig(BaseModel):
             raise ValueError("image_size must be a multiple of patch")
         if not (self.use_image or self.use_context):
             raise ValueError("the verifier needs the image, the context, or both")
+        if self.use_context and self.context_dim == 0:
+            raise ValueError("a planner without F0 (context_dim 0) gives the verifier no context: use no-context")
         return self
 
 

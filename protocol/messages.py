@@ -88,7 +88,7 @@ class ServerInfo(_Base):
     action_low: list[float]
     action_high: list[float]
     image_shapes: dict[Ident, tuple[int, int, int]]
-    context_dim: int = Field(ge=1)
+    context_dim: int = Field(ge=0)  # 0: a planner without a context feature F0 (its plans carry an empty one)
     trained: bool
     checkpoint: str | None = None
     device: str = "cpu"

@@ -57,10 +57,7 @@ def rollouts_planner(folders: list[Path]) -> dict[str, Any] | None:
 @dataclass(frozen=True)
 class RolloutConfig:
     out: Path
-    planner: Path | None = None  # an exported oft planner, run in this process ...
-    planner_connect: tuple[str, ...] = ()  # ... or the planner a server serves (endpoints), asked over the protocol
-    planner_model: str = "oft"  # with planner_connect: the model the server serves
-    server_id: str | None = None  # with planner_connect: this server of a pool (default: the first that answers)
+    planner: Path | None = None  # an exported oft planner, run in this process (or `planner_connect`)
     suite: str = "spatial"
     episodes: int = 50
     first_seed: int = 50_000
@@ -74,6 +71,9 @@ class RolloutConfig:
     gate_miss: float = 0.3
     gate_correct: bool = False  # with `gate`: execute its correction head's action between replans
     expert_horizon: int = 16  # record the fresh plan's and the expert's next this many actions (0: neither)
+    planner_connect: tuple[str, ...] = ()  # instead of `planner`: the planner a server serves (its endpoints)
+    planner_model: str = "oft"  # with planner_connect: the model the server serves
+    server_id: str | None = None  # with planner_connect: this server of a pool (default: the first that answers)
 
     def __post_init__(self) -> None:
         if (self.planner is None) == (not self.planner_connect):
