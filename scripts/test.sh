@@ -3,7 +3,8 @@
 # `pytest` runs the fast tier only). Trainings, full evaluations and benchmarks are commands, not tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-scripts/setup.sh test,viz,libero
+scripts/setup.sh test,viz,libero,openpi
+scripts/setup-openpi.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
