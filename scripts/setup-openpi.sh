@@ -3,7 +3,9 @@
 # numpy<2, which svvla's environment does not share. Idempotent; `scripts/test.sh` runs it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if [ ! -x .venv-openpi/bin/python ] || ! .venv-openpi/bin/python -c "import openpi_server" 2>/dev/null; then
+check="import openpi_server.websocket_policy_server, openpi_client.websocket_client_policy"
+if [ ! -x .venv-openpi/bin/python ] || ! .venv-openpi/bin/python -c "$check" 2>/dev/null; then
   python3 -m venv .venv-openpi
-  .venv-openpi/bin/python -m pip install -qq "openpi-server==0.1.0" "openpi-client==0.1.2"
+  # typing-extensions: openpi-client's websocket client imports it without declaring it
+  .venv-openpi/bin/python -m pip install -qq "openpi-server==0.1.0" "openpi-client==0.1.2" typing-extensions
 fi
