@@ -35,6 +35,7 @@ class EvalConfig:
     planner_model: str = "oft"
     planner_options: list[str] = field(default_factory=list)
     server_id: str | None = None
+    planner_wait: float = 30.0  # seconds to wait for a --planner-connect server to answer
     ar_planner: Path | None = None  # the autoregressive planner of `ar`/`spec-decoding`; None: the shipped one
     verifiers: dict[str, Path | None] = field(default_factory=dict)  # variant -> folder; None: shipped/fresh
     plan_timeout: float = 10.0
@@ -107,7 +108,9 @@ class _Bench:
             source = PlannerSource(model="ar", checkpoint=cfg.ar_planner, extra_args=(*options, *latency))
         elif cfg.planner_connect:
             session = SessionConfig(connect=tuple(cfg.planner_connect))
-            source = PlannerSource(session=session, model=cfg.planner_model, server_id=cfg.server_id, wait=30.0)
+            source = PlannerSource(
+                session=session, model=cfg.planner_model, server_id=cfg.server_id, wait=cfg.planner_wait
+            )
         else:
             options = [arg for option in cfg.planner_options for arg in ("--option", option)]
             source = PlannerSource(model=cfg.planner_model, checkpoint=cfg.planner, extra_args=(*options, *latency))

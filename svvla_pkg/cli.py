@@ -51,6 +51,7 @@ def _data_rollouts(args: argparse.Namespace) -> int:
             planner_connect=tuple(args.planner_connect),
             planner_model=args.planner_model,
             server_id=args.server_id,
+            planner_wait=args.wait_for_planner,
             suite=args.suite,
             episodes=args.episodes,
             first_seed=args.first_seed,
@@ -112,6 +113,7 @@ def _eval(args: argparse.Namespace) -> int:
             planner_model=args.model,
             planner_options=args.option,
             server_id=args.server_id,
+            planner_wait=args.wait_for_planner,
             ar_planner=args.ar_planner,
             verifiers={
                 "full": args.verifier,
@@ -317,6 +319,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rollouts.add_argument("--planner-model", default="oft", help="with --planner-connect: the model it serves")
     rollouts.add_argument("--server-id", default=None, help="with --planner-connect: this server of a pool")
+    rollouts.add_argument(
+        "--wait-for-planner", type=float, default=15.0, metavar="SECONDS", help="with --planner-connect: how long"
+    )
     rollouts.add_argument("--suite", default="spatial", choices=sorted(SUITES))
     rollouts.add_argument("--episodes", type=int, default=50)
     rollouts.add_argument("--first-seed", type=int, default=50_000, help="0-9999 or 50000-89999")
@@ -517,6 +522,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="a setting of the local plugin planner, repeatable (as svvla-planner-server --option)",
     )
     ev.add_argument("--server-id", default=None, help="with --planner-connect: use this server of the pool only")
+    ev.add_argument(
+        "--wait-for-planner", type=float, default=30.0, metavar="SECONDS", help="with --planner-connect: how long"
+    )
     ev.add_argument(
         "--ar-planner",
         type=Path,

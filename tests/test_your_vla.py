@@ -132,7 +132,7 @@ def test_an_endpoint_nobody_serves_is_one_line_and_exit_2(tmp_path: Path) -> Non
         ("eval", "--planner-connect", nobody, "--methods", "base-k8", "--suites", "goal", "--episodes", "1"),
         ("data", "rollouts", "--planner-connect", nobody, "--suite", "goal", "--episodes", "1"),
     ):
-        run = _svvla(*args, "--out", str(tmp_path / args[0]), timeout=120)
+        run = _svvla(*args, "--wait-for-planner", "2", "--out", str(tmp_path / args[0]), timeout=120)
         assert run.returncode == 2 and "no liveliness" in run.stderr and "Traceback" not in run.stderr
     run = _svvla("eval", "--planner-connect", nobody, "--planner", "checkpoints/planner", "--out", str(tmp_path / "x"))
     assert run.returncode == 2 and "no --planner" in run.stderr

@@ -74,6 +74,7 @@ class RolloutConfig:
     planner_connect: tuple[str, ...] = ()  # instead of `planner`: the planner a server serves (its endpoints)
     planner_model: str = "oft"  # with planner_connect: the model the server serves
     server_id: str | None = None  # with planner_connect: this server of a pool (default: the first that answers)
+    planner_wait: float = 15.0  # with planner_connect: seconds to wait for it to answer
 
     def __post_init__(self) -> None:
         if (self.planner is None) == (not self.planner_connect):
@@ -283,7 +284,10 @@ def collect_rollouts(cfg: RolloutConfig, progress: Callable[[str], None] = print
         from svvla.protocol.session import SessionConfig
 
         session = SessionConfig(connect=tuple(cfg.planner_connect))
-        link = PlannerLink.open(PlannerSource(session=session, model=cfg.planner_model, server_id=cfg.server_id))
+        source_of = PlannerSource(
+            session=session, model=cfg.planner_model, server_id=cfg.server_id, wait=cfg.planner_wait
+        )
+        link = PlannerLink.open(source_of)
         link.client.server_id = link.info.server_id  # pinned: every label and chunk from the same weights
         source, where = link.client, f"served by {link.info.server_id} at {', '.join(cfg.planner_connect)}"
     try:
