@@ -366,8 +366,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.events:
             sinks.append(lambda e: print(json.dumps(e), flush=True))
         if args.robot_id:
+            from svvla.client.planner_client import PlannerClient
             from svvla.protocol import keys
 
+            assert isinstance(link.client, PlannerClient)  # (svvla-edge's planner is always a service)
             publisher = link.client.session.declare_publisher(keys.edge_events_key(args.robot_id))
             sinks.append(lambda e: publisher.put(json.dumps(e)))
         try:

@@ -17,11 +17,12 @@ from pathlib import Path
 from typing import Any
 
 from svvla.client.checkers import load_checker
-from svvla.client.checks import check_images
+from svvla.client.checks import Checker, check_images
 from svvla.client.config import EdgeConfig, RealtimeConfig, resolve_config
 from svvla.client.errors import PlannerUnavailable
 from svvla.client.gate import GATE_BACKOFF, GATE_CORRECT_MIN, TorchGate
 from svvla.client.local_planner import LocalPlanner
+from svvla.client.plan_source import PlanSource
 from svvla.client.planner_client import PlannerClient
 from svvla.client.runtime import EdgeRuntime, EpisodeObserver, EventSink
 from svvla.client.verifier import Verifier
@@ -58,7 +59,7 @@ class PlannerSource:
 class PlannerLink:
     """A client of one planner service, the server process started for it (if any), and what it serves."""
 
-    client: PlannerClient
+    client: PlanSource  # a PlannerClient, or (data collection) a planner in this process
     info: ServerInfo
     local: LocalPlanner | None = None
     found: str = ""  # how it was reached, for the user
@@ -122,7 +123,9 @@ class PlannerLink:
 
     def close(self) -> None:
         try:
-            self.client.close()
+            close = getattr(self.client, "close", None)
+            if close is not None:
+                close()
         finally:
             if self.local is not None:
                 self.local.stop()
@@ -217,7 +220,7 @@ def open_environment(scene: SceneSpec, info: ServerInfo) -> Any:
     return make_environment(scene.suite, scene.task, image_size=size, max_steps=scene.max_steps, dynamic=scene.dynamic)
 
 
-def check_fits(env: Any, info: ServerInfo, model: CheckerModel | None) -> None:
+def check_fits(env: Any, info: ServerInfo, model: CheckerModel | Checker | None) -> None:
     """Refuse, in one line, a planner or checker that cannot read what the environment renders."""
     rendered = {cam: space.shape for cam, space in env.observation_space["images"].spaces.items()}
     for cam, shape in info.image_shapes.items():
@@ -226,7 +229,7 @@ def check_fits(env: Any, info: ServerInfo, model: CheckerModel | None) -> None:
                 f"planner {info.server_id} expects {cam} images of {tuple(shape)}, "
                 f"the environment renders {rendered.get(cam)} (see --image-size)"
             )
-    if model is not None:
+    if isinstance(model, Verifier | TorchGate):
         try:
             check_images(model, rendered)
         except ValueError as exc:
@@ -240,7 +243,7 @@ class EdgeSession:
 
     link: PlannerLink
     env: Any
-    checker: CheckerModel | None
+    checker: CheckerModel | Checker | None
     checker_what: str
     config: EdgeConfig
     runtime: EdgeRuntime
@@ -254,7 +257,7 @@ class EdgeSession:
         source: PlannerSource | PlannerLink,
         scene: SceneSpec | Any,
         *,
-        checker: CheckerModel | Path | str | None = None,
+        checker: CheckerModel | Checker | Path | str | None = None,
         explicit: Mapping[str, Any] | None = None,
         correct: bool = True,
         allow_any: bool = False,
@@ -274,10 +277,10 @@ class EdgeSession:
         owns_env = isinstance(scene, SceneSpec)
         try:
             policy = (config.policy if config is not None else None) or explicit.get("policy", EdgeConfig.policy)
-            model: CheckerModel | None = None
+            model: CheckerModel | Checker | None = None
             what = "not used (open-loop)"
             if policy != "open-loop":
-                if isinstance(checker, Verifier | TorchGate):
+                if isinstance(checker, Verifier | TorchGate | Checker):  # a model (or a checker) in hand
                     model, what = checker, getattr(checker, "checkpoint", None) or type(checker).__name__
                 else:
                     path = Path(checker) if isinstance(checker, Path) else None

@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 from svvla.client.checks import Assessment, GateCheck, Step
 from svvla.client.config import EdgeConfig
+from svvla.client.edge_session import EdgeSession, PlannerLink
 from svvla.client.plan_source import PlanSource, ReceivedPlan
-from svvla.client.runtime import EdgeRuntime
 from svvla.protocol import ServerInfo, ServerTiming
 
 EXEC_TAUS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4)
@@ -116,7 +116,7 @@ def planner_driver(source: Path | PlanSource, horizon: int) -> Any:
     config = EdgeConfig(policy="open-loop", execute_horizon=horizon, chunk=min(EdgeConfig.chunk, info.chunk_size))
 
     def drive(env: Any, seed: int) -> None:
-        EdgeRuntime(env, plans, None, config, info).run_episode(seed)
+        EdgeSession.open(PlannerLink(plans, info), env, config=config).runtime.run_episode(seed)
 
     return drive
 
@@ -354,7 +354,7 @@ def _collect(cfg: RolloutConfig, source: PlanSource, where: str, progress: Calla
                 rows["fresh_chunk"], rows["expert_chunk"] = [], []
             gate_check = GateCheck(gate, edge, *_bounds(plans)) if gate is not None else None
             labeller = RolloutLabeller(env, plans, rows, cfg.image_size, cfg.expert_horizon, verifier, gate_check)
-            runtime = EdgeRuntime(env, plans, labeller, edge, plans.info())
+            runtime = EdgeSession.open(PlannerLink(plans, plans.info()), env, checker=labeller, config=edge).runtime
             wins = []
             for e in range(s0, min(s0 + cfg.shard_episodes, cfg.episodes)):
                 seed, tau = cfg.first_seed + e, float(taus[e])
