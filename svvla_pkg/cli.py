@@ -52,6 +52,7 @@ def _data_rollouts(args: argparse.Namespace) -> int:
             planner_model=args.planner_model,
             server_id=args.server_id,
             planner_wait=args.wait_for_planner,
+            shard_episodes=args.shard_episodes,
             suite=args.suite,
             episodes=args.episodes,
             first_seed=args.first_seed,
@@ -321,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     rollouts.add_argument("--server-id", default=None, help="with --planner-connect: this server of a pool")
     rollouts.add_argument(
         "--wait-for-planner", type=float, default=15.0, metavar="SECONDS", help="with --planner-connect: how long"
+    )
+    rollouts.add_argument(
+        "--shard-episodes", type=int, default=1, help="episodes per shard file (an interrupted run loses at most one)"
     )
     rollouts.add_argument("--suite", default="spatial", choices=sorted(SUITES))
     rollouts.add_argument("--episodes", type=int, default=50)

@@ -84,6 +84,12 @@ def test_a_served_plugin_planner_gets_rollouts_a_bound_gate_and_a_table(tmp_path
             assert "planner passes an episode" in run.stdout
         meta = json.loads((tmp_path / "train" / "rollouts.json").read_text())
         assert meta["planner_identity"] == {"model": "blind", "weights": None}
+        assert len(list((tmp_path / "train").glob("shard-*.npz"))) == 2  # a shard an episode: a kill loses one
+        run = _svvla(
+            "data", "rollouts", *served, "--suite", "goal", "--episodes", "2", "--first-seed", "50000",
+            "--shard-episodes", "10", "--out", str(tmp_path / "train"), env=env,
+        )  # fmt: skip
+        assert run.returncode == 2 and "--shard-episodes 1" in run.stderr  # resumed as it was collected, or not
         # the same folder, another planner: refused, nothing mixed
         run = _svvla(
             "data", "rollouts", "--planner", "checkpoints/planner", "--suite", "goal", "--episodes", "2",

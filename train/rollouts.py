@@ -63,7 +63,7 @@ class RolloutConfig:
     first_seed: int = 50_000
     dynamic: bool = False
     image_size: int = 64
-    shard_episodes: int = 10
+    shard_episodes: int = 1  # episodes a shard file holds: an interrupted run loses at most the one in flight
     max_steps: int | None = None
     verifier: Path | None = None  # also record this (paper-style) verifier's E_t at every sample, to compare
     gate: Path | None = None  # a trained replan gate decides the replans instead (a DAgger round for the gate)
@@ -304,7 +304,13 @@ def _collect(cfg: RolloutConfig, source: PlanSource, where: str, progress: Calla
     identity = PlannerIdentity.of(source.info()).to_json()
     meta_file = cfg.out / ROLLOUT_FILE
     if meta_file.is_file():
-        before = json.loads(meta_file.read_text()).get("planner_identity")
+        old = json.loads(meta_file.read_text())
+        shards = int(old.get("shard_episodes", 10))  # (folders written before the default was 1 held 10)
+        if shards != cfg.shard_episodes:
+            raise ValueError(
+                f"{cfg.out} was collected in shards of {shards} episodes; resume it with --shard-episodes {shards}"
+            )
+        before = old.get("planner_identity")
         if before is not None and before != identity:
             raise ValueError(
                 f"{cfg.out} holds rollouts of planner {before}; this one is {identity}: a gate learns one planner, "
