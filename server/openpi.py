@@ -6,8 +6,10 @@ dict (`actions`, `server_timing`), both in msgpack with numpy arrays as maps (`_
 `shape`); a failure is a text frame (the traceback) and a close; `GET /healthz` answers OK. This bridge is a
 `Planner`: the svvla service in front of it keeps its batching, deadlines, liveliness and typed errors, and
 each observation of a batch goes to openpi mapped to a layout of keys (`libero`: openpi's LIBERO example's),
-the returned `actions` cut to the chunk size. No F0 (`context_dim` 0). A connection that fails, times out or
-closes is dropped and the request fails (the edge holds still and asks again); the next request reconnects.
+the returned `actions` cut to the chunk size, openpi's own `server_timing.infer_ms` passed on as the reply's
+`inference_ms` (the websocket hop then counts as transport). No F0 (`context_dim` 0). A connection that
+fails, times out or closes is dropped and the request fails (the edge holds still and asks again); the next
+request reconnects.
 
     svvla-planner-server --model openpi --option url=ws://gpu-host:8000 --option layout=libero --option chunk=10
 
@@ -106,7 +108,6 @@ class OpenpiBridge(Planner):
             raise ValueError("chunk must be >= 1 and timeout_s positive")
         self.api_key = api_key
         self.metadata: dict[Any, Any] = {}
-        self.server_timing: dict[str, float] = {}  # the openpi server's own timing of the last reply
         self._ws: Any = None
 
     def spec(self) -> PlannerSpec:
@@ -152,7 +153,7 @@ class OpenpiBridge(Planner):
         message[layout.prompt] = obs.instruction
         return message
 
-    def _infer(self, obs: Observation) -> np.ndarray:
+    def _infer(self, obs: Observation) -> tuple[np.ndarray, float]:
         try:
             if self._ws is None:
                 self._ws = self._connect()
@@ -169,7 +170,7 @@ class OpenpiBridge(Planner):
             last = reply.strip().splitlines()[-1] if reply.strip() else "no message"
             raise RuntimeError(f"the openpi policy failed: {last}")
         out = unpack(reply)
-        self.server_timing = {str(k): float(v) for k, v in (out.get("server_timing") or {}).items()}
+        timing = {str(k): float(v) for k, v in (out.get("server_timing") or {}).items()}
         actions = np.asarray(out.get("actions", np.zeros(0)), np.float32)
         if actions.ndim != 2 or actions.shape[1] != 7 or actions.shape[0] < self.chunk:
             raise ValueError(
@@ -178,13 +179,17 @@ class OpenpiBridge(Planner):
             )
         if not np.all(np.isfinite(actions)):
             raise ValueError("the openpi server returned non-finite actions")
-        return actions[: self.chunk]
+        return actions[: self.chunk], max(timing.get("infer_ms", 0.0), 0.0)
 
     def plan(self, observations: Sequence[Observation]) -> PlanBatch:
         start = time.perf_counter()
-        actions = np.stack([self._infer(obs) for obs in observations])  # one connection: one at a time
+        answers = [self._infer(obs) for obs in observations]  # one connection: one at a time
         log.debug("openpi: %d observations in %.1f ms", len(observations), (time.perf_counter() - start) * 1000)
-        return PlanBatch(actions=actions, contexts=np.zeros((len(observations), 0), np.float32))
+        return PlanBatch(
+            actions=np.stack([a for a, _ in answers]),
+            contexts=np.zeros((len(observations), 0), np.float32),
+            inference_ms=np.asarray([ms for _, ms in answers], np.float64),  # openpi's own `server_timing.infer_ms`
+        )
 
 
 def serve(checkpoint: Path | None = None, device: str = "cpu", seed: int = 0, **options: str) -> OpenpiBridge:

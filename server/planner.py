@@ -52,6 +52,9 @@ class PlanBatch:
     actions: np.ndarray
     contexts: np.ndarray
     passes: np.ndarray | None = None
+    # a planner that times its model itself (a bridge to another server: that server's own inference time, per
+    # chunk); the reply then carries it as its inference_ms, and the hop to that server counts as transport
+    inference_ms: np.ndarray | None = None
 
 
 class Planner(ABC):

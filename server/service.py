@@ -311,7 +311,7 @@ class PlannerService:
                     context=out.contexts[i],
                     server_timing=ServerTiming(
                         queue_ms=(start - p.received) * 1000.0,
-                        inference_ms=inference_ms,
+                        inference_ms=inference_ms if out.inference_ms is None else float(out.inference_ms[i]),
                         batch_size=len(batch),
                         target_passes=None if out.passes is None else int(out.passes[i, 0]),
                         draft_passes=None if out.passes is None else int(out.passes[i, 1]),

@@ -38,6 +38,8 @@ class Policy(base_policy.BasePolicy):
         assert obs["observation/image"].shape == (224, 224, 3) and obs["observation/image"].dtype == np.uint8
         if obs["prompt"] == "slow":
             time.sleep(3.0)
+        if obs["prompt"] == "think":
+            time.sleep(0.3)
         if obs["prompt"] == "bad shape":
             return {"actions": np.zeros((3, 5))}
         state = np.asarray(obs["observation/state"], np.float64)
@@ -99,6 +101,8 @@ def test_the_bridge_plans_with_openpis_server_and_survives_it_failing(openpi: tu
             want = np.arange(7) * 0.1 * 0.01 + np.arange(10)[:, None] * 0.001  # the policy's first 10 rows
             np.testing.assert_allclose(plan.actions, want, atol=1e-6)
             assert plan.context.shape == (0,)
+            thought = client.plan(_obs("think"))  # openpi's own infer_ms is the reply's inference time
+            assert 300.0 <= thought.server_timing.inference_ms < 1000.0
             # the wrong shape, a slow policy: typed errors within the deadline, and the bridge goes on
             with pytest.raises(PlannerError, match="actions of shape"):
                 client.plan(_obs("bad shape"))
