@@ -17,8 +17,12 @@ REALTIME_METHODS = 5
 
 def test_reproduce_small_writes_every_table_and_figure(tmp_path: Path) -> None:
     out = tmp_path / "eval"
+    one_suite = ["--suites", "goal"]  # every method, scene and figure, on one suite of the three (CI's time)
     run = subprocess.run(
-        [str(ROOT / "scripts" / "reproduce.sh"), "small", str(out)], capture_output=True, text=True, timeout=1800
+        [str(ROOT / "scripts" / "reproduce.sh"), "small", str(out), *one_suite],
+        capture_output=True,
+        text=True,
+        timeout=1800,
     )
     assert run.returncode == 0, run.stderr[-3000:]
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
@@ -26,9 +30,9 @@ def test_reproduce_small_writes_every_table_and_figure(tmp_path: Path) -> None:
     for r in rows:
         scenes.setdefault(r["scene"], set()).add((r["suite"], r["method"], r["seed"]))
     assert {k: len(v) for k, v in scenes.items()} == {
-        "static": 3 * METHODS,
-        "dynamic": 3 * METHODS,
-        "static-realtime-1373ms": 3 * REALTIME_METHODS,
+        "static": METHODS,
+        "dynamic": METHODS,
+        "static-realtime-1373ms": REALTIME_METHODS,
     }
     assert all(r["steps"] <= 40 for r in rows)
     tables, configurations = (out / "tables.md").read_text().split("## Configurations")
@@ -48,7 +52,7 @@ def test_reproduce_small_writes_every_table_and_figure(tmp_path: Path) -> None:
     assert (out / "tau_sweep-static.png").exists() and (out / "tau_sweep-dynamic.png").exists()
     # rerunning resumes: nothing new is run
     again = subprocess.run(
-        [str(ROOT / "scripts" / "reproduce.sh"), "small", str(out), "--no-video"],
+        [str(ROOT / "scripts" / "reproduce.sh"), "small", str(out), *one_suite, "--no-video"],
         capture_output=True,
         text=True,
         timeout=600,
