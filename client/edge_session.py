@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -249,7 +249,6 @@ class EdgeSession:
     runtime: EdgeRuntime
     owns_link: bool = True
     owns_env: bool = True
-    notes: list[str] = field(default_factory=list)
 
     @classmethod
     def open(
