@@ -15,10 +15,12 @@ from svvla.client.verifier import VARIANTS, TorchVerifier, Verifier, VerifierCon
 
 
 def load_checker(
-    path: Path | None, context_dim: int | None, variant: str | None = None
+    path: Path | None, context_dim: int, variant: str | None = None, check_context: bool = True
 ) -> tuple[Verifier | TorchGate, str]:
     """The checker and a line saying what it is. `variant` None: what `path` holds, else the shipped
-    gate, else the shipped verifier; a variant name ("gate", "full", "no-context", ...): that one."""
+    gate, else the shipped verifier; a variant name ("gate", "full", "no-context", ...): that one. An
+    untrained one is built for F0 of `context_dim`; a trained one is refused for another size unless
+    `check_context` is False (the caller checks it later)."""
     if variant is None:
         path = path or default_verifier_checkpoint("gate") or default_verifier_checkpoint("full")
         variant = "gate" if path is not None and TorchGate.is_gate_folder(path) else "full"
@@ -29,7 +31,7 @@ def load_checker(
         if path is None or not TorchGate.is_gate_folder(path):
             raise ValueError(f"a replan gate is needed (svvla train gate); {path or 'none is shipped'} holds none")
         gate = TorchGate.load(path)
-        if context_dim is not None:  # (None: not checked here)
+        if check_context:
             gate.check_context(context_dim)
         return gate, f"replan gate {path}"
     if variant not in VARIANTS:
@@ -42,11 +44,12 @@ def load_checker(
         )
     if path is None:
         use_image, use_context, use_plan = VARIANTS[variant]
-        dim = context_dim if context_dim is not None else VerifierConfig().context_dim
-        config = VerifierConfig(context_dim=dim, use_image=use_image, use_context=use_context, use_plan=use_plan)
+        config = VerifierConfig(
+            context_dim=context_dim, use_image=use_image, use_context=use_context, use_plan=use_plan
+        )
         return TorchVerifier.fresh(config), f"UNTRAINED {variant} verifier (no checkpoint given or shipped)"
     verifier = TorchVerifier.load(path)
-    if context_dim is not None:
+    if check_context:
         verifier.check_context(context_dim)
     if variant_flags(verifier.cfg) != VARIANTS[variant]:
         raise ValueError(f"{path} is not a {variant} verifier")

@@ -13,19 +13,26 @@ import argparse
 import re
 from collections.abc import Mapping
 from dataclasses import MISSING, dataclass, field, fields
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 Policy = Literal["sv", "open-loop", "verifier-action"]
 Align = Literal["time", "position"]
 
 
 def knob(
-    default: Any, doc: str, *, flag: str | None = None, part: str | None = None, then: tuple[str, str] | None = None
+    default: Any,
+    doc: str,
+    *,
+    flag: str | None = None,
+    part: str | None = None,
+    then: tuple[str, str] | None = None,
+    zero: bool = False,
 ) -> Any:
     """An `EdgeConfig` field: its default and meaning; `flag`: its `svvla-edge` flag ("" for `--<name>`);
     `part`: how a method name spells it (`-tau`, then the value; a bool's part alone); `then`: (a letter, a
-    field) whose value follows this one's in the same part (`-budget6r24`: ("r", "budget_refill"))."""
-    return field(default=default, metadata={"doc": doc, "flag": flag, "part": part, "then": then})
+    field) whose value follows this one's in the same part (`-budget6r24`: ("r", "budget_refill")); `zero`:
+    an int part may spell 0 (`-gap0`)."""
+    return field(default=default, metadata={"doc": doc, "flag": flag, "part": part, "then": then, "zero": zero})
 
 
 @dataclass(frozen=True)
@@ -61,6 +68,7 @@ class EdgeConfig:
         "(a gate leaves them unchecked, a correcting gate corrects them; 0: every rejection replans, as in the paper)",
         flag="",
         part="-gap",
+        zero=True,
     )
     replan_backoff: int = knob(
         0,
@@ -104,7 +112,7 @@ class EdgeConfig:
     gripper_index: int = knob(6, "the gripper command's place in an action")
 
     def __post_init__(self) -> None:
-        if self.policy not in ("sv", "open-loop", "verifier-action"):
+        if self.policy not in get_args(Policy):
             raise ValueError(f"policy must be 'sv', 'open-loop' or 'verifier-action', not {self.policy!r}")
         if not 0.0 < self.tau < 1.0:
             raise ValueError("tau must lie in (0, 1)")
@@ -257,7 +265,7 @@ def add_flags(parser: argparse.ArgumentParser) -> None:
         if _kind(f.name) is bool:
             parser.add_argument(flag, dest=f.name, action="store_const", const=True, default=None, help=doc)
         elif f.name == "policy":
-            parser.add_argument(flag, dest=f.name, choices=["sv", "open-loop", "verifier-action"], help=doc)
+            parser.add_argument(flag, dest=f.name, choices=get_args(Policy), help=doc)
         else:
             parser.add_argument(flag, dest=f.name, type=_kind(f.name), default=None, help=doc)
     parser.add_argument(
@@ -288,7 +296,7 @@ def _value_pattern(name: str) -> str:
     kind = _kind(name)
     if kind is float:
         return r"0?\.\d+"
-    return r"\d+" if name == "min_replan_gap" else r"[1-9]\d*"
+    return r"\d+" if SETTABLE[name].metadata.get("zero") else r"[1-9]\d*"
 
 
 def _spell(name: str, value: Any) -> str:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -97,7 +97,8 @@ class PlannerLink:
     def _start(cls, source: PlannerSource) -> PlannerLink:
         args = ["--model", source.model] if source.model != "oft" else []
         if source.checkpoint is not None:
-            if not (source.checkpoint / "config.json").is_file():
+            exported = source.model not in ("oft", "ar") or (source.checkpoint / "config.json").is_file()
+            if not exported:  # (a plugin's checkpoint is the plugin's to judge)
                 raise EdgeRefused(f"--planner {source.checkpoint}: not an exported planner (no config.json)")
             args += ["--checkpoint", str(source.checkpoint)]
         local = LocalPlanner([*args, *source.extra_args], server_id=source.server_id).start()
@@ -138,14 +139,13 @@ def open_checker(
     is, refused unless it fits the planner `info` describes: its F0 size, and the planner identity its
     training record names (`allow_any`: warned, not refused)."""
     try:
-        model, what = load_checker(path, info.context_dim, variant)
+        model, what = load_checker(path, info.context_dim, variant, check_context=False)
+        _check_identity(model, what, info, allow_any)  # first whose it is: another planner's F0 cannot fit either
+        model.check_context(info.context_dim)
+    except EdgeRefused:
+        raise
     except ValueError as exc:
-        if "F0 of size" not in str(exc):
-            raise EdgeRefused(str(exc)) from None
-        model, what = load_checker(path, None, variant)  # say first whose it is (its F0 cannot fit either)
-        _check_identity(model, what, info, allow_any=False)
         raise EdgeRefused(str(exc)) from None
-    _check_identity(model, what, info, allow_any)
     return model, what
 
 
@@ -190,6 +190,17 @@ def edge_config(
         return resolve_config(defaults, explicit, plan_timeout=plan_timeout)
     except ValueError as exc:
         raise EdgeRefused(str(exc)) from None
+
+
+def fit_chunk(config: EdgeConfig, chunk_size: int) -> EdgeConfig:
+    """`config` on a planner of `chunk_size`-action chunks: a planner of shorter chunks than it names uses all
+    of each (the ar planner's 4, a VLA's 10 or 50); a horizon longer than them is refused in one line."""
+    if config.chunk <= chunk_size:
+        return config
+    try:
+        return replace(config, chunk=chunk_size)
+    except ValueError as exc:
+        raise EdgeRefused(f"the planner's chunks are {chunk_size} actions: {exc}") from None
 
 
 def planner_image_size(info: ServerInfo) -> int:
@@ -258,6 +269,7 @@ class EdgeSession:
         *,
         checker: CheckerModel | Checker | Path | str | None = None,
         explicit: Mapping[str, Any] | None = None,
+        plan_timeout: float = EdgeConfig.plan_timeout,
         correct: bool = True,
         allow_any: bool = False,
         realtime: RealtimeConfig | None = None,
@@ -267,8 +279,9 @@ class EdgeSession:
     ) -> EdgeSession:
         """Open (or take) the planner, then the checker (`checker`: a model, a folder, a variant name, or
         None for the shipped one; not loaded for an open-loop policy), resolve the config (or take `config`),
-        open (or take) the environment and check it fits both, and make the runtime. Anything refused closes
-        what was opened and raises `EdgeRefused`."""
+        open (or take) the environment and check it fits both, and make the runtime. `explicit`: the user's
+        settings (the flags, `--set`); `plan_timeout`: seconds per chunk. Anything refused closes what was
+        opened and raises `EdgeRefused`."""
         explicit = dict(explicit or {})
         owns_link = isinstance(source, PlannerSource)
         link = PlannerLink.open(source) if isinstance(source, PlannerSource) else source
@@ -286,10 +299,9 @@ class EdgeSession:
                     variant = checker if isinstance(checker, str) else None
                     model, what = open_checker(path, link.info, variant, allow_any)
             if config is None:
-                timeout = explicit.get("plan_timeout", EdgeConfig.plan_timeout)
-                config = edge_config(model, explicit, timeout, correct, link.info.chunk_size)
-            if realtime is not None and config.policy == "verifier-action":
-                raise EdgeRefused("real time runs policies sv and open-loop")
+                config = edge_config(model, explicit, plan_timeout, correct, link.info.chunk_size)
+            else:  # a config made for no planner in particular (a method's, a collector's)
+                config = fit_chunk(config, link.info.chunk_size)
             env = open_environment(scene, link.info) if isinstance(scene, SceneSpec) else scene
             check_fits(env, link.info, model)
             try:

@@ -294,14 +294,6 @@ class TorchGate:
             raise ValueError(f"the gate has no calibration for tau {tau:g} at miss rate {miss_rate:g} (has: {known})")
         return float(table[f"{miss_rate:g}"])
 
-    def calibrated_heads(self, miss_rate: float) -> dict[float, float]:
-        """The heads calibrated at this miss rate, tau -> threshold, in increasing tau."""
-        return {
-            t: self.threshold(t, miss_rate)
-            for t in self.cfg.taus
-            if f"{miss_rate:g}" in self.calibration.get(f"{t:g}", {})
-        }
-
     @property
     def corrects(self) -> bool:
         """Whether the gate has a correction head (`assess` then also estimates the fresh plan's a_0)."""

@@ -168,7 +168,6 @@ class EdgeRuntime:
         self.env = env
         self.planner = planner
         self.config = config
-        self.realtime = realtime
         self.pacing = pacing_for(realtime)
         self.info = info or planner.info()
         if config.chunk > self.info.chunk_size:

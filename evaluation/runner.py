@@ -147,7 +147,7 @@ class _Bench:
         record: Path | None = None,
     ) -> dict[str, Any]:
         """One episode through the real server; its results row. `record`: its Rerun recording goes here."""
-        from svvla.client.edge_session import EdgeSession, SceneSpec, open_environment
+        from svvla.client.edge_session import EdgeRefused, EdgeSession, SceneSpec, open_environment
 
         cfg = self.cfg
         link = self.planner_for(method)
@@ -155,24 +155,21 @@ class _Bench:
             self.envs[suite] = open_environment(
                 SceneSpec(suite, max_steps=cfg.max_steps, dynamic=cfg.dynamic), link.info
             )
-        edge = method.edge_config(cfg.plan_timeout)
-        if edge.chunk > link.info.chunk_size:  # a planner of shorter chunks (the ar planner's 4, a VLA's 10 or 50)
-            try:
-                edge = replace(edge, chunk=link.info.chunk_size)
-            except ValueError as exc:
-                raise ValueError(f"method {method.name!r} on chunks of {link.info.chunk_size} actions: {exc}") from None
         recorder = None
         if record is not None:
             recorder = self._recorder()
             recorder.record_next_to(record)
-        session = EdgeSession.open(
-            link,
-            self.envs[suite],
-            checker=self._checker(method, suite, link),
-            config=edge,
-            realtime=method.pacing if cfg.realtime else None,
-            observer=recorder,
-        )
+        try:
+            session = EdgeSession.open(
+                link,
+                self.envs[suite],
+                checker=self._checker(method, suite, link),
+                config=method.edge_config(cfg.plan_timeout),  # (fitted to the planner's chunks)
+                realtime=method.pacing if cfg.realtime else None,
+                observer=recorder,
+            )
+        except EdgeRefused as exc:
+            raise EdgeRefused(f"method {method.name!r}: {exc}") from None
         stats = session.runtime.run_episode(seed, on_frame=on_frame)
         info = link.info
         row = {"scene": cfg.scene, "suite": suite, "method": method.name, **stats.to_json(), "seed": seed}
@@ -180,7 +177,7 @@ class _Bench:
         planner = {"model": info.model, "server_id": info.server_id, "checkpoint": info.checkpoint, **identity}
         checker = self.checker_what.get(method.verifier) if method.verifier else None
         # what it ran with: tables read it, not the name
-        return {**row, "config": asdict(edge), "checker": checker, "planner": planner}
+        return {**row, "config": asdict(session.config), "checker": checker, "planner": planner}
 
     def _recorder(self) -> Any:
         """The one Rerun recorder (its worker process) every recorded episode of this run shares."""

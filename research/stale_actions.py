@@ -57,7 +57,8 @@ class DelayedReplan(EdgeRuntime):
 
     def _check(self, ep: Episode) -> tuple[np.ndarray | None, str | None]:
         if self._due is not None:  # the replan is "computing": run on, unchecked (corrected)
-            fresh = self._gate_assess(ep)[1] if self.config.gate_correct else None
+            checker = self._checker()
+            fresh = checker.action(self._step(ep)) if checker.corrects else None
             if self.estimate and fresh is not None:
                 ep.stats.corrections += 1
                 return self.to_action(fresh), None

@@ -113,7 +113,7 @@ def planner_driver(source: Path | PlanSource, horizon: int) -> Any:
 
         source = InProcessPlanner(OFTPlanner.load(source))
     plans, info = source, source.info()
-    config = EdgeConfig(policy="open-loop", execute_horizon=horizon, chunk=min(EdgeConfig.chunk, info.chunk_size))
+    config = EdgeConfig(policy="open-loop", execute_horizon=horizon)  # (the session fits it to the planner's chunks)
 
     def drive(env: Any, seed: int) -> None:
         EdgeSession.open(PlannerLink(plans, info), env, config=config).runtime.run_episode(seed)
@@ -339,8 +339,7 @@ def _collect(cfg: RolloutConfig, source: PlanSource, where: str, progress: Calla
     plans = FreshPlans(source)
     # the rollout rule: check every action past a chunk's first, no backoff, no gap; a gate's corrections as-is
     correct = gate is not None and cfg.gate_correct
-    chunk = min(EdgeConfig.chunk, plans.info().chunk_size)  # a planner of shorter chunks: all of each
-    edge = EdgeConfig(policy="sv", tau=cfg.gate_tau, gate_miss=cfg.gate_miss, gate_correct=correct, chunk=chunk)
+    edge = EdgeConfig(policy="sv", tau=cfg.gate_tau, gate_miss=cfg.gate_miss, gate_correct=correct)
     rng = np.random.default_rng(cfg.first_seed)
     taus = rng.choice(EXEC_TAUS, size=cfg.episodes)  # drawn up front: a resumed run draws the same
     shards, start, ran = [], time.perf_counter(), 0
